@@ -2,4 +2,7 @@
 //! LiDARs, rolling-shutter cameras, radars) with a latency model, writing one stalefusion log
 //! (`.mcap`) per segment. Depends on `geom` and `logs` only.
 
+pub mod latency;
 pub mod scene;
+pub mod sensors;
+pub mod world;
