@@ -1,1 +1,34 @@
-fn main() {}
+//! `stalefusion`: simulate sensor logs, look at them, and (in later stages) train, evaluate
+//! and run the detector. Each subcommand lives in its own file under `cmd/` and only parses
+//! arguments and calls library code.
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+/// Camera + LiDAR + radar object detection that stays accurate when a sensor's data is stale.
+#[derive(Parser)]
+#[command(name = "stalefusion", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a dataset of sensor logs (one .mcap per segment) from a simulator config.
+    Simulate(cmd::simulate::Args),
+    /// Draw the histograms of T_C - T_L and T_R - T_L of a log as seen on the vehicle.
+    Profile(cmd::profile::Args),
+    /// Draw one camera image with LiDAR points and ground-truth boxes projected into it.
+    Show(cmd::show::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Simulate(args) => cmd::simulate::run(args),
+        Command::Profile(args) => cmd::profile::run(args),
+        Command::Show(args) => cmd::show::run(args),
+    }
+}

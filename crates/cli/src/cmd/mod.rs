@@ -1,0 +1,5 @@
+//! One module per subcommand.
+
+pub mod profile;
+pub mod show;
+pub mod simulate;
