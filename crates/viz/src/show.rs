@@ -1,0 +1,197 @@
+//! The paper's Figure 1: a camera image with the LiDAR points projected into it (coloured by
+//! `-log(range)`) and the ground-truth boxes drawn. Points and boxes are always placed at the
+//! synchronized camera time of the chosen sweep; the image may be a stale frame, so staleness
+//! shows as misalignment.
+
+use crate::draw::{class_color, draw_box3, draw_point, turbo};
+use image::RgbImage;
+use nalgebra::Point3;
+use stalefusion_geom::{Box3, CameraModel, Nanos, Pose, PoseTrack, secs_between, to_nanos};
+use stalefusion_logs::LogReader;
+use stalefusion_logs::types::{LabelSet, LidarSweep, names};
+
+/// What to show.
+#[derive(Debug, Clone)]
+pub struct ShowOptions {
+    /// Seconds from the first ego pose of the log.
+    pub time_s: f64,
+    /// Camera name.
+    pub camera: String,
+    /// Camera staleness `t^s_C`, seconds: the image shown is the frame captured this long
+    /// before the synchronized one (0 = synchronized).
+    pub camera_staleness_s: f64,
+    /// Draw ground-truth boxes.
+    pub boxes: bool,
+}
+
+/// Errors of `show`.
+#[derive(Debug, thiserror::Error)]
+pub enum ShowError {
+    /// The log lacks what is needed.
+    #[error("{0}")]
+    Missing(String),
+    /// Reading the log failed.
+    #[error(transparent)]
+    Log(#[from] stalefusion_logs::LogError),
+    /// The JPEG could not be decoded.
+    #[error("camera frame at T_C = {t_c} ns does not decode: {source}")]
+    Image {
+        /// Frame time.
+        t_c: Nanos,
+        /// Why.
+        source: image::ImageError,
+    },
+}
+
+/// What was drawn.
+#[derive(Debug, Clone)]
+pub struct ShowReport {
+    /// The LiDAR sweep time `T_L`, ns.
+    pub t_l: Nanos,
+    /// The synchronized camera time, ns.
+    pub t_c_sync: Nanos,
+    /// The time of the frame shown, ns.
+    pub t_c_shown: Nanos,
+    /// Points projected into the image.
+    pub points: usize,
+    /// Boxes drawn.
+    pub boxes: usize,
+}
+
+/// A LiDAR point projected into an image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProjectedPoint {
+    /// Pixel column coordinate.
+    pub u: f64,
+    /// Pixel row coordinate.
+    pub v: f64,
+    /// Range from the camera, metres.
+    pub range: f64,
+}
+
+/// Moves every point of a sweep to camera frame at `t_c` (ego-motion compensation, paper eq. 2)
+/// and projects it; points outside the image, behind the camera, NaN, or outside the pose
+/// track are dropped.
+pub fn project_sweep(
+    sweep: &LidarSweep,
+    ego_from_lidar: &Pose,
+    ego_track: &PoseTrack,
+    ego_from_camera: &Pose,
+    camera: &CameraModel,
+    t_c: Nanos,
+) -> Vec<ProjectedPoint> {
+    let Some(world_from_ego_c) = ego_track.at(t_c) else {
+        return Vec::new();
+    };
+    let camera_from_world = (world_from_ego_c * ego_from_camera).inverse();
+    let mut out = Vec::new();
+    for p in &sweep.points {
+        if !(p.xyz.iter().all(|v| v.is_finite()) && p.t.is_finite()) {
+            continue;
+        }
+        let t_i = (sweep.t_l as i128 + (p.t as f64 * 1e9).round() as i128).max(0) as Nanos;
+        let Some(world_from_ego_i) = ego_track.at(t_i) else {
+            continue;
+        };
+        let x = Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
+        let in_cam = camera_from_world * (world_from_ego_i * (ego_from_lidar * x));
+        if let Ok((u, v)) = camera.project(&in_cam) {
+            out.push(ProjectedPoint { u, v, range: in_cam.coords.norm() });
+        }
+    }
+    out
+}
+
+/// Label boxes moved to `t_c` with constant velocity and expressed in the camera frame.
+pub fn boxes_in_camera(
+    labels: &LabelSet,
+    ego_track: &PoseTrack,
+    ego_from_camera: &Pose,
+    t_c: Nanos,
+) -> Vec<(usize, Box3)> {
+    let Some(world_from_ego) = ego_track.at(t_c) else {
+        return Vec::new();
+    };
+    let camera_from_world = (world_from_ego * ego_from_camera).inverse();
+    let dt = secs_between(t_c, labels.t);
+    labels
+        .objects
+        .iter()
+        .map(|l| (l.class.index(), l.box3.advanced(dt).transformed(&camera_from_world)))
+        .collect()
+}
+
+/// Renders the picture.
+pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowReport), ShowError> {
+    let lidars = reader.lidars();
+    let lidar = lidars
+        .first()
+        .ok_or_else(|| ShowError::Missing(format!("{}: the log has no LiDAR topic", reader.path().display())))?;
+    let cam = &opts.camera;
+    let info = reader.camera_info(cam)?.ok_or_else(|| {
+        ShowError::Missing(format!(
+            "{}: no calibration for camera {cam:?} (cameras in the log: {})",
+            reader.path().display(),
+            reader.cameras().join(", ")
+        ))
+    })?;
+    let cam_frame = names::camera_frame(cam);
+    let ego_from_camera = reader
+        .extrinsic(&cam_frame)
+        .ok_or_else(|| ShowError::Missing(format!("no extrinsic for {cam_frame} on /tf")))?;
+    let ego_track = reader.ego_track();
+    let (start, _) = ego_track
+        .span()
+        .ok_or_else(|| ShowError::Missing("the log has no ego poses on /tf".into()))?;
+    let t = start + to_nanos(opts.time_s);
+
+    let sweep_entry = reader
+        .closest(&names::lidar_topic(lidar), t)
+        .ok_or_else(|| ShowError::Missing(format!("no sweeps of LiDAR {lidar}")))?;
+    let t_l = sweep_entry.publish_time;
+    let frames = reader.camera_frames(cam);
+    // The synchronized frame of this sweep is the newest one captured no later than T_L.
+    let sync_idx = frames.partition_point(|e| e.publish_time <= t_l);
+    let sync = frames
+        .get(sync_idx.checked_sub(1).ok_or_else(|| ShowError::Missing(format!("no frame of {cam} before T_L")))?)
+        .copied()
+        .ok_or_else(|| ShowError::Missing(format!("no frames of camera {cam}")))?;
+    let t_c_sync = sync.publish_time;
+    let target = (t_c_sync as i128 - (opts.camera_staleness_s * 1e9).round() as i128).max(0) as Nanos;
+    let shown = reader
+        .closest(&names::camera_image_topic(cam), target)
+        .ok_or_else(|| ShowError::Missing(format!("no frames of camera {cam}")))?;
+    let frame = reader.camera_frame(&shown)?;
+    let mut img = image::load_from_memory_with_format(&frame.jpeg, image::ImageFormat::Jpeg)
+        .map_err(|source| ShowError::Image { t_c: frame.t_c, source })?
+        .to_rgb8();
+
+    let mut npoints = 0;
+    for name in &lidars {
+        let Some(e) = reader.closest(&names::lidar_topic(name), t_l) else { continue };
+        let Some(ego_from_lidar) = reader.extrinsic(&names::lidar_frame(name)) else { continue };
+        let sweep = reader.lidar_sweep(&e)?;
+        let pts = project_sweep(&sweep, &ego_from_lidar, ego_track, &ego_from_camera, &info.model, t_c_sync);
+        for p in &pts {
+            // Colour by -log(range), scaled over 2..80 m.
+            let x = ((80f64.ln() - p.range.max(1e-3).ln()) / (80f64.ln() - 2f64.ln())).clamp(0.0, 1.0);
+            draw_point(&mut img, p.u, p.v, 1.0, turbo(1.0 - x));
+        }
+        npoints += pts.len();
+    }
+    let mut nboxes = 0;
+    if opts.boxes {
+        if let Some(labels) = reader.labels_closest(t_l)? {
+            for (class, b) in boxes_in_camera(&labels, ego_track, &ego_from_camera, t_c_sync) {
+                if b.project_to_image(&info.model).is_some() && b.center.z > 0.0 {
+                    draw_box3(&mut img, &info.model, &b, class_color(class));
+                    nboxes += 1;
+                }
+            }
+        }
+    }
+    Ok((
+        img,
+        ShowReport { t_l, t_c_sync, t_c_shown: frame.t_c, points: npoints, boxes: nboxes },
+    ))
+}
