@@ -113,7 +113,8 @@ impl PoseTrack {
                     Err(i) => i.clamp(1, n - 1) - 1,
                 };
                 let (t0, t1) = (self.times[i], self.times[i + 1]);
-                let alpha = (t as f64 - t0 as f64) / (t1 as f64 - t0 as f64);
+                // Differences first: absolute epochs (~1.7e18 ns) lose resolution as f64.
+                let alpha = crate::time::secs_between(t, t0) / crate::time::secs_between(t1, t0);
                 Some(interpolate_pose(&self.poses[i], &self.poses[i + 1], alpha))
             }
         }
@@ -155,6 +156,18 @@ mod tests {
         let p = track.at(15_000_000).unwrap();
         assert!((p.translation.x - 1.5).abs() < 1e-12);
         assert!(track.at(30_000_001).is_none());
+    }
+
+    #[test]
+    fn interpolation_keeps_nanosecond_resolution_at_large_epochs() {
+        let t0 = 1_700_000_000_000_000_000u64;
+        let track = PoseTrack::from_samples(vec![
+            (t0, planar_pose(0.0, 0.0, 0.0, 0.0)),
+            (t0 + 10_000_000, planar_pose(0.1, 0.0, 0.0, 0.0)),
+        ]);
+        // 1 ns at 10 m/s is 1e-8 m.
+        let p = track.at(t0 + 1).unwrap();
+        assert!((p.translation.x - 1e-8).abs() < 1e-12, "{}", p.translation.x);
     }
 
     #[test]

@@ -290,7 +290,7 @@ fn points_of(cloud: &PointCloud) -> Result<(std::slice::ChunksExact<'_, u8>, Opt
     if stride == 0 {
         return layout("point_stride is 0");
     }
-    if cloud.data.len() % stride != 0 {
+    if !cloud.data.len().is_multiple_of(stride) {
         return layout(format!(
             "point data length {} is not a multiple of point_stride {stride}",
             cloud.data.len()

@@ -199,8 +199,10 @@ struct Builder<'a> {
 
 impl<'a> Builder<'a> {
     fn damage(&mut self, offset: u64, what: impl Into<String>, reason: impl Into<String>) {
-        self.damage
-            .push(Damage::new(self.path, offset, what, reason));
+        let d = Damage::new(self.path, offset, what, reason);
+        if !self.damage.contains(&d) {
+            self.damage.push(d);
+        }
     }
 
     fn add_schema(&mut self, s: fmt::Schema) {
@@ -297,22 +299,27 @@ impl<'a> Builder<'a> {
         self.metadata.sort_by_key(|m| m.offset);
     }
 
-    /// Fast path: message indexes + the `stalefusion.index` attachment. Returns false (with
-    /// nothing changed) when anything is missing or inconsistent.
-    fn from_attachment(&mut self, s: &Summary) -> bool {
-        let Some(att) = s.attachments.iter().find(|a| a.name == fastindex::NAME) else {
-            return false;
-        };
+    /// The `stalefusion.index` attachment, if the summary lists one and it parses.
+    fn attachment(&mut self, s: &Summary) -> Option<Vec<fastindex::ChannelTimes>> {
+        let att = s.attachments.iter().find(|a| a.name == fastindex::NAME)?;
         let parsed = fmt::record_of(self.file, att.offset, op::ATTACHMENT)
             .and_then(|r| fmt::attachment(r.body))
             .and_then(|(_, data)| fastindex::decode(data));
-        let index = match parsed {
-            Ok(i) => i,
+        match parsed {
+            Ok(i) => Some(i),
             Err(reason) => {
-                // Not fatal: the chunk scan rebuilds everything; but say so.
+                // Not fatal: a chunk scan rebuilds everything; but say so.
                 self.damage(att.offset, "stalefusion.index attachment", reason);
-                return false;
+                None
             }
+        }
+    }
+
+    /// Fast path: message indexes + the `stalefusion.index` attachment. Returns false (with
+    /// nothing changed) when anything is missing or inconsistent.
+    fn index_from_attachment(&mut self, s: &Summary) -> bool {
+        let Some(index) = self.attachment(s) else {
+            return false;
         };
         let mut order: Vec<&fmt::ChunkIndex> = s.chunk_indexes.iter().collect();
         order.sort_by_key(|c| c.chunk_start_offset);
@@ -330,16 +337,28 @@ impl<'a> Builder<'a> {
             }
             chunks.push(cref);
             for &(ch, off) in &ci.message_index_offsets {
-                let Ok((id, entries)) = fmt::record_of(self.file, off, op::MESSAGE_INDEX)
+                let parsed = fmt::record_of(self.file, off, op::MESSAGE_INDEX)
                     .and_then(|r| fmt::message_index(r.body))
-                else {
-                    return false;
+                    .and_then(|(id, entries)| {
+                        if id == ch {
+                            Ok(entries)
+                        } else {
+                            Err(format!("channel {id}, the chunk index says {ch}"))
+                        }
+                    });
+                let entries = match parsed {
+                    Ok(e) => e,
+                    Err(reason) => {
+                        // Chunk damage is reported by the scan that follows; this record is
+                        // outside the chunk, so report it here.
+                        self.damage(off, "message index", reason);
+                        return false;
+                    }
                 };
-                if id != ch {
-                    return false;
-                }
-                let list = found.entry(ch).or_default();
-                list.extend(entries.into_iter().map(|(log, o)| (ord as u32, o, log)));
+                found
+                    .entry(ch)
+                    .or_default()
+                    .extend(entries.into_iter().map(|(log, o)| (ord as u32, o, log)));
             }
         }
         let mut raw = Vec::new();
@@ -377,6 +396,27 @@ impl<'a> Builder<'a> {
         self.raw = raw;
         self.max_age = max_age;
         true
+    }
+
+    /// Point ages from the attachment for channels whose message count it gets right (the
+    /// scan cannot know them without decoding every point cloud).
+    fn ages_from_attachment(&mut self, s: &Summary) {
+        let Some(index) = self.attachment(s) else {
+            return;
+        };
+        let mut counts: HashMap<u16, usize> = HashMap::new();
+        for r in &self.raw {
+            *counts.entry(r.channel).or_default() += 1;
+        }
+        for ch in index {
+            let topic_ok = self
+                .channels
+                .get(&ch.id)
+                .is_some_and(|c| c.topic == ch.topic);
+            if topic_ok && counts.get(&ch.id).copied().unwrap_or(0) == ch.times.len() {
+                self.max_age.insert(ch.id, ch.max_point_age_ns);
+            }
+        }
     }
 
     /// Decompresses chunk `idx` and indexes its records.
@@ -430,7 +470,7 @@ impl<'a> Builder<'a> {
     }
 
     /// Indexes every chunk the summary lists.
-    fn from_chunk_indexes(&mut self, s: &Summary) {
+    fn scan_indexed_chunks(&mut self, s: &Summary) {
         let mut order: Vec<&fmt::ChunkIndex> = s.chunk_indexes.iter().collect();
         order.sort_by_key(|c| c.chunk_start_offset);
         for ci in order {
@@ -709,10 +749,11 @@ impl LogReader {
                     });
                 }
                 b.metadata_from(&s.metadata);
-                if !verify && b.from_attachment(&s) {
+                if !verify && b.index_from_attachment(&s) {
                     IndexSource::Attachment
                 } else {
-                    b.from_chunk_indexes(&s);
+                    b.scan_indexed_chunks(&s);
+                    b.ages_from_attachment(&s);
                     IndexSource::ChunkScan
                 }
             }
@@ -794,7 +835,7 @@ impl LogReader {
     }
 
     /// The time index of `topic`, sorted by capture time (ties: arrival, then write order).
-    pub fn index(&self, topic: &str) -> &[IndexEntry] {
+    pub fn topic_index(&self, topic: &str) -> &[IndexEntry] {
         self.topic(topic).map_or(&[], |t| &t.entries)
     }
 
@@ -877,7 +918,7 @@ impl LogReader {
 
     /// The message of `topic` whose capture time is closest to `t`; on a tie, the earlier one.
     pub fn closest(&self, topic: &str, t: Nanos) -> Option<IndexEntry> {
-        let e = self.index(topic);
+        let e = self.topic_index(topic);
         let i = e.partition_point(|x| x.publish_time < t);
         let after = e.get(i);
         // The first of the entries sharing the latest capture time before t.
@@ -1050,7 +1091,7 @@ impl LogReader {
 
     /// The sweeps of LiDAR `name`, by capture time `T_L`.
     pub fn lidar_sweeps(&self, name: &str) -> &[IndexEntry] {
-        self.index(&names::lidar_topic(name))
+        self.topic_index(&names::lidar_topic(name))
     }
 
     /// Decodes one LiDAR sweep.
@@ -1074,7 +1115,7 @@ impl LogReader {
 
     /// The scans of radar `name`, by scan time `T_R`.
     pub fn radar_scans(&self, name: &str) -> &[IndexEntry] {
-        self.index(&names::radar_topic(name))
+        self.topic_index(&names::radar_topic(name))
     }
 
     /// Decodes one radar scan.
@@ -1104,32 +1145,51 @@ impl LogReader {
         } else {
             radars.to_vec()
         };
-        let mut out = Vec::new();
+        // Candidate scans of every radar, decoded in file order so that each chunk is
+        // decompressed once even when the window spans more chunks than the cache holds.
+        let mut todo: Vec<(usize, IndexEntry)> = Vec::new();
+        let mut radar_names: Vec<Arc<str>> = Vec::new();
         for name in list {
             let Some(topic) = self.topic(&names::radar_topic(name)) else {
                 continue;
             };
-            let radar: Arc<str> = Arc::from(name);
+            radar_names.push(Arc::from(name));
             let span = topic.max_point_age_ns.unwrap_or(DEFAULT_MAX_SCAN_SPAN_NS);
             // Every point is at or before its scan time: scans before t0 hold nothing in the
             // window, scans later than t1 + span neither.
             let e = &topic.entries;
             let lo = e.partition_point(|x| x.publish_time < t0);
             let hi = e.partition_point(|x| x.publish_time <= t1.saturating_add(span));
-            for entry in &e[lo..hi.max(lo)] {
-                let scan = self.radar_scan(entry)?;
-                for p in &scan.points {
-                    if !p.t.is_finite() {
-                        continue;
-                    }
-                    let ti = scan.t_r as i128 + (p.t as f64 * 1e9).round() as i128;
-                    if ti >= t0 as i128 && ti <= t1 as i128 {
-                        out.push(TimedRadarPoint {
-                            radar: radar.clone(),
-                            t: ti as Nanos,
-                            point: *p,
-                        });
-                    }
+            todo.extend(
+                e[lo..hi.max(lo)]
+                    .iter()
+                    .map(|x| (radar_names.len() - 1, *x)),
+            );
+        }
+        let order = |l: &Loc| match *l {
+            Loc::Chunk { chunk, offset } => (0, chunk as u64, offset),
+            Loc::Raw { offset } => (1, offset, 0),
+        };
+        let mut by_file: Vec<usize> = (0..todo.len()).collect();
+        by_file.sort_by_key(|&i| order(&todo[i].1.loc));
+        let mut scans: Vec<Option<RadarScan>> = vec![None; todo.len()];
+        for i in by_file {
+            scans[i] = Some(self.radar_scan(&todo[i].1)?);
+        }
+        let mut out = Vec::new();
+        for ((radar, _), scan) in todo.iter().zip(scans) {
+            let Some(scan) = scan else { continue };
+            for p in &scan.points {
+                if !p.t.is_finite() {
+                    continue;
+                }
+                let ti = scan.t_r as i128 + (p.t as f64 * 1e9).round() as i128;
+                if ti >= t0 as i128 && ti <= t1 as i128 {
+                    out.push(TimedRadarPoint {
+                        radar: radar_names[*radar].clone(),
+                        t: ti as Nanos,
+                        point: *p,
+                    });
                 }
             }
         }
@@ -1141,7 +1201,7 @@ impl LogReader {
 
     /// The frames of camera `name`, by capture time `T_C`.
     pub fn camera_frames(&self, name: &str) -> &[IndexEntry] {
-        self.index(&names::camera_image_topic(name))
+        self.topic_index(&names::camera_image_topic(name))
     }
 
     /// Decodes one camera frame.
@@ -1164,7 +1224,11 @@ impl LogReader {
     /// timing of the `stalefusion.camera.<name>` metadata (0 when the record is absent:
     /// a global-shutter camera).
     pub fn camera_info(&self, name: &str) -> Result<Option<CameraInfo>> {
-        let Some(e) = self.index(&names::camera_info_topic(name)).last().copied() else {
+        let Some(e) = self
+            .topic_index(&names::camera_info_topic(name))
+            .last()
+            .copied()
+        else {
             return Ok(None);
         };
         let meta_name = camera_metadata_name(name);
@@ -1209,7 +1273,7 @@ impl LogReader {
         self.tf.get_or_init(|| {
             let mut ego = Vec::new();
             let mut extrinsics = BTreeMap::new();
-            for e in self.index(names::TF) {
+            for e in self.topic_index(names::TF) {
                 // Unreadable transforms are skipped here; `transform` recorded them in damage().
                 let Ok(tf) = self.transform(e) else { continue };
                 if tf.parent == names::WORLD && tf.child == names::EGO {
@@ -1247,7 +1311,7 @@ impl LogReader {
 
     /// The label sets, by label time.
     pub fn labels(&self) -> &[IndexEntry] {
-        self.index(names::LABELS)
+        self.topic_index(names::LABELS)
     }
 
     /// Decodes one label set.

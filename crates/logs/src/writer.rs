@@ -37,7 +37,8 @@ pub enum ChunkCompression {
 pub struct WriterOptions {
     /// Chunk compression.
     pub compression: ChunkCompression,
-    /// Target uncompressed chunk size, bytes (a chunk closes once it exceeds this).
+    /// Target uncompressed chunk size, bytes (a chunk closes once it exceeds this). Messages of
+    /// a quarter of this or more get a chunk of their own.
     pub chunk_size: u64,
     /// Whether to write the `stalefusion.index` attachment (turn off only to test readers on
     /// files as other tools write them).
@@ -74,6 +75,7 @@ pub struct LogWriter {
     states: Vec<ChannelState>,
     camera_timing: HashMap<String, (u64, u64)>,
     write_index: bool,
+    isolate_above: u64,
     buf: Vec<u8>,
 }
 
@@ -120,6 +122,7 @@ impl LogWriter {
             states: Vec::new(),
             camera_timing: HashMap::new(),
             write_index: options.write_index,
+            isolate_above: (options.chunk_size / 4).max(1),
             buf: Vec::new(),
         })
     }
@@ -206,7 +209,15 @@ impl LogWriter {
             log_time,
             publish_time,
         };
+        // A large message (a LiDAR sweep) gets a chunk of its own, so that reading the small
+        // topics interleaved with it (poses, radar, labels) never decompresses a point cloud.
+        // The file order of messages is unchanged.
+        let large = self.buf.len() as u64 >= self.isolate_above;
         let res = match self.mcap.as_mut() {
+            Some(w) if large => w
+                .flush()
+                .and_then(|()| w.write_to_known_channel(&header, &self.buf))
+                .and_then(|()| w.flush()),
             Some(w) => w.write_to_known_channel(&header, &self.buf),
             None => Err(mcap::McapError::AttemptedWriteAfterFailure),
         };

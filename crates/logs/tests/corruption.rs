@@ -50,7 +50,7 @@ fn fixture() -> Fixture {
 fn all_entries(r: &LogReader) -> Vec<IndexEntry> {
     r.topics()
         .iter()
-        .flat_map(|t| r.index(&t.topic).to_vec())
+        .flat_map(|t| r.topic_index(&t.topic).to_vec())
         .collect()
 }
 

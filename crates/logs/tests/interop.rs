@@ -6,6 +6,7 @@
 
 mod common;
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -74,7 +75,8 @@ fn python_mcap_reader_decodes_the_log() {
         if std::env::var_os("CI").is_some() {
             panic!("{msg}");
         }
-        eprintln!("NOTICE: interop test skipped: {msg}");
+        // Written to the real stderr (eprintln! is captured for passing tests) so it shows.
+        let _ = writeln!(std::io::stderr(), "NOTICE: interop test skipped: {msg}");
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -190,7 +192,6 @@ fn python_mcap_reader_decodes_the_log() {
         json!({"profile": "stalefusion", "topics": topics, "first": first, "metadata": metadata});
     let expect_path = dir.path().join("expect.json");
     std::fs::write(&expect_path, serde_json::to_string_pretty(&expect).unwrap()).unwrap();
-    std::fs::copy(&path, "/tmp/interop.mcap").unwrap(); std::fs::copy(&expect_path, "/tmp/expect.json").unwrap();
 
     let script = repo_root().join("scripts/interop/read_log.py");
     let out = Command::new(py)
@@ -233,4 +234,82 @@ fn python_reader_reports_mismatches() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("/tf: 57 messages, expected 3"), "{stderr}");
+}
+
+/// The other direction: a log written by the Python converter example (the sketch in
+/// docs/log-format.md) is read by `LogReader` with the expected content.
+#[test]
+fn python_converter_example_writes_a_readable_log() {
+    let Some(py) = python() else {
+        return; // the first test reports the missing interpreter
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("converted.mcap");
+    let script = repo_root().join("scripts/interop/write_example.py");
+    let out = Command::new(py).arg(&script).arg(&path).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let r = stalefusion_logs::LogReader::open_strict(&path).unwrap();
+    // No stalefusion.index attachment: the reader scans the chunks once.
+    assert_eq!(r.index_source(), stalefusion_logs::IndexSource::ChunkScan);
+    assert_eq!(r.lidars(), ["top"]);
+    assert_eq!(r.cameras(), ["front"]);
+    assert_eq!(r.radars(), ["front"]);
+    assert_eq!(r.message_count("/tf"), 34);
+
+    let sweep = r
+        .lidar_sweep_closest("top", T0 + 190 * MS)
+        .unwrap()
+        .unwrap();
+    assert_eq!(sweep.t_l, T0 + 200 * MS);
+    assert_eq!(sweep.points.len(), 100);
+    let last = sweep.points[99];
+    assert_eq!((last.xyz, last.t, last.ring), ([54.5, 2.0, 0.0], 0.0, 3));
+
+    let info = r.camera_info("front").unwrap().unwrap();
+    assert_eq!(
+        (info.model.width, info.model.height, info.model.fx),
+        (64, 32, 40.0)
+    );
+    assert_eq!(
+        (info.model.row_time_s, info.model.exposure_s),
+        (2.5e-5, 0.008)
+    );
+    let frame = r
+        .closest_camera_frame("front", T0 + 80 * MS)
+        .unwrap()
+        .unwrap();
+    assert_eq!(frame.t_c, T0 + 75 * MS);
+    let img = image::load_from_memory(&frame.jpeg).unwrap();
+    assert_eq!((img.width(), img.height()), (64, 32));
+
+    // The OpenCV camera looks along ego +x.
+    let cam = r.extrinsic("cam_front").unwrap();
+    let z = cam.rotation * stalefusion_geom::nalgebra::Vector3::z();
+    assert!((z - stalefusion_geom::nalgebra::Vector3::x()).norm() < 1e-12);
+    let ego = r.ego_track().at(T0 + 300 * MS).unwrap();
+    assert!((ego.translation.x - 3.0).abs() < 1e-9);
+
+    let labels = r.labels_closest(T0 + 100 * MS).unwrap().unwrap();
+    assert_eq!(labels.objects.len(), 1);
+    assert_eq!(labels.objects[0].track_id, 7);
+    assert_eq!(labels.objects[0].box3.velocity.x, 8.5);
+
+    // Radar scans at 30, 100, 170 ms with points at t = 0 and -20 ms.
+    let pts = r.radar_points_in(&[], T0 + 75 * MS, T0 + 160 * MS).unwrap();
+    let times: Vec<u64> = pts.iter().map(|p| (p.t - T0) / MS).collect();
+    assert_eq!(times, [100, 80, 150]);
+    // Arrival: the camera frame at 75 ms arrives at 135 ms.
+    let seen = r.latest_arrived("/cam_front/image", T0 + 134 * MS);
+    assert!(seen.is_none());
+    assert_eq!(
+        r.latest_arrived("/cam_front/image", T0 + 135 * MS)
+            .unwrap()
+            .publish_time,
+        T0 + 75 * MS
+    );
 }

@@ -293,7 +293,7 @@ fn malformed_payloads_are_errors_naming_topic_file_and_offset() {
         ("/lidar_nofield", "\"t\" missing"),
         ("/lidar_image", "foxglove.CompressedImage"),
     ] {
-        let e = r.index(topic)[0];
+        let e = r.topic_index(topic)[0];
         let err = r.lidar_sweep(&e).unwrap_err();
         assert!(matches!(err, LogError::Damaged(_)));
         let msg = err.to_string();
@@ -313,9 +313,94 @@ fn malformed_payloads_are_errors_naming_topic_file_and_offset() {
             .any(|d| d.reason.contains("non-finite translation"))
     );
     // An entry used with the wrong query.
-    let e = r.index("/tf")[0];
+    let e = r.topic_index("/tf")[0];
     assert!(matches!(
         r.lidar_sweep(&e),
         Err(LogError::WrongTopic { .. })
     ));
+}
+
+#[test]
+fn point_clouds_get_chunks_of_their_own() {
+    // 5000 points x 22 bytes = 110 kB, above a quarter of the 64 KiB chunk target.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("iso.mcap");
+    let mut rng = Lcg(2);
+    let options = WriterOptions {
+        chunk_size: 64 << 10,
+        ..Default::default()
+    };
+    let mut w = LogWriter::create_with(&path, options).unwrap();
+    for k in 0..30u64 {
+        let t = T0 + k * 10 * MS;
+        let tf = stalefusion_logs::types::Transform {
+            t,
+            parent: "world".into(),
+            child: "ego".into(),
+            pose: stalefusion_geom::planar_pose(k as f64, 0.0, 0.0, 0.0),
+        };
+        w.write_transform(&tf, t).unwrap();
+        if k % 10 == 5 {
+            w.write_lidar(&lidar_sweep("top", t, 5000, &mut rng), t + MS)
+                .unwrap();
+        }
+    }
+    w.finish().unwrap();
+    let r = LogReader::open(&path).unwrap();
+    let tf_chunks: Vec<_> = r
+        .topic_index("/tf")
+        .iter()
+        .map(|e| r.record_range(e))
+        .collect();
+    for e in r.lidar_sweeps("top") {
+        assert!(
+            !tf_chunks.contains(&r.record_range(e)),
+            "a sweep shares its chunk"
+        );
+    }
+    // The ego track is read without decompressing a sweep: the /tf chunks are all there is.
+    let mut distinct = tf_chunks.clone();
+    distinct.dedup();
+    assert_eq!(r.ego_track().len(), 30);
+    assert_eq!(r.chunks_decompressed(), distinct.len() as u64);
+    // Message order in the file is the order written (capture order here).
+    let mut all: Vec<_> = r
+        .topic_index("/tf")
+        .iter()
+        .chain(r.lidar_sweeps("top"))
+        .copied()
+        .collect();
+    all.sort_by_key(|e| r.record_range(e).start);
+    let times: Vec<u64> = all.iter().map(|e| e.log_time).collect();
+    assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
+}
+
+#[test]
+fn reader_is_shareable_across_threads() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<LogReader>();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seg.mcap");
+    synthetic().write(
+        &path,
+        WriterOptions {
+            chunk_size: 8 << 10,
+            ..Default::default()
+        },
+    );
+    let r = LogReader::open(&path).unwrap();
+    let counts: Vec<usize> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..4)
+            .map(|_| {
+                s.spawn(|| {
+                    r.lidar_sweeps("top")
+                        .iter()
+                        .map(|e| r.lidar_sweep(e).unwrap().points.len())
+                        .sum()
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(counts, [1200; 4]);
 }

@@ -37,7 +37,7 @@ fn check_round_trip(options: WriterOptions, expect_source: IndexSource) {
             .map(|(l, m)| (*l, m))
             .collect();
         expected.sort_by_key(|(l, m)| (m.capture(), *l));
-        let entries = r.index(&topic);
+        let entries = r.topic_index(&topic);
         assert_eq!(entries.len(), expected.len(), "{topic}");
         for (e, (log, m)) in entries.iter().zip(expected) {
             assert_eq!((e.publish_time, e.log_time), (m.capture(), log), "{topic}");
@@ -158,7 +158,12 @@ fn open_verified_builds_the_same_index() {
     assert_eq!(slow.index_source(), IndexSource::ChunkScan);
     assert_eq!(fast.topics(), slow.topics());
     for t in fast.topics() {
-        assert_eq!(fast.index(&t.topic), slow.index(&t.topic), "{}", t.topic);
+        assert_eq!(
+            fast.topic_index(&t.topic),
+            slow.topic_index(&t.topic),
+            "{}",
+            t.topic
+        );
     }
 }
 

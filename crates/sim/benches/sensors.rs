@@ -16,29 +16,57 @@ fn sensors(c: &mut Criterion) {
     let span = 4.0;
     let world = demo_world(1, span);
     let t = demo_time(span);
-    let rig = default_rig();
-    let lidar = &rig.lidars[0];
-    let cam = &rig.cameras[0];
-    let side_cam = &rig.cameras[1];
-    let radar = &rig.radars[0];
-    let corner = &rig.radars[1];
+    let (lidars, cameras, radars) = default_rig();
+    let lidar = &lidars[0];
+    let cam = &cameras[0];
+    let side_cam = &cameras[1];
+    let radar = &radars[0];
+    let corner = &radars[1];
     let mut rng = ChaCha8Rng::seed_from_u64(1);
 
     let mut g = c.benchmark_group("sensors");
-    g.sample_size(20).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
+    g.sample_size(20)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_millis(500));
     g.bench_function("lidar_sweep", |b| {
         b.iter(|| simulate_sweep(&world, lidar, &lidar.mount.pose(), black_box(t), &mut rng))
     });
     g.bench_function("camera_render_front", |b| {
-        b.iter(|| render_image(&world, cam, &cam.mount.camera_pose(), black_box(t), &mut rng))
+        b.iter(|| {
+            render_image(
+                &world,
+                cam,
+                &cam.mount.camera_pose(),
+                black_box(t),
+                &mut rng,
+            )
+        })
     });
     g.bench_function("camera_render_side", |b| {
-        b.iter(|| render_image(&world, side_cam, &side_cam.mount.camera_pose(), black_box(t), &mut rng))
+        b.iter(|| {
+            render_image(
+                &world,
+                side_cam,
+                &side_cam.mount.camera_pose(),
+                black_box(t),
+                &mut rng,
+            )
+        })
     });
     let img = render_image(&world, cam, &cam.mount.camera_pose(), t, &mut rng);
-    g.bench_function("camera_jpeg", |b| b.iter(|| encode_jpeg(black_box(&img.rgb), cam.jpeg_quality)));
+    g.bench_function("camera_jpeg", |b| {
+        b.iter(|| encode_jpeg(black_box(&img.rgb), cam.jpeg_quality))
+    });
     g.bench_function("camera_frame_front", |b| {
-        b.iter(|| render_frame(&world, cam, &cam.mount.camera_pose(), black_box(t), &mut rng))
+        b.iter(|| {
+            render_frame(
+                &world,
+                cam,
+                &cam.mount.camera_pose(),
+                black_box(t),
+                &mut rng,
+            )
+        })
     });
     g.bench_function("radar_scan_front", |b| {
         b.iter(|| simulate_scan(&world, radar, &radar.mount.pose(), black_box(t), &mut rng))
@@ -50,28 +78,40 @@ fn sensors(c: &mut Criterion) {
 
     // One simulated second of the default rig: every sweep, frame and scan it produces.
     let mut g = c.benchmark_group("rig");
-    g.sample_size(10).measurement_time(Duration::from_secs(8)).warm_up_time(Duration::from_millis(500));
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(8))
+        .warm_up_time(Duration::from_millis(500));
     g.bench_function("one_simulated_second", |b| {
         b.iter(|| {
             let t0 = t - 500_000_000;
             let mut bytes = 0usize;
-            for l in &rig.lidars {
+            for l in &lidars {
                 let period = l.period_ns();
                 for k in 1..=l.rate_hz.round() as u64 {
-                    bytes += simulate_sweep(&world, l, &l.mount.pose(), t0 + k * period, &mut rng).points.len();
+                    bytes += simulate_sweep(&world, l, &l.mount.pose(), t0 + k * period, &mut rng)
+                        .points
+                        .len();
                 }
             }
-            for c in &rig.cameras {
+            for c in &cameras {
                 for k in 1..=10u64 {
-                    let f = render_frame(&world, c, &c.mount.camera_pose(), t0 + k * 100_000_000, &mut rng);
-                    bytes += f.map(|f| f.frame.jpeg.len()).unwrap_or(0);
+                    let f = render_frame(
+                        &world,
+                        c,
+                        &c.mount.camera_pose(),
+                        t0 + k * 100_000_000,
+                        &mut rng,
+                    );
+                    bytes += f.frame.jpeg.len();
                 }
             }
-            for r in &rig.radars {
+            for r in &radars {
                 let period = (1e9 / r.rate_hz) as u64;
                 let n = r.rate_hz.floor() as u64;
                 for k in 0..n {
-                    bytes += simulate_scan(&world, r, &r.mount.pose(), t0 + k * period, &mut rng).points.len();
+                    bytes += simulate_scan(&world, r, &r.mount.pose(), t0 + k * period, &mut rng)
+                        .points
+                        .len();
                 }
             }
             bytes
@@ -80,5 +120,58 @@ fn sensors(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, sensors);
+/// The same one-second rig workload on the procedural world generator's default world (the
+/// world the simulator really renders), if it generates.
+fn generated_world(c: &mut Criterion) {
+    let config = stalefusion_sim::world::WorldConfig::default();
+    let world = match stalefusion_sim::world::generate(&config, 1, 0, 6.0) {
+        Ok(w) => w,
+        Err(e) => {
+            eprintln!("generated world unavailable, skipped: {e}");
+            return;
+        }
+    };
+    let t = 3_000_000_000;
+    let (lidars, cameras, radars) = default_rig();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    eprintln!("generated world: {} objects", world.objects.len());
+    let mut g = c.benchmark_group("generated_world");
+    g.sample_size(10)
+        .measurement_time(Duration::from_secs(5))
+        .warm_up_time(Duration::from_millis(500));
+    let (lidar, cam, radar) = (&lidars[0], &cameras[0], &radars[0]);
+    g.bench_function("lidar_sweep", |b| {
+        b.iter(|| simulate_sweep(&world, lidar, &lidar.mount.pose(), black_box(t), &mut rng))
+    });
+    g.bench_function("camera_frame_front", |b| {
+        b.iter(|| {
+            render_frame(
+                &world,
+                cam,
+                &cam.mount.camera_pose(),
+                black_box(t),
+                &mut rng,
+            )
+        })
+    });
+    g.bench_function("camera_frames_all_six", |b| {
+        b.iter(|| {
+            cameras
+                .iter()
+                .map(|c| {
+                    render_frame(&world, c, &c.mount.camera_pose(), black_box(t), &mut rng)
+                        .frame
+                        .jpeg
+                        .len()
+                })
+                .sum::<usize>()
+        })
+    });
+    g.bench_function("radar_scan_front", |b| {
+        b.iter(|| simulate_scan(&world, radar, &radar.mount.pose(), black_box(t), &mut rng))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, sensors, generated_world);
 criterion_main!(benches);

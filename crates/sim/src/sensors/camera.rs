@@ -12,8 +12,10 @@
 //! not almost touching the lens.
 
 use super::raster::{CamVert, GBuffer, Intrinsics, Mesh, NEAR, draw_triangle};
-use super::{Check, Mount, SensorConfigError, cell_noise, hash64, offset_time, sensor_velocity};
-use crate::scene::{Material, ObjectKind, World};
+use super::{
+    Check, Mount, SensorConfigError, cell_noise, hash64, ifloor, offset_time, sensor_velocity,
+};
+use crate::scene::{Material, Motion, ObjectKind, World};
 use image::RgbImage;
 use image::codecs::jpeg::JpegEncoder;
 use nalgebra::{Matrix3, Point3, Vector3};
@@ -21,6 +23,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use stalefusion_geom::{CameraModel, Nanos, Pose};
 use stalefusion_logs::types::CameraFrame;
+use std::cell::RefCell;
 
 /// One rolling-shutter camera.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -110,8 +113,18 @@ impl CameraConfig {
 
     /// The model with out-of-range values clamped, so rendering never fails on bad input.
     fn safe_model(&self) -> CameraModel {
-        let hfov = if self.hfov_deg.is_finite() { self.hfov_deg.clamp(1.0, 170.0) } else { 70.0 };
-        let nn = |v: f64| if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+        let hfov = if self.hfov_deg.is_finite() {
+            self.hfov_deg.clamp(1.0, 170.0)
+        } else {
+            70.0
+        };
+        let nn = |v: f64| {
+            if v.is_finite() {
+                v.clamp(0.0, 1.0)
+            } else {
+                0.0
+            }
+        };
         CameraModel::from_fov(
             self.width.clamp(1, 8192),
             self.height.clamp(1, 8192),
@@ -145,20 +158,28 @@ pub struct RenderedFrame {
 
 /// Renders and JPEG-encodes the frame with time `t_c` (when the first row stops exposing).
 /// `ego_from_cam` is the `ego <- camera (OpenCV)` pose, normally `cfg.mount.camera_pose()`.
+/// Never fails: out-of-range config values are clamped (validate the config to reject them).
 pub fn render_frame(
     world: &World,
     cfg: &CameraConfig,
     ego_from_cam: &Pose,
     t_c: Nanos,
     rng: &mut impl Rng,
-) -> Result<RenderedFrame, image::ImageError> {
+) -> RenderedFrame {
     let img = render_image(world, cfg, ego_from_cam, t_c, rng);
-    let jpeg = encode_jpeg(&img.rgb, cfg.jpeg_quality)?;
-    Ok(RenderedFrame {
-        frame: CameraFrame { name: cfg.name.clone(), t_c, jpeg },
+    // The encoder fails only for sizes outside 1..=65535 or on writer errors; the image is
+    // clamped to 1..=8192 pixels a side and the writer is a Vec.
+    let jpeg = encode_jpeg(&img.rgb, cfg.jpeg_quality)
+        .expect("JPEG encoding of a 1..=8192 px RGB image into memory cannot fail");
+    RenderedFrame {
+        frame: CameraFrame {
+            name: cfg.name.clone(),
+            t_c,
+            jpeg,
+        },
         rgb: img.rgb,
         object_ids: img.object_ids,
-    })
+    }
 }
 
 /// JPEG-encodes an image at `quality` (clamped to 1-100).
@@ -218,14 +239,19 @@ pub fn render_image(
 ) -> RenderedImage {
     let model = cfg.safe_model();
     let (w, h) = (model.width as usize, model.height as usize);
-    let k = Intrinsics { fx: model.fx, fy: model.fy, cx: model.cx, cy: model.cy };
-    let noise_seed = rng.next_u64();
-    let max_dist = if cfg.max_distance_m > 0.0 { cfg.max_distance_m } else { 300.0 };
-    let fog_dist = if cfg.fog_distance_m > 0.0 { cfg.fog_distance_m } else { 350.0 };
+    let k = Intrinsics {
+        fx: model.fx,
+        fy: model.fy,
+        cx: model.cx,
+        cy: model.cy,
+    };
+    let max_dist = if cfg.max_distance_m > 0.0 {
+        cfg.max_distance_m
+    } else {
+        300.0
+    };
     let sun = Vector3::from(SUN).normalize();
-
-    // The instant row `r` (fractional) is sampled at.
-    let sample = |r: f64| offset_time(t_c, r * model.row_time_s - model.exposure_s / 2.0);
+    let sample = |r: f64| row_time(&model, t_c, r);
     let t_mid = sample((h - 1) as f64 / 2.0);
     let half_span = (h - 1) as f64 / 2.0 * model.row_time_s;
     let cam_from_world_mid = (world.ego_pose(t_mid) * ego_from_cam).inverse();
@@ -239,10 +265,13 @@ pub fn render_image(
     for (i, obj) in world.objects.iter().enumerate() {
         let pose = obj.pose_at(t_mid);
         let c = cam_from_world_mid * Point3::from(pose.translation.vector);
-        let speed = obj.velocity_at(t_mid).norm() + if obj.velocity_at(t_mid) == Vector3::zeros() { 0.0 } else { 1.0 };
-        let r = obj.bound_radius
-            + (speed + cam_speed + yaw_rate * c.coords.norm()) * half_span
-            + 0.05;
+        // 1 m/s extra covers speed changes during the readout.
+        let speed = match obj.motion {
+            Motion::Static(_) => 0.0,
+            Motion::Moving(_) => obj.velocity_at(t_mid).norm() + 1.0,
+        };
+        let r =
+            obj.bound_radius + (speed + cam_speed + yaw_rate * c.coords.norm()) * half_span + 0.05;
         if c.z + r < NEAR || c.z - r > max_dist {
             continue;
         }
@@ -276,11 +305,56 @@ pub fn render_image(
                 salt: hash64(i as u64 * 131 + face.part as u64),
             });
         }
-        visible.push(Visible { index: i, mesh, shade_base, rows });
+        visible.push(Visible {
+            index: i,
+            mesh,
+            shade_base,
+            rows,
+        });
     }
 
-    // Rasterize band by band, each with its own scene instant.
-    let mut gb = GBuffer::new(w, h);
+    SCRATCH.with_borrow_mut(|scratch| {
+        let gb = scratch.gb.get_or_insert_with(|| GBuffer::new(w, h));
+        gb.reset(w, h);
+        rasterize(world, &model, &k, cfg, ego_from_cam, t_c, &visible, gb);
+        let seed = rng.next_u64();
+        shade(
+            world,
+            &model,
+            cfg,
+            ego_from_cam,
+            t_c,
+            &shades,
+            gb,
+            &mut scratch.ground,
+            seed,
+        )
+    })
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// The instant row `r` (fractional) is sampled at: mid-exposure.
+fn row_time(model: &CameraModel, t_c: Nanos, r: f64) -> Nanos {
+    offset_time(t_c, r * model.row_time_s - model.exposure_s / 2.0)
+}
+
+/// Rasterizes the visible objects band by band, each band with its own scene instant.
+#[allow(clippy::too_many_arguments)]
+fn rasterize(
+    world: &World,
+    model: &CameraModel,
+    k: &Intrinsics,
+    cfg: &CameraConfig,
+    ego_from_cam: &Pose,
+    t_c: Nanos,
+    visible: &[Visible],
+    gb: &mut GBuffer,
+) {
+    let h = model.height as usize;
+    let sample = |r: f64| row_time(model, t_c, r);
     let band = (cfg.band_rows.max(1) as usize).min(h);
     let mut cam_verts: Vec<CamVert> = Vec::new();
     for r0 in (0..h).step_by(band) {
@@ -304,19 +378,102 @@ pub fn render_image(
                 if (rot * tri.normal).dot(&a.p) >= 0.0 {
                     continue;
                 }
-                draw_triangle(&mut gb, &k, [a, b, c], r0, r1, vis.shade_base + j as u32);
+                draw_triangle(gb, k, [a, b, c], r0, r1, vis.shade_base + j as u32);
             }
         }
     }
+}
 
-    // Shade: objects from the G-buffer, ground and sky per pixel with the row's exact pose.
-    let mut rgb = vec![0u8; w * h * 3];
-    let mut ids = vec![-1i32; w * h];
-    let sigma = if cfg.noise.is_finite() { cfg.noise.clamp(0.0, 64.0) as f32 } else { 0.0 };
+/// Ground geometry and samples kept between the shading passes.
+#[derive(Default)]
+struct GroundScratch {
+    /// World x of each pixel's ground point.
+    x: Vec<f64>,
+    /// World y of each pixel's ground point.
+    y: Vec<f64>,
+    /// Distance to the ground point; negative where the pixel does not show the ground.
+    dist: Vec<f32>,
+    /// Per 2x2 block: the ground map at the block's first ground pixel.
+    block: Vec<Option<(Material, [u8; 3])>>,
+}
+
+/// Per-thread buffers reused between frames (clearing is cheaper than faulting fresh pages).
+#[derive(Default)]
+struct Scratch {
+    gb: Option<GBuffer>,
+    ground: GroundScratch,
+}
+
+/// Shades the G-buffer: objects from their triangles' shading, ground and sky per pixel with
+/// the exact camera pose of the pixel's row.
+///
+/// The ground map is queried once per 2x2 pixel block where the block and its four neighbours
+/// show the same material, and per pixel elsewhere (material edges such as lane markings stay
+/// sharp). Within a uniform block the map's colour is shared; a block covers a few centimetres
+/// near the car and aliases anyway far away, so this costs no visible detail and saves about
+/// three quarters of the map queries, which can dominate a frame.
+#[allow(clippy::too_many_arguments)]
+fn shade(
+    world: &World,
+    model: &CameraModel,
+    cfg: &CameraConfig,
+    ego_from_cam: &Pose,
+    t_c: Nanos,
+    shades: &[Shade],
+    gb: &GBuffer,
+    gs: &mut GroundScratch,
+    noise_seed: u64,
+) -> RenderedImage {
+    let (w, h) = (model.width as usize, model.height as usize);
+    let sample = |r: f64| row_time(model, t_c, r);
+    let max_dist = if cfg.max_distance_m > 0.0 {
+        cfg.max_distance_m
+    } else {
+        300.0
+    };
+    let fog_dist = if cfg.fog_distance_m > 0.0 {
+        cfg.fog_distance_m
+    } else {
+        350.0
+    };
+    let sigma = if cfg.noise.is_finite() {
+        cfg.noise.clamp(0.0, 64.0) as f32
+    } else {
+        0.0
+    };
+    let sun = Vector3::from(SUN).normalize();
     let ground_light = (AMBIENT + DIFFUSE * sun.z + SKYLIGHT) as f32;
     // Texture detail: cells smaller than ~2 pixels alias into noise, so cell sizes grow with
     // distance in powers of two.
     let pixel_angle = 1.0 / model.fx;
+    let mut rgb = vec![0u8; w * h * 3];
+    let mut ids = vec![-1i32; w * h];
+    // Fog, sensor noise and quantization of one pixel.
+    let finish = |rgb: &mut [u8], i: usize, mut color: [f32; 3], dist: f64| {
+        if dist > 0.0 {
+            let f = 1.0 - (-(dist / fog_dist) as f32).exp();
+            for c in 0..3 {
+                color[c] += (HORIZON[c] - color[c]) * f;
+            }
+        }
+        // A triangular (near-Gaussian) deviate per channel from a hash of the pixel and the
+        // frame's seed, so noise costs no RNG draws.
+        let hsh = hash64(noise_seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let out = &mut rgb[i * 3..i * 3 + 3];
+        for (c, v) in color.iter().enumerate() {
+            let u1 = ((hsh >> (c * 20)) & 0x3FF) as f32 / 1024.0;
+            let u2 = ((hsh >> (c * 20 + 10)) & 0x3FF) as f32 / 1024.0;
+            let n = (u1 + u2 - 1.0) * 2.449 * sigma;
+            // Rounds (the cast truncates and saturates).
+            out[c] = (v + n + 0.5).clamp(0.0, 255.0) as u8;
+        }
+    };
+
+    // Pass 1: objects and sky are shaded at once; ground pixels keep their ground point.
+    gs.x.resize(w * h, 0.0);
+    gs.y.resize(w * h, 0.0);
+    gs.dist.clear();
+    gs.dist.resize(w * h, -1.0);
     for row in 0..h {
         let world_from_cam = world.ego_pose(sample(row as f64)) * ego_from_cam;
         let rot: Matrix3<f64> = world_from_cam.rotation.to_rotation_matrix().into_inner();
@@ -327,57 +484,98 @@ pub fn render_image(
         for col in 0..w {
             let i = row * w + col;
             let d = d_row + d_col * (col as f64 + 0.5);
-            let ground_w = if d.z < -1e-9 && o.z > 0.0 { -d.z / o.z } else { 0.0 };
+            let norm = d.norm();
+            // Inverse depth of the ground along this pixel's ray (the ray has camera z = 1).
+            let ground_w = if d.z < -1e-9 && o.z > 0.0 {
+                -d.z / o.z
+            } else {
+                0.0
+            };
             let face = gb.face[i];
-            let mut color: [f32; 3];
-            let dist;
             if face != u32::MAX && gb.inv_z[i] as f64 >= ground_w {
                 let sh = shades[face as usize];
-                let depth = 1.0 / gb.inv_z[i] as f64;
-                dist = depth * d.norm();
-                let lod = lod_scale(dist * pixel_angle);
-                color = texture(&sh, gb.s[i], gb.t[i], lod);
+                let dist = norm / gb.inv_z[i] as f64;
+                let color = texture(&sh, gb.s[i], gb.t[i], lod_scale(dist * pixel_angle));
                 ids[i] = sh.object;
-            } else if ground_w > 0.0 && 1.0 / ground_w * d.norm() < max_dist {
-                let s = 1.0 / ground_w;
-                let p = o + d * s;
-                dist = s * d.norm();
-                let (material, base) = world.ground.surface(p.x, p.y);
-                let lod = lod_scale(dist * pixel_angle);
-                let f = ground_texture(material, p.x, p.y, lod);
-                color = base.map(|c| c as f32 * ground_light * f);
+                finish(&mut rgb, i, color, dist);
+            } else if ground_w > 0.0 && norm / ground_w < max_dist {
+                let p = o + d / ground_w;
+                gs.x[i] = p.x;
+                gs.y[i] = p.y;
+                gs.dist[i] = (norm / ground_w) as f32;
             } else {
                 // Sky (and ground beyond the draw distance: haze at the horizon).
-                let el = (d.z / d.norm()).max(0.0) as f32;
-                let a = el.sqrt();
-                color = std::array::from_fn(|c| HORIZON[c] + (ZENITH[c] - HORIZON[c]) * a);
-                dist = 0.0;
+                let a = ((d.z / norm).max(0.0) as f32).sqrt();
+                let color = std::array::from_fn(|c| HORIZON[c] + (ZENITH[c] - HORIZON[c]) * a);
+                finish(&mut rgb, i, color, 0.0);
             }
-            if dist > 0.0 {
-                let f = 1.0 - (-(dist / fog_dist) as f32).exp();
-                for c in 0..3 {
-                    color[c] += (HORIZON[c] - color[c]) * f;
+        }
+    }
+
+    // Pass 2: one ground-map sample per 2x2 block.
+    let (bw, bh) = (w.div_ceil(2), h.div_ceil(2));
+    let block_pixels = |bx: usize, by: usize| {
+        (2 * by..(2 * by + 2).min(h))
+            .flat_map(move |r| (2 * bx..(2 * bx + 2).min(w)).map(move |c| r * w + c))
+    };
+    gs.block.clear();
+    gs.block.resize(bw * bh, None);
+    for by in 0..bh {
+        for bx in 0..bw {
+            if let Some(i) = block_pixels(bx, by).find(|&i| gs.dist[i] >= 0.0) {
+                gs.block[by * bw + bx] = Some(world.ground.surface(gs.x[i], gs.y[i]));
+            }
+        }
+    }
+
+    // Pass 3: shade the ground, reusing the block sample where the material is uniform.
+    for by in 0..bh {
+        for bx in 0..bw {
+            let Some((material, color)) = gs.block[by * bw + bx] else {
+                continue;
+            };
+            let same = |nx: usize, ny: usize| {
+                nx >= bw || ny >= bh || gs.block[ny * bw + nx].is_none_or(|(m, _)| m == material)
+            };
+            let uniform = same(bx + 1, by)
+                && same(bx, by + 1)
+                && (bx == 0 || same(bx - 1, by))
+                && (by == 0 || same(bx, by - 1));
+            let mut first = true;
+            for i in block_pixels(bx, by) {
+                if gs.dist[i] < 0.0 {
+                    continue;
                 }
-            }
-            // Sensor noise: a triangular (near-Gaussian) deviate per channel from a hash of
-            // the pixel and the frame's seed, so it costs no RNG draws.
-            let hsh = hash64(noise_seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            for (c, v) in color.iter().enumerate() {
-                let u1 = ((hsh >> (c * 20)) & 0x3FF) as f32 / 1024.0;
-                let u2 = ((hsh >> (c * 20 + 10)) & 0x3FF) as f32 / 1024.0;
-                let n = (u1 + u2 - 1.0) * 2.449 * sigma;
-                // Rounds (the cast truncates and saturates).
-                rgb[i * 3 + c] = (v + n + 0.5).clamp(0.0, 255.0) as u8;
+                let (x, y) = (gs.x[i], gs.y[i]);
+                let (m, base) = if uniform || first {
+                    (material, color)
+                } else {
+                    world.ground.surface(x, y)
+                };
+                first = false;
+                let dist = gs.dist[i] as f64;
+                let f = ground_texture(m, x, y, lod_scale(dist * pixel_angle));
+                let c = base.map(|c| c as f32 * ground_light * f);
+                finish(&mut rgb, i, c, dist);
             }
         }
     }
     let rgb = RgbImage::from_raw(w as u32, h as u32, rgb).expect("buffer sized to the image");
-    RenderedImage { rgb, object_ids: ids }
+    RenderedImage {
+        rgb,
+        object_ids: ids,
+    }
 }
 
 /// The rows `[lo, hi]` a camera-frame sphere may cover (conservative: the image of its
 /// bounding box), `None` if it is outside the image.
-fn sphere_rows(k: &Intrinsics, c: &Point3<f64>, r: f64, w: usize, h: usize) -> Option<(usize, usize)> {
+fn sphere_rows(
+    k: &Intrinsics,
+    c: &Point3<f64>,
+    r: f64,
+    w: usize,
+    h: usize,
+) -> Option<(usize, usize)> {
     let near = c.z - r;
     if near < NEAR {
         // Straddles the camera plane: test only the side planes' half-spaces.
@@ -391,14 +589,17 @@ fn sphere_rows(k: &Intrinsics, c: &Point3<f64>, r: f64, w: usize, h: usize) -> O
     if u1 < 0.0 || u0 > w as f64 || v1 < 0.0 || v0 > h as f64 {
         return None;
     }
-    Some((v0.max(0.0) as usize, (v1.min(h as f64 - 1.0)).max(0.0) as usize))
+    Some((
+        v0.max(0.0) as usize,
+        (v1.min(h as f64 - 1.0)).max(0.0) as usize,
+    ))
 }
 
 /// Texture cell scale: 1 when a pixel covers less than `BASE` metres, then powers of two.
 fn lod_scale(pixel_size_m: f64) -> f32 {
     const BASE: f64 = 0.05;
     let r = (pixel_size_m / BASE) as f32;
-    if !(r > 1.0) {
+    if r.is_nan() || r <= 1.0 {
         return 1.0;
     }
     if r >= 1e30 {
@@ -414,14 +615,18 @@ fn lod_scale(pixel_size_m: f64) -> f32 {
 fn texture(sh: &Shade, s: f32, t: f32, lod: f32) -> [f32; 3] {
     let cell = |size: f32, salt: u64| {
         let size = size * lod;
-        cell_noise((s / size).floor() as i64, (t / size).floor() as i64, sh.salt ^ salt)
+        cell_noise(
+            ifloor((s / size) as f64),
+            ifloor((t / size) as f64),
+            sh.salt ^ salt,
+        )
     };
     match sh.texture {
         Texture::Windows => {
             // Floors every 3 m with windows 1.2 m tall from 0.9 m; bays every 2.4 m.
             let (fs, ft) = (s.rem_euclid(2.4), t.rem_euclid(3.0));
             if (0.5..1.7).contains(&fs) && (0.9..2.1).contains(&ft) && t > 0.5 {
-                let pane = cell_noise((s / 2.4).floor() as i64, (t / 3.0).floor() as i64, sh.salt);
+                let pane = cell_noise(ifloor(s as f64 / 2.4), ifloor(t as f64 / 3.0), sh.salt);
                 let g = 0.75 + 0.5 * pane;
                 [52.0 * g, 64.0 * g, 82.0 * g]
             } else {
@@ -435,7 +640,7 @@ fn texture(sh: &Shade, s: f32, t: f32, lod: f32) -> [f32; 3] {
         }
         Texture::Streaks => {
             let size = 0.06 * lod;
-            let f = 0.8 + 0.4 * cell_noise((s / size).floor() as i64, 0, sh.salt);
+            let f = 0.8 + 0.4 * cell_noise(ifloor((s / size) as f64), 0, sh.salt);
             sh.lit.map(|c| c * f)
         }
         Texture::Plain(amp) => {
@@ -445,20 +650,15 @@ fn texture(sh: &Shade, s: f32, t: f32, lod: f32) -> [f32; 3] {
     }
 }
 
+/// Fine grain on the ground (the ground map supplies the large-scale colour, markings and
+/// joints): a brightness factor.
 fn ground_texture(material: Material, x: f64, y: f64, lod: f32) -> f32 {
-    let cell = |size: f64, salt: u64| {
-        let size = size * lod as f64;
-        cell_noise((x / size).floor() as i64, (y / size).floor() as i64, salt)
-    };
+    let size = 0.1 * lod as f64;
+    let n = cell_noise(ifloor(x / size), ifloor(y / size), 11);
     match material {
-        Material::Asphalt => 0.9 + 0.2 * cell(0.12, 11),
-        Material::Grass => 0.7 + 0.6 * cell(0.1, 12),
-        Material::Concrete => {
-            // Slab joints every 1.5 m.
-            let joint = x.rem_euclid(1.5) < 0.04 || y.rem_euclid(1.5) < 0.04;
-            if joint && lod <= 1.0 { 0.75 } else { 0.94 + 0.12 * cell(0.2, 13) }
-        }
-        _ => 0.95 + 0.1 * cell(0.2, 14),
+        Material::Grass | Material::Foliage => 0.8 + 0.4 * n,
+        Material::LaneMarking | Material::Retroreflector => 0.97 + 0.06 * n,
+        _ => 0.93 + 0.14 * n,
     }
 }
 
@@ -477,9 +677,18 @@ mod tests {
 
     #[test]
     fn jpeg_decodes_to_the_configured_size() {
-        let w = world(vec![static_box(12.0, 0.0, 0.4, Vector3::new(3.0, 3.0, 3.0), Material::Brick)], still());
+        let w = world(
+            vec![static_box(
+                12.0,
+                0.0,
+                0.4,
+                Vector3::new(3.0, 3.0, 3.0),
+                Material::Brick,
+            )],
+            still(),
+        );
         let cfg = CameraConfig::default();
-        let f = render_frame(&w, &cfg, &cfg.mount.camera_pose(), 300_000_000, &mut rng()).unwrap();
+        let f = render_frame(&w, &cfg, &cfg.mount.camera_pose(), 300_000_000, &mut rng());
         assert_eq!(f.frame.t_c, 300_000_000);
         assert_eq!(f.frame.name, "front");
         let img = image::load_from_memory(&f.frame.jpeg).unwrap().to_rgb8();
@@ -505,7 +714,10 @@ mod tests {
         let near = static_box(8.0, 0.0, 0.0, Vector3::new(1.0, 1.5, 2.5), Material::Metal);
         let far = static_box(20.0, 0.0, 0.0, Vector3::new(1.0, 6.0, 4.0), Material::Brick);
         let w = world(vec![near, far], still());
-        let cfg = CameraConfig { noise: 0.0, ..CameraConfig::default() };
+        let cfg = CameraConfig {
+            noise: 0.0,
+            ..CameraConfig::default()
+        };
         let mount = cfg.mount.camera_pose();
         let img = render_image(&w, &cfg, &mount, 100_000_000, &mut rng());
         let model = cfg.model();
@@ -527,17 +739,26 @@ mod tests {
         assert_eq!(hidden, 20);
         let far_pixels = img.object_ids.iter().filter(|&&i| i == 1).count();
         let near_pixels = img.object_ids.iter().filter(|&&i| i == 0).count();
-        assert!(far_pixels > 500 && near_pixels > 500, "{far_pixels} {near_pixels}");
+        assert!(
+            far_pixels > 500 && near_pixels > 500,
+            "{far_pixels} {near_pixels}"
+        );
     }
 
     #[test]
     fn rolling_shutter_shears_a_pole_as_predicted() {
         // The ego slides sideways at 30 m/s past a pole 5 m ahead of the camera.
         let vy = 30.0;
-        let cfg = CameraConfig { noise: 0.0, ..CameraConfig::default() };
+        let cfg = CameraConfig {
+            noise: 0.0,
+            ..CameraConfig::default()
+        };
         let mount = cfg.mount.camera_pose();
         let pole_x = cfg.mount.x + 5.0;
-        let w = world(vec![pole(pole_x, 0.0, 0.15, 6.0)], linear(0.0, -30.0, 0.0, vy, 0.0));
+        let w = world(
+            vec![pole(pole_x, 0.0, 0.15, 6.0)],
+            linear(0.0, -30.0, 0.0, vy, 0.0),
+        );
         let t_c: Nanos = 1_000_000_000;
         let img = render_image(&w, &cfg, &mount, t_c, &mut rng());
         let model = cfg.model();
@@ -561,20 +782,39 @@ mod tests {
         };
         for row in [2usize, 40, 96, 150, 175] {
             let (m, p) = (measured(row), predicted(row as u32));
-            assert!((m - p).abs() < 1.0, "row {row}: measured {m}, predicted {p}");
+            assert!(
+                (m - p).abs() < 1.0,
+                "row {row}: measured {m}, predicted {p}"
+            );
         }
         let shift_m = measured(175) - measured(2);
         let shift_p = predicted(175) - predicted(2);
-        assert!(shift_p.abs() > 5.0, "the test needs a visible shear ({shift_p})");
-        assert!((shift_m - shift_p).abs() < 1.0, "shear {shift_m} vs {shift_p}");
+        assert!(
+            shift_p.abs() > 5.0,
+            "the test needs a visible shear ({shift_p})"
+        );
+        assert!(
+            (shift_m - shift_p).abs() < 1.0,
+            "shear {shift_m} vs {shift_p}"
+        );
     }
 
     #[test]
     fn lidar_points_on_a_static_box_land_in_its_pixels() {
         let size = Vector3::new(2.0, 4.0, 2.5);
-        let w = world(vec![static_box(12.0, 1.0, 0.5, size, Material::Brick)], still());
-        let lidar = LidarConfig { range_noise_m: 0.0, dropout: 0.0, ..LidarConfig::default() };
-        let cam = CameraConfig { noise: 0.0, ..CameraConfig::default() };
+        let w = world(
+            vec![static_box(12.0, 1.0, 0.5, size, Material::Brick)],
+            still(),
+        );
+        let lidar = LidarConfig {
+            range_noise_m: 0.0,
+            dropout: 0.0,
+            ..LidarConfig::default()
+        };
+        let cam = CameraConfig {
+            noise: 0.0,
+            ..CameraConfig::default()
+        };
         let ego_from_lidar = lidar.mount.pose();
         let ego_from_cam = cam.mount.camera_pose();
         let t: Nanos = 500_000_000;
@@ -588,7 +828,9 @@ mod tests {
                 continue;
             }
             let q = cam_from_lidar * Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
-            let Ok((u, v)) = model.project(&q) else { continue };
+            let Ok((u, v)) = model.project(&q) else {
+                continue;
+            };
             total += 1;
             inside += (img.object_ids[v as usize * 384 + u as usize] == 0) as usize;
         }
@@ -600,17 +842,37 @@ mod tests {
     #[test]
     fn same_seed_same_frame() {
         let w = world(
-            vec![pole(9.0, 1.0, 0.2, 5.0), static_box(14.0, -3.0, 0.2, Vector3::new(3.0, 2.0, 2.0), Material::Metal)],
+            vec![
+                pole(9.0, 1.0, 0.2, 5.0),
+                static_box(
+                    14.0,
+                    -3.0,
+                    0.2,
+                    Vector3::new(3.0, 2.0, 2.0),
+                    Material::Metal,
+                ),
+            ],
             linear(0.0, 0.0, 8.0, 0.0, 0.0),
         );
         let cfg = CameraConfig::default();
         let m = cfg.mount.camera_pose();
-        let a = render_frame(&w, &cfg, &m, 400_000_000, &mut rng()).unwrap();
-        let b = render_frame(&w, &cfg, &m, 400_000_000, &mut rng()).unwrap();
+        let a = render_frame(&w, &cfg, &m, 400_000_000, &mut rng());
+        let b = render_frame(&w, &cfg, &m, 400_000_000, &mut rng());
         assert_eq!(a.frame.jpeg, b.frame.jpeg);
-        let c = render_frame(&w, &cfg, &m, 400_000_000, &mut ChaCha8Rng::seed_from_u64(7)).unwrap();
+        let c = render_frame(&w, &cfg, &m, 400_000_000, &mut ChaCha8Rng::seed_from_u64(7));
         assert_ne!(a.rgb, c.rgb, "noise follows the seed");
     }
 
     use stalefusion_geom::{planar_pose, secs};
+
+    #[test]
+    fn texture_detail_halves_in_powers_of_two() {
+        assert_eq!(lod_scale(0.01), 1.0);
+        assert_eq!(lod_scale(0.05), 1.0);
+        assert_eq!(lod_scale(0.06), 2.0);
+        assert_eq!(lod_scale(0.1), 2.0);
+        assert_eq!(lod_scale(0.11), 4.0);
+        assert_eq!(lod_scale(f64::NAN), 1.0);
+        assert!(lod_scale(f64::INFINITY) >= 1e30);
+    }
 }

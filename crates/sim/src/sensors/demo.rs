@@ -34,11 +34,18 @@ impl GroundMap for DemoGround {
 }
 
 fn part(shape: Shape, offset: Isometry3<f64>, material: Material, color: [u8; 3]) -> Part {
-    Part { shape, offset, material, color }
+    Part {
+        shape,
+        offset,
+        material,
+        color,
+    }
 }
 
 fn cuboid(x: f64, y: f64, z: f64) -> Shape {
-    Shape::Cuboid { size: Vector3::new(x, y, z) }
+    Shape::Cuboid {
+        size: Vector3::new(x, y, z),
+    }
 }
 
 /// A straight constant-speed trajectory over `[0, span_s]`, 10 ms samples.
@@ -51,7 +58,12 @@ fn straight(x0: f64, y0: f64, yaw: f64, speed: f64, span_s: f64) -> Arc<Trajecto
         states: (0..n)
             .map(|i| {
                 let t = i as f64 * 0.01;
-                State { x: x0 + c * speed * t, y: y0 + s * speed * t, yaw, speed }
+                State {
+                    x: x0 + c * speed * t,
+                    y: y0 + s * speed * t,
+                    yaw,
+                    speed,
+                }
             })
             .collect(),
     })
@@ -59,7 +71,14 @@ fn straight(x0: f64, y0: f64, yaw: f64, speed: f64, span_s: f64) -> Arc<Trajecto
 
 fn car(rng: &mut ChaCha8Rng, motion: Motion) -> Object {
     let (l, w) = (rng.random_range(4.0..4.8), rng.random_range(1.7..1.9));
-    let colors = [[180, 30, 30], [30, 60, 150], [200, 200, 205], [30, 30, 32], [90, 90, 95], [20, 110, 60]];
+    let colors = [
+        [180, 30, 30],
+        [30, 60, 150],
+        [200, 200, 205],
+        [30, 30, 32],
+        [90, 90, 95],
+        [20, 110, 60],
+    ];
     let color = colors[rng.random_range(0..colors.len())];
     let wheel = |x: f64, y: f64| {
         let offset = Isometry3::from_parts(
@@ -67,11 +86,29 @@ fn car(rng: &mut ChaCha8Rng, motion: Motion) -> Object {
             UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
         );
         // A vertical cylinder turned about x: its axis now runs along y, from y to y - 0.22.
-        part(Shape::Cylinder { radius: 0.33, height: 0.22 }, offset, Material::Cloth, [25, 25, 25])
+        part(
+            Shape::Cylinder {
+                radius: 0.33,
+                height: 0.22,
+            },
+            offset,
+            Material::Cloth,
+            [25, 25, 25],
+        )
     };
     let parts = vec![
-        part(cuboid(l, w, 0.8), planar_pose(0.0, 0.0, 0.75, 0.0), Material::Metal, color),
-        part(cuboid(l * 0.5, w * 0.9, 0.55), planar_pose(-0.2, 0.0, 1.42, 0.0), Material::Glass, [60, 70, 85]),
+        part(
+            cuboid(l, w, 0.8),
+            planar_pose(0.0, 0.0, 0.75, 0.0),
+            Material::Metal,
+            color,
+        ),
+        part(
+            cuboid(l * 0.5, w * 0.9, 0.55),
+            planar_pose(-0.2, 0.0, 1.42, 0.0),
+            Material::Glass,
+            [60, 70, 85],
+        ),
         wheel(l * 0.32, w / 2.0 + 0.02),
         wheel(-l * 0.32, w / 2.0 + 0.02),
         wheel(l * 0.32, -w / 2.0 + 0.2),
@@ -92,8 +129,21 @@ fn pedestrian(motion: Motion, color: [u8; 3]) -> Object {
         kind: ObjectKind::Agent(Class::Ped),
         track_id: None,
         parts: vec![
-            part(Shape::Cylinder { radius: 0.2, height: 1.5 }, planar_pose(0.0, 0.0, 0.0, 0.0), Material::Cloth, color),
-            part(Shape::Sphere { radius: 0.12 }, planar_pose(0.0, 0.0, 1.62, 0.0), Material::Cloth, [200, 160, 130]),
+            part(
+                Shape::Cylinder {
+                    radius: 0.2,
+                    height: 1.5,
+                },
+                planar_pose(0.0, 0.0, 0.0, 0.0),
+                Material::Cloth,
+                color,
+            ),
+            part(
+                Shape::Sphere { radius: 0.12 },
+                planar_pose(0.0, 0.0, 1.62, 0.0),
+                Material::Cloth,
+                [200, 160, 130],
+            ),
         ],
         label_size: Vector3::new(0.5, 0.5, 1.75),
         motion,
@@ -106,9 +156,27 @@ fn cyclist(motion: Motion) -> Object {
         kind: ObjectKind::Agent(Class::Cyc),
         track_id: None,
         parts: vec![
-            part(cuboid(1.7, 0.15, 0.6), planar_pose(0.0, 0.0, 0.5, 0.0), Material::Metal, [40, 40, 40]),
-            part(Shape::Cylinder { radius: 0.2, height: 0.75 }, planar_pose(0.0, 0.0, 0.85, 0.0), Material::Cloth, [220, 180, 40]),
-            part(Shape::Sphere { radius: 0.13 }, planar_pose(0.0, 0.0, 1.72, 0.0), Material::Cloth, [240, 240, 240]),
+            part(
+                cuboid(1.7, 0.15, 0.6),
+                planar_pose(0.0, 0.0, 0.5, 0.0),
+                Material::Metal,
+                [40, 40, 40],
+            ),
+            part(
+                Shape::Cylinder {
+                    radius: 0.2,
+                    height: 0.75,
+                },
+                planar_pose(0.0, 0.0, 0.85, 0.0),
+                Material::Cloth,
+                [220, 180, 40],
+            ),
+            part(
+                Shape::Sphere { radius: 0.13 },
+                planar_pose(0.0, 0.0, 1.72, 0.0),
+                Material::Cloth,
+                [240, 240, 240],
+            ),
         ],
         label_size: Vector3::new(1.8, 0.6, 1.85),
         motion,
@@ -127,13 +195,27 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
         // Buildings.
         let mut x = -100.0;
         while x < 300.0 {
-            let (l, d, h) = (rng.random_range(10.0..16.0), rng.random_range(8.0..14.0), rng.random_range(6.0..24.0));
-            let colors = [[150, 80, 60], [190, 180, 160], [120, 120, 125], [170, 140, 100]];
+            let (l, d, h) = (
+                rng.random_range(10.0..16.0),
+                rng.random_range(8.0..14.0),
+                rng.random_range(6.0..24.0),
+            );
+            let colors = [
+                [150, 80, 60],
+                [190, 180, 160],
+                [120, 120, 125],
+                [170, 140, 100],
+            ];
             let color = colors[rng.random_range(0..colors.len())];
             objects.push(Object {
                 kind: ObjectKind::Building,
                 track_id: None,
-                parts: vec![part(cuboid(l, d, h), planar_pose(0.0, 0.0, h / 2.0, 0.0), Material::Brick, color)],
+                parts: vec![part(
+                    cuboid(l, d, h),
+                    planar_pose(0.0, 0.0, h / 2.0, 0.0),
+                    Material::Brick,
+                    color,
+                )],
                 label_size: Vector3::new(l, d, h),
                 motion: Motion::Static(planar_pose(x + l / 2.0, side * (12.0 + d / 2.0), 0.0, 0.0)),
                 bound_radius: (l / 2.0).hypot(d / 2.0).hypot(h),
@@ -146,7 +228,15 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
             objects.push(Object {
                 kind: ObjectKind::Pole,
                 track_id: None,
-                parts: vec![part(Shape::Cylinder { radius: 0.12, height: 7.0 }, planar_pose(0.0, 0.0, 0.0, 0.0), Material::Metal, [110, 110, 115])],
+                parts: vec![part(
+                    Shape::Cylinder {
+                        radius: 0.12,
+                        height: 7.0,
+                    },
+                    planar_pose(0.0, 0.0, 0.0, 0.0),
+                    Material::Metal,
+                    [110, 110, 115],
+                )],
                 label_size: Vector3::new(0.24, 0.24, 7.0),
                 motion: Motion::Static(planar_pose(x, side * 8.0, 0.0, 0.0)),
                 bound_radius: 7.0,
@@ -156,8 +246,21 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
                 kind: ObjectKind::Tree,
                 track_id: None,
                 parts: vec![
-                    part(Shape::Cylinder { radius: 0.2, height: 3.0 }, planar_pose(0.0, 0.0, 0.0, 0.0), Material::Bark, [90, 60, 40]),
-                    part(Shape::Sphere { radius: r }, planar_pose(0.0, 0.0, 3.0 + r * 0.8, 0.0), Material::Foliage, [50, 120, 40]),
+                    part(
+                        Shape::Cylinder {
+                            radius: 0.2,
+                            height: 3.0,
+                        },
+                        planar_pose(0.0, 0.0, 0.0, 0.0),
+                        Material::Bark,
+                        [90, 60, 40],
+                    ),
+                    part(
+                        Shape::Sphere { radius: r },
+                        planar_pose(0.0, 0.0, 3.0 + r * 0.8, 0.0),
+                        Material::Foliage,
+                        [50, 120, 40],
+                    ),
                 ],
                 label_size: Vector3::new(2.0 * r, 2.0 * r, 3.0 + 1.8 * r),
                 motion: Motion::Static(planar_pose(x + 12.5, side * 9.0, 0.0, 0.0)),
@@ -167,8 +270,15 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
         // Parked cars along the kerb.
         for i in 0..14 {
             let x = -60.0 + i as f64 * 22.0 + rng.random_range(-3.0..3.0);
-            let yaw = if side > 0.0 { 0.0 } else { std::f64::consts::PI };
-            objects.push(car(&mut rng, Motion::Static(planar_pose(x, side * 6.0, 0.0, yaw))));
+            let yaw = if side > 0.0 {
+                0.0
+            } else {
+                std::f64::consts::PI
+            };
+            objects.push(car(
+                &mut rng,
+                Motion::Static(planar_pose(x, side * 6.0, 0.0, yaw)),
+            ));
         }
         // Moving traffic: the ego's lane (y = -1.75) flows at the ego's 10 m/s, the oncoming
         // lane (y = +1.75) at random speeds.
@@ -182,24 +292,61 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
             } else {
                 (std::f64::consts::PI, 1.75, rng.random_range(5.0..15.0))
             };
-            objects.push(car(&mut rng, Motion::Moving(straight(x, lane, yaw, speed, span))));
+            objects.push(car(
+                &mut rng,
+                Motion::Moving(straight(x, lane, yaw, speed, span)),
+            ));
         }
         // Cyclists near the kerb and pedestrians on the sidewalks (some crossing).
         for i in 0..5 {
             let x = -40.0 + i as f64 * 60.0;
-            let yaw = if side < 0.0 { 0.0 } else { std::f64::consts::PI };
-            objects.push(cyclist(Motion::Moving(straight(x, side * 4.4, yaw, rng.random_range(2.0..7.0), span))));
+            let yaw = if side < 0.0 {
+                0.0
+            } else {
+                std::f64::consts::PI
+            };
+            objects.push(cyclist(Motion::Moving(straight(
+                x,
+                side * 4.4,
+                yaw,
+                rng.random_range(2.0..7.0),
+                span,
+            ))));
         }
         for i in 0..10 {
             let x = -50.0 + i as f64 * 30.0 + rng.random_range(-4.0..4.0);
             let crossing = i % 4 == 0;
-            let yaw = if crossing { -side * std::f64::consts::FRAC_PI_2 } else { rng.random_range(-3.1..3.1) };
-            let speed = if crossing { 1.4 } else { rng.random_range(0.0..2.0) };
+            let yaw = if crossing {
+                -side * std::f64::consts::FRAC_PI_2
+            } else {
+                rng.random_range(-3.1..3.1)
+            };
+            let speed = if crossing {
+                1.4
+            } else {
+                rng.random_range(0.0..2.0)
+            };
             let y = side * if crossing { 9.5 } else { 8.5 };
-            objects.push(pedestrian(Motion::Moving(straight(x, y, yaw, speed, span)), [rng.random_range(20..220), 60, rng.random_range(20..220)]));
+            objects.push(pedestrian(
+                Motion::Moving(straight(x, y, yaw, speed, span)),
+                [rng.random_range(20..220), 60, rng.random_range(20..220)],
+            ));
         }
     }
-    World { ground: Box::new(DemoGround), objects, ego: straight(0.0, -1.75, 0.0, 10.0, span) }
+    // Track ids for the agents, in order.
+    let mut next_id = 1;
+    for obj in objects
+        .iter_mut()
+        .filter(|o| matches!(o.kind, ObjectKind::Agent(_)))
+    {
+        obj.track_id = Some(next_id);
+        next_id += 1;
+    }
+    World {
+        ground: Box::new(DemoGround),
+        objects,
+        ego: straight(0.0, -1.75, 0.0, 10.0, span),
+    }
 }
 
 /// The time of the demo world's instants used by the benchmarks: mid-span.
@@ -216,42 +363,48 @@ mod tests {
     fn demo_world_has_about_two_hundred_objects_and_sensors_see_them() {
         let w = demo_world(1, 2.0);
         assert!((150..260).contains(&w.objects.len()), "{}", w.objects.len());
-        let rig = default_rig();
+        let (lidars, cameras, radars) = default_rig();
         let t = demo_time(2.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let lidar = &rig.lidars[0];
+        let lidar = &lidars[0];
         let sweep = simulate_sweep(&w, lidar, &lidar.mount.pose(), t, &mut rng);
         assert!(sweep.points.len() > 15_000, "{}", sweep.points.len());
-        let radar = &rig.radars[0];
+        let radar = &radars[0];
         let scan = simulate_scan(&w, radar, &radar.mount.pose(), t, &mut rng);
         assert!(scan.points.len() > 5, "{}", scan.points.len());
-        let cam = &rig.cameras[0];
+        let cam = &cameras[0];
         let img = render_image(&w, cam, &cam.mount.camera_pose(), t, &mut rng);
         let seen = img.object_ids.iter().filter(|&&i| i >= 0).count();
         assert!(seen > 384 * 192 / 10, "{seen}");
     }
 
     /// Writes the six camera images of the demo street, the front one with the LiDAR points
-    /// overlaid, to `$STALEFUSION_DEMO_DIR` (default `target/sensor-demo`). Run with
+    /// overlaid, to `$STALEFUSION_DEMO_DIR` (default `$TMPDIR/stalefusion-sensor-demo`). Run with
     /// `cargo test -p stalefusion-sim demo_images -- --ignored`.
     #[test]
     #[ignore]
     fn demo_images() {
-        let dir = std::env::var("STALEFUSION_DEMO_DIR").unwrap_or_else(|_| "target/sensor-demo".into());
+        let dir = std::env::var("STALEFUSION_DEMO_DIR").unwrap_or_else(|_| {
+            std::env::temp_dir()
+                .join("stalefusion-sensor-demo")
+                .display()
+                .to_string()
+        });
         std::fs::create_dir_all(&dir).unwrap();
         let w = demo_world(1, 2.0);
-        let rig = default_rig();
+        let (lidars, cameras, radars) = default_rig();
         let t = demo_time(2.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let lidar = &rig.lidars[0];
+        let lidar = &lidars[0];
         let sweep = simulate_sweep(&w, lidar, &lidar.mount.pose(), t, &mut rng);
-        for cam in &rig.cameras {
+        for cam in &cameras {
             let mut img = render_image(&w, cam, &cam.mount.camera_pose(), t, &mut rng).rgb;
             if cam.name == "front" {
                 let model = cam.model();
                 let c_from_l = cam.mount.camera_pose().inverse() * lidar.mount.pose();
                 for p in &sweep.points {
-                    let q = c_from_l * nalgebra::Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
+                    let q = c_from_l
+                        * nalgebra::Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
                     if let Ok((u, v)) = model.project(&q) {
                         let g = (255.0 * (1.0 - (q.z / 40.0).min(1.0))) as u8;
                         img.put_pixel(u as u32, v as u32, image::Rgb([255, g, 0]));
@@ -260,5 +413,51 @@ mod tests {
             }
             img.save(format!("{dir}/{}.png", cam.name)).unwrap();
         }
+        // Bird's-eye view, 0.2 m per pixel, ego at the centre (x up): LiDAR grey by height,
+        // radar detections red (objects), blue (ghosts), green (clutter), agent boxes yellow.
+        let (size, res) = (600u32, 0.2);
+        let mut bev = image::RgbImage::new(size, size);
+        let ego = w.ego_pose(t);
+        let mut plot = |p: nalgebra::Point3<f64>, c: [u8; 3]| {
+            let q = ego.inverse() * p;
+            let (u, v) = (size as f64 / 2.0 - q.y / res, size as f64 / 2.0 - q.x / res);
+            if (0.0..size as f64).contains(&u) && (0.0..size as f64).contains(&v) {
+                bev.put_pixel(u as u32, v as u32, image::Rgb(c));
+            }
+        };
+        let world_from_lidar = ego * lidar.mount.pose();
+        for p in &sweep.points {
+            let q = world_from_lidar
+                * nalgebra::Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
+            let g = (80.0 + 40.0 * q.z).clamp(60.0, 230.0) as u8;
+            plot(q, [g, g, g]);
+        }
+        for (i, _, _) in w.agents() {
+            let b = w.objects[i].label_box(t);
+            for (a, c) in stalefusion_geom::Box3::EDGES {
+                let (pa, pb) = (b.corners()[a], b.corners()[c]);
+                for s in 0..20 {
+                    plot(pa + (pb - pa) * (s as f64 / 20.0), [230, 220, 0]);
+                }
+            }
+        }
+        for r in &radars {
+            let (scan, origins) =
+                crate::sensors::simulate_scan_with_truth(&w, r, &r.mount.pose(), t, &mut rng);
+            let world_from_radar = ego * r.mount.pose();
+            for (p, o) in scan.points.iter().zip(&origins) {
+                let c = match o {
+                    crate::sensors::RadarOrigin::Object(_) => [255, 40, 40],
+                    crate::sensors::RadarOrigin::Ghost(_) => [60, 120, 255],
+                    crate::sensors::RadarOrigin::Clutter => [40, 255, 40],
+                };
+                let q = world_from_radar
+                    * nalgebra::Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
+                for (du, dv) in [(0.0, 0.0), (0.2, 0.0), (0.0, 0.2), (0.2, 0.2)] {
+                    plot(q + nalgebra::Vector3::new(du, dv, 0.0), c);
+                }
+            }
+        }
+        bev.save(format!("{dir}/bev.png")).unwrap();
     }
 }

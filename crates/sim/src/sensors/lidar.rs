@@ -79,7 +79,12 @@ impl LidarConfig {
         c.range("fov_min_deg", self.fov_min_deg, -90.0, 90.0)?;
         c.range("fov_max_deg", self.fov_max_deg, self.fov_min_deg, 90.0)?;
         c.range("rate_hz", self.rate_hz, 0.1, 1000.0)?;
-        c.range("sweep_end_azimuth_deg", self.sweep_end_azimuth_deg, -360.0, 360.0)?;
+        c.range(
+            "sweep_end_azimuth_deg",
+            self.sweep_end_azimuth_deg,
+            -360.0,
+            360.0,
+        )?;
         c.positive("max_range_m", self.max_range_m)?;
         c.range("min_range_m", self.min_range_m, 0.0, self.max_range_m)?;
         c.non_negative("range_noise_m", self.range_noise_m)?;
@@ -111,7 +116,9 @@ impl LidarConfig {
         match self.beams {
             0 => vec![],
             1 => vec![(lo + hi) / 2.0],
-            n => (0..n).map(|b| lo + (hi - lo) * b as f64 / (n - 1) as f64).collect(),
+            n => (0..n)
+                .map(|b| lo + (hi - lo) * b as f64 / (n - 1) as f64)
+                .collect(),
         }
     }
 }
@@ -146,12 +153,21 @@ pub fn simulate_sweep_with_truth(
     t_l: Nanos,
     rng: &mut impl Rng,
 ) -> (LidarSweep, Vec<i32>) {
-    let mut sweep = LidarSweep { name: cfg.name.clone(), t_l, points: Vec::new() };
+    let mut sweep = LidarSweep {
+        name: cfg.name.clone(),
+        t_l,
+        points: Vec::new(),
+    };
     let mut truth = Vec::new();
     let period = cfg.period_ns();
     let n = cfg.azimuth_steps as u64;
     let elevations = cfg.beam_elevations();
-    if period == 0 || n == 0 || elevations.is_empty() || !(cfg.max_range_m > 0.0) {
+    if period == 0
+        || n == 0
+        || elevations.is_empty()
+        || cfg.max_range_m.is_nan()
+        || cfg.max_range_m <= 0.0
+    {
         return (sweep, truth);
     }
     let beams: Vec<(f64, f64)> = elevations.iter().map(|e| (e.cos(), e.sin())).collect();
@@ -232,12 +248,23 @@ mod tests {
     use stalefusion_geom::Class;
 
     fn quiet() -> LidarConfig {
-        LidarConfig { range_noise_m: 0.0, dropout: 0.0, intensity_noise: 0.0, ..LidarConfig::default() }
+        LidarConfig {
+            range_noise_m: 0.0,
+            dropout: 0.0,
+            intensity_noise: 0.0,
+            ..LidarConfig::default()
+        }
     }
 
     /// Independent slab intersection of a world ray with an upright box (centre `c`, yaw,
     /// full `size`): the distance to the nearest face.
-    fn ray_box(o: &Point3<f64>, d: &Vector3<f64>, c: &Point3<f64>, yaw: f64, size: &Vector3<f64>) -> Option<f64> {
+    fn ray_box(
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        c: &Point3<f64>,
+        yaw: f64,
+        size: &Vector3<f64>,
+    ) -> Option<f64> {
         let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -yaw);
         let (lo, ld) = (r * (o - c), r * d);
         let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
@@ -287,7 +314,11 @@ mod tests {
             let ts = secs(t_i);
             let c = Point3::new(x0 + vx * ts, y0 + vy * ts, size.z / 2.0);
             let want = ray_box(&o, &dir, &c, yaw, &size).expect("the ray must hit the car at T_i");
-            assert!((local.norm() - want).abs() < 1e-4, "range {} vs analytic {want}", local.norm());
+            assert!(
+                (local.norm() - want).abs() < 1e-4,
+                "range {} vs analytic {want}",
+                local.norm()
+            );
             // The same ray against the car as it was at T_L lands somewhere else.
             let tl = secs(t_l);
             let c_l = Point3::new(x0 + vx * tl, y0 + vy * tl, size.z / 2.0);
@@ -296,7 +327,10 @@ mod tests {
             }
         }
         assert!(on_car > 100, "too few points on the car: {on_car}");
-        assert!(far_from_tl * 2 > on_car, "capture time should matter: {far_from_tl}/{on_car}");
+        assert!(
+            far_from_tl * 2 > on_car,
+            "capture time should matter: {far_from_tl}/{on_car}"
+        );
     }
 
     use stalefusion_geom::{planar_pose, secs};
@@ -306,15 +340,39 @@ mod tests {
         let w = world(vec![], linear(0.0, 0.0, 10.0, 0.0, 0.0));
         let cfg = LidarConfig::default();
         let t_l: Nanos = 2_345_678_901;
-        let sweep = simulate_sweep(&w, &cfg, &cfg.mount.pose(), t_l, &mut ChaCha8Rng::seed_from_u64(2));
-        let min = sweep.points.iter().map(|p| p.t).fold(f32::INFINITY, f32::min);
-        let max = sweep.points.iter().map(|p| p.t).fold(f32::NEG_INFINITY, f32::max);
+        let sweep = simulate_sweep(
+            &w,
+            &cfg,
+            &cfg.mount.pose(),
+            t_l,
+            &mut ChaCha8Rng::seed_from_u64(2),
+        );
+        let min = sweep
+            .points
+            .iter()
+            .map(|p| p.t)
+            .fold(f32::INFINITY, f32::min);
+        let max = sweep
+            .points
+            .iter()
+            .map(|p| p.t)
+            .fold(f32::NEG_INFINITY, f32::max);
         let period = 1.0 / cfg.rate_hz as f32;
         let step = period / cfg.azimuth_steps as f32;
-        assert!((min + period - step).abs() < 1e-6, "first column at -(N-1)/N period: {min}");
+        assert!(
+            (min + period - step).abs() < 1e-6,
+            "first column at -(N-1)/N period: {min}"
+        );
         assert_eq!(max, 0.0);
-        assert_eq!(sweep.points.last().unwrap().t, 0.0, "the last point is captured at T_L");
-        assert!(sweep.points.windows(2).all(|w| w[0].t <= w[1].t), "points in firing order");
+        assert_eq!(
+            sweep.points.last().unwrap().t,
+            0.0,
+            "the last point is captured at T_L"
+        );
+        assert!(
+            sweep.points.windows(2).all(|w| w[0].t <= w[1].t),
+            "points in firing order"
+        );
         // The last column points at the configured sweep end (backwards): negative x.
         let last = sweep.points.last().unwrap();
         assert!(last.xyz[0] < 0.0 && (last.xyz[1] / last.xyz[0]).abs() < 0.01);
@@ -330,9 +388,18 @@ mod tests {
     fn retroreflector_is_brighter_than_asphalt() {
         // The flat test ground has a retro-reflective strip at x in [20, 22] m.
         let w = world(vec![], still());
-        let cfg = LidarConfig { intensity_noise: 0.0, ..LidarConfig::default() };
+        let cfg = LidarConfig {
+            intensity_noise: 0.0,
+            ..LidarConfig::default()
+        };
         let mount = cfg.mount.pose();
-        let sweep = simulate_sweep(&w, &cfg, &mount, 500_000_000, &mut ChaCha8Rng::seed_from_u64(3));
+        let sweep = simulate_sweep(
+            &w,
+            &cfg,
+            &mount,
+            500_000_000,
+            &mut ChaCha8Rng::seed_from_u64(3),
+        );
         let (mut retro, mut asphalt) = (vec![], vec![]);
         for p in &sweep.points {
             let q = mount * Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
@@ -344,15 +411,45 @@ mod tests {
         }
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
         assert!(!retro.is_empty() && !asphalt.is_empty());
-        assert!(mean(&retro) > 5.0 * mean(&asphalt), "{} vs {}", mean(&retro), mean(&asphalt));
+        assert!(
+            mean(&retro) > 5.0 * mean(&asphalt),
+            "{} vs {}",
+            mean(&retro),
+            mean(&asphalt)
+        );
     }
 
     #[test]
     fn noise_and_dropouts_behave() {
-        let w = world(vec![static_box(15.0, 0.0, 0.0, Vector3::new(2.0, 30.0, 6.0), Material::Brick)], still());
-        let cfg = LidarConfig { range_noise_m: 0.05, dropout: 0.2, ..LidarConfig::default() };
-        let clean = simulate_sweep(&w, &quiet(), &cfg.mount.pose(), 500_000_000, &mut ChaCha8Rng::seed_from_u64(4));
-        let noisy = simulate_sweep(&w, &cfg, &cfg.mount.pose(), 500_000_000, &mut ChaCha8Rng::seed_from_u64(4));
+        let w = world(
+            vec![static_box(
+                15.0,
+                0.0,
+                0.0,
+                Vector3::new(2.0, 30.0, 6.0),
+                Material::Brick,
+            )],
+            still(),
+        );
+        let cfg = LidarConfig {
+            range_noise_m: 0.05,
+            dropout: 0.2,
+            ..LidarConfig::default()
+        };
+        let clean = simulate_sweep(
+            &w,
+            &quiet(),
+            &cfg.mount.pose(),
+            500_000_000,
+            &mut ChaCha8Rng::seed_from_u64(4),
+        );
+        let noisy = simulate_sweep(
+            &w,
+            &cfg,
+            &cfg.mount.pose(),
+            500_000_000,
+            &mut ChaCha8Rng::seed_from_u64(4),
+        );
         let ratio = noisy.points.len() as f64 / clean.points.len() as f64;
         assert!((0.77..0.83).contains(&ratio), "dropout ratio {ratio}");
         // No point beyond max range, none without a surface (the sky half is empty).
@@ -367,23 +464,52 @@ mod tests {
             .map(|p| p.xyz[0] as f64 - (15.0 - 1.0 - cfg.mount.x))
             .collect();
         let sd = (xs.iter().map(|x| x * x).sum::<f64>() / xs.len() as f64).sqrt();
-        assert!((0.03..0.08).contains(&sd), "range noise sd {sd} over {}", xs.len());
+        assert!(
+            (0.03..0.08).contains(&sd),
+            "range noise sd {sd} over {}",
+            xs.len()
+        );
     }
 
     #[test]
     fn same_seed_same_sweep() {
-        let w = world(vec![pole(8.0, 2.0, 0.3, 5.0)], linear(0.0, 0.0, 5.0, 1.0, 0.1));
+        let w = world(
+            vec![pole(8.0, 2.0, 0.3, 5.0)],
+            linear(0.0, 0.0, 5.0, 1.0, 0.1),
+        );
         let cfg = LidarConfig::default();
-        let a = simulate_sweep(&w, &cfg, &cfg.mount.pose(), 700_000_000, &mut ChaCha8Rng::seed_from_u64(11));
-        let b = simulate_sweep(&w, &cfg, &cfg.mount.pose(), 700_000_000, &mut ChaCha8Rng::seed_from_u64(11));
-        let c = simulate_sweep(&w, &cfg, &cfg.mount.pose(), 700_000_000, &mut ChaCha8Rng::seed_from_u64(12));
+        let a = simulate_sweep(
+            &w,
+            &cfg,
+            &cfg.mount.pose(),
+            700_000_000,
+            &mut ChaCha8Rng::seed_from_u64(11),
+        );
+        let b = simulate_sweep(
+            &w,
+            &cfg,
+            &cfg.mount.pose(),
+            700_000_000,
+            &mut ChaCha8Rng::seed_from_u64(11),
+        );
+        let c = simulate_sweep(
+            &w,
+            &cfg,
+            &cfg.mount.pose(),
+            700_000_000,
+            &mut ChaCha8Rng::seed_from_u64(12),
+        );
         assert_eq!(a, b);
         assert_ne!(a, c);
     }
 
     #[test]
     fn sweep_end_azimuth_in_ego_frame() {
-        let cfg = LidarConfig { mount: Mount::at(0.0, 0.0, 2.0, 30.0), sweep_end_azimuth_deg: 90.0, ..LidarConfig::default() };
+        let cfg = LidarConfig {
+            mount: Mount::at(0.0, 0.0, 2.0, 30.0),
+            sweep_end_azimuth_deg: 90.0,
+            ..LidarConfig::default()
+        };
         assert!((cfg.sweep_end_azimuth_ego() - 120f64.to_radians()).abs() < 1e-12);
         let cfg = LidarConfig::default();
         assert!((cfg.sweep_end_azimuth_ego().abs() - std::f64::consts::PI).abs() < 1e-12);

@@ -75,14 +75,28 @@ pub struct Mount {
 
 impl Default for Mount {
     fn default() -> Self {
-        Self { x: 1.3, y: 0.0, z: 1.9, roll_deg: 0.0, pitch_deg: 0.0, yaw_deg: 0.0 }
+        Self {
+            x: 1.3,
+            y: 0.0,
+            z: 1.9,
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yaw_deg: 0.0,
+        }
     }
 }
 
 impl Mount {
     /// A mount at `(x, y, z)` turned by `yaw_deg`, level.
     pub fn at(x: f64, y: f64, z: f64, yaw_deg: f64) -> Self {
-        Self { x, y, z, roll_deg: 0.0, pitch_deg: 0.0, yaw_deg }
+        Self {
+            x,
+            y,
+            z,
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yaw_deg,
+        }
     }
 
     /// The `ego <- sensor body` pose (body: x forward, y left, z up).
@@ -104,7 +118,14 @@ impl Mount {
     }
 
     fn validate(&self, sensor: &str) -> Result<(), SensorConfigError> {
-        let all = [self.x, self.y, self.z, self.roll_deg, self.pitch_deg, self.yaw_deg];
+        let all = [
+            self.x,
+            self.y,
+            self.z,
+            self.roll_deg,
+            self.pitch_deg,
+            self.yaw_deg,
+        ];
         if all.iter().any(|v| !v.is_finite()) {
             return Err(invalid(sensor, "mount", "must have finite values"));
         }
@@ -119,53 +140,41 @@ pub fn body_from_opencv() -> UnitQuaternion<f64> {
     UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
 }
 
-/// The whole sensor rig.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RigConfig {
-    /// Spinning LiDARs.
-    pub lidars: Vec<LidarConfig>,
-    /// Rolling-shutter cameras.
-    pub cameras: Vec<CameraConfig>,
-    /// Radars.
-    pub radars: Vec<RadarConfig>,
-}
-
-impl Default for RigConfig {
-    fn default() -> Self {
-        default_rig()
-    }
-}
-
-impl RigConfig {
-    /// Checks every sensor and that names are unique per modality.
-    pub fn validate(&self) -> Result<(), SensorConfigError> {
-        fn unique<'a>(
-            modality: &'static str,
-            names: impl Iterator<Item = &'a str>,
-        ) -> Result<(), SensorConfigError> {
-            let mut seen = std::collections::HashSet::new();
-            for n in names {
-                if !seen.insert(n) {
-                    return Err(SensorConfigError::DuplicateName { modality, name: n.to_string() });
-                }
+/// Checks every sensor of a rig and that names are unique per modality (their topics and
+/// frames would collide).
+pub fn validate_rig(
+    lidars: &[LidarConfig],
+    cameras: &[CameraConfig],
+    radars: &[RadarConfig],
+) -> Result<(), SensorConfigError> {
+    fn unique<'a>(
+        modality: &'static str,
+        names: impl Iterator<Item = &'a str>,
+    ) -> Result<(), SensorConfigError> {
+        let mut seen = std::collections::HashSet::new();
+        for n in names {
+            if !seen.insert(n) {
+                return Err(SensorConfigError::DuplicateName {
+                    modality,
+                    name: n.to_string(),
+                });
             }
-            Ok(())
         }
-        self.lidars.iter().try_for_each(LidarConfig::validate)?;
-        self.cameras.iter().try_for_each(CameraConfig::validate)?;
-        self.radars.iter().try_for_each(RadarConfig::validate)?;
-        unique("lidar", self.lidars.iter().map(|s| s.name.as_str()))?;
-        unique("camera", self.cameras.iter().map(|s| s.name.as_str()))?;
-        unique("radar", self.radars.iter().map(|s| s.name.as_str()))
+        Ok(())
     }
+    lidars.iter().try_for_each(LidarConfig::validate)?;
+    cameras.iter().try_for_each(CameraConfig::validate)?;
+    radars.iter().try_for_each(RadarConfig::validate)?;
+    unique("lidar", lidars.iter().map(|s| s.name.as_str()))?;
+    unique("camera", cameras.iter().map(|s| s.name.as_str()))?;
+    unique("radar", radars.iter().map(|s| s.name.as_str()))
 }
 
 /// The default rig, resembling the paper's: one 32-beam roof LiDAR at 10 Hz whose sweep ends
 /// pointing backwards; six 384x192 cameras around the roof (front, front-left/right at ±60°,
 /// rear-left/right at ±120°, rear); five radars: a 20 Hz long-range front radar and four
 /// corner radars at 13-15 Hz with distinct firing offsets and Doppler intervals.
-pub fn default_rig() -> RigConfig {
+pub fn default_rig() -> (Vec<LidarConfig>, Vec<CameraConfig>, Vec<RadarConfig>) {
     let lidars = vec![LidarConfig::default()];
     let cams = [
         ("front", 0.0, 1.7, 0.0),
@@ -193,27 +202,35 @@ pub fn default_rig() -> RigConfig {
         ("rear_right", -0.9, -0.8, -135.0, 13.5, 0.049, 35.0),
     ];
     let mut radars = vec![front];
-    radars.extend(corners.iter().map(|&(name, x, y, yaw, rate, off, interval)| RadarConfig {
-        name: name.to_string(),
-        mount: Mount::at(x, y, 0.5, yaw),
-        rate_hz: rate,
-        firing_offset_s: off,
-        hfov_deg: 150.0,
-        max_range_m: 80.0,
-        doppler_interval_mps: interval,
-        snr_offset_db: 78.0,
-        clutter_rate: 4.0,
-        max_points: 64,
-        ..RadarConfig::default()
-    }));
-    RigConfig { lidars, cameras, radars }
+    radars.extend(
+        corners
+            .iter()
+            .map(|&(name, x, y, yaw, rate, off, interval)| RadarConfig {
+                name: name.to_string(),
+                mount: Mount::at(x, y, 0.5, yaw),
+                rate_hz: rate,
+                firing_offset_s: off,
+                hfov_deg: 150.0,
+                max_range_m: 80.0,
+                doppler_interval_mps: interval,
+                snr_offset_db: 78.0,
+                clutter_rate: 4.0,
+                max_points: 64,
+                ..RadarConfig::default()
+            }),
+    );
+    (lidars, cameras, radars)
 }
 
 // ---------------------------------------------------------------------------------------------
 // Small shared helpers.
 
 fn invalid(sensor: &str, field: &'static str, reason: &str) -> SensorConfigError {
-    SensorConfigError::Invalid { sensor: sensor.to_string(), field, reason: reason.to_string() }
+    SensorConfigError::Invalid {
+        sensor: sensor.to_string(),
+        field,
+        reason: reason.to_string(),
+    }
 }
 
 /// Validation helpers: each checks one field and names it in the error.
@@ -222,11 +239,14 @@ pub(crate) struct Check<'a>(pub &'a str);
 impl Check<'_> {
     fn name(&self) -> Result<(), SensorConfigError> {
         let ok = !self.0.is_empty()
-            && self.0.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+            && self
+                .0
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_');
         if ok {
             Ok(())
         } else {
-            Err(invalid(self.0, "name", "must be non-empty ASCII letters, digits, '_' or '-'"))
+            Err(invalid(self.0, "name", "must be non-empty [A-Za-z0-9_]"))
         }
     }
 
@@ -234,7 +254,11 @@ impl Check<'_> {
         if v.is_finite() && v > 0.0 {
             Ok(())
         } else {
-            Err(invalid(self.0, field, &format!("must be a finite number > 0 (got {v})")))
+            Err(invalid(
+                self.0,
+                field,
+                &format!("must be a finite number > 0 (got {v})"),
+            ))
         }
     }
 
@@ -242,23 +266,47 @@ impl Check<'_> {
         if v.is_finite() && v >= 0.0 {
             Ok(())
         } else {
-            Err(invalid(self.0, field, &format!("must be a finite number >= 0 (got {v})")))
+            Err(invalid(
+                self.0,
+                field,
+                &format!("must be a finite number >= 0 (got {v})"),
+            ))
         }
     }
 
-    fn range(&self, field: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), SensorConfigError> {
+    fn range(
+        &self,
+        field: &'static str,
+        v: f64,
+        lo: f64,
+        hi: f64,
+    ) -> Result<(), SensorConfigError> {
         if v.is_finite() && (lo..=hi).contains(&v) {
             Ok(())
         } else {
-            Err(invalid(self.0, field, &format!("must lie in [{lo}, {hi}] (got {v})")))
+            Err(invalid(
+                self.0,
+                field,
+                &format!("must lie in [{lo}, {hi}] (got {v})"),
+            ))
         }
     }
 
-    fn count(&self, field: &'static str, v: u32, lo: u32, hi: u32) -> Result<(), SensorConfigError> {
+    fn count(
+        &self,
+        field: &'static str,
+        v: u32,
+        lo: u32,
+        hi: u32,
+    ) -> Result<(), SensorConfigError> {
         if (lo..=hi).contains(&v) {
             Ok(())
         } else {
-            Err(invalid(self.0, field, &format!("must lie in [{lo}, {hi}] (got {v})")))
+            Err(invalid(
+                self.0,
+                field,
+                &format!("must lie in [{lo}, {hi}] (got {v})"),
+            ))
         }
     }
 }
@@ -290,7 +338,11 @@ pub(crate) fn gauss(rng: &mut (impl Rng + ?Sized), sigma: f64) -> f64 {
 
 /// Bernoulli draw that tolerates any `p` (clamped to [0, 1]; 0 makes no draw).
 pub(crate) fn chance(rng: &mut (impl Rng + ?Sized), p: f64) -> bool {
-    if p > 0.0 { rng.random::<f64>() < p.min(1.0) } else { false }
+    if p > 0.0 {
+        rng.random::<f64>() < p.min(1.0)
+    } else {
+        false
+    }
 }
 
 /// A Poisson sample (Knuth's method, in chunks of 30 so large means do not underflow), capped
@@ -312,6 +364,20 @@ pub(crate) fn poisson(rng: &mut (impl Rng + ?Sized), mean: f64, cap: usize) -> u
         }
     }
     n
+}
+
+/// `floor(x)` as an integer (saturating; NaN gives 0). Inlined integer arithmetic: on the
+/// baseline x86-64 target `f64::floor` is a libm call, and the renderer floors per pixel.
+#[inline]
+pub(crate) fn ifloor(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
+}
+
+/// `ceil(x)` as an integer (saturating; NaN gives 0).
+#[inline]
+pub(crate) fn iceil(x: f64) -> i64 {
+    -ifloor(-x)
 }
 
 /// A 64-bit mix of integers (SplitMix64 finaliser): deterministic per-pixel / per-cell noise
@@ -340,7 +406,12 @@ pub(crate) fn sensor_velocity(world: &World, ego_from_sensor: &Pose, t: Nanos) -
 
 /// World-frame velocity of the point `p` of object `i` at `t` (translation plus the object's
 /// own yaw rate about its origin).
-pub(crate) fn object_point_velocity(world: &World, i: usize, p: &Point3<f64>, t: Nanos) -> Vector3<f64> {
+pub(crate) fn object_point_velocity(
+    world: &World,
+    i: usize,
+    p: &Point3<f64>,
+    t: Nanos,
+) -> Vector3<f64> {
     use crate::scene::Motion;
     let obj = &world.objects[i];
     match &obj.motion {
@@ -369,6 +440,7 @@ impl SectorIndex {
     /// bounding spheres grow by the distance objects and sensor may move in `half_span_s`, and
     /// the angular windows by the sensor's own rotation `yaw_slack` (radians), so no object
     /// that a ray of the span could hit is left out.
+    #[allow(clippy::too_many_arguments)] // all plain numbers describing one span
     pub fn build(
         world: &World,
         world_from_sensor_mid: &Pose,
@@ -395,7 +467,11 @@ impl SectorIndex {
                 continue;
             }
             let dh = c.x.hypot(c.y);
-            let half = if dh <= r { PI } else { (r / dh).asin() + yaw_slack + 1e-6 };
+            let half = if dh <= r {
+                PI
+            } else {
+                (r / dh).asin() + yaw_slack + 1e-6
+            };
             if half >= PI {
                 buckets.iter_mut().for_each(|b| b.push(i));
                 continue;
@@ -518,7 +594,13 @@ impl<'w> Snapshot<'w> {
         if ground {
             let p = origin + dir * limit;
             let (material, color) = world.ground.surface(p.x, p.y);
-            return Some(Hit { distance: limit, normal: Vector3::z(), material, color, object: None });
+            return Some(Hit {
+                distance: limit,
+                normal: Vector3::z(),
+                material,
+                color,
+                object: None,
+            });
         }
         best
     }
@@ -550,7 +632,14 @@ pub(crate) mod testutil {
     }
 
     /// A constant-velocity trajectory with a constant yaw rate.
-    pub fn linear_turning(x0: f64, y0: f64, vx: f64, vy: f64, yaw: f64, yaw_rate: f64) -> Arc<Trajectory> {
+    pub fn linear_turning(
+        x0: f64,
+        y0: f64,
+        vx: f64,
+        vy: f64,
+        yaw: f64,
+        yaw_rate: f64,
+    ) -> Arc<Trajectory> {
         let period: Nanos = 10_000_000;
         Arc::new(Trajectory {
             t0: 0,
@@ -558,14 +647,24 @@ pub(crate) mod testutil {
             states: (0..=300)
                 .map(|i| {
                     let t = i as f64 * 0.01;
-                    State { x: x0 + vx * t, y: y0 + vy * t, yaw: yaw + yaw_rate * t, speed: vx.hypot(vy) }
+                    State {
+                        x: x0 + vx * t,
+                        y: y0 + vy * t,
+                        yaw: yaw + yaw_rate * t,
+                        speed: vx.hypot(vy),
+                    }
                 })
                 .collect(),
         })
     }
 
     /// A box object of full size `size` standing on the ground (part centred at half height).
-    pub fn box_object(size: Vector3<f64>, motion: Motion, material: Material, kind: ObjectKind) -> Object {
+    pub fn box_object(
+        size: Vector3<f64>,
+        motion: Motion,
+        material: Material,
+        kind: ObjectKind,
+    ) -> Object {
         Object {
             kind,
             track_id: matches!(kind, ObjectKind::Agent(_)).then_some(7),
@@ -583,7 +682,12 @@ pub(crate) mod testutil {
 
     /// A static box.
     pub fn static_box(x: f64, y: f64, yaw: f64, size: Vector3<f64>, material: Material) -> Object {
-        box_object(size, Motion::Static(planar_pose(x, y, 0.0, yaw)), material, ObjectKind::Building)
+        box_object(
+            size,
+            Motion::Static(planar_pose(x, y, 0.0, yaw)),
+            material,
+            ObjectKind::Building,
+        )
     }
 
     /// A vertical pole.
@@ -605,7 +709,11 @@ pub(crate) mod testutil {
 
     /// A world with the flat ground, the objects and an ego trajectory.
     pub fn world(objects: Vec<Object>, ego: Arc<Trajectory>) -> World {
-        World { ground: Box::new(Flat), objects, ego }
+        World {
+            ground: Box::new(Flat),
+            objects,
+            ego,
+        }
     }
 
     /// A stationary ego at the origin.
@@ -634,68 +742,135 @@ mod tests {
         assert!((p.rotation * Vector3::x() - Vector3::x()).norm() < 1e-12);
         assert_eq!(p.translation.vector, Vector3::new(1.0, 0.5, 1.6));
         // Positive pitch looks down.
-        let down = Mount { pitch_deg: 10.0, ..Mount::default() }.pose().rotation * Vector3::x();
+        let down = Mount {
+            pitch_deg: 10.0,
+            ..Mount::default()
+        }
+        .pose()
+        .rotation
+            * Vector3::x();
         assert!(down.z < 0.0);
     }
 
     #[test]
     fn default_rig_is_valid_and_shaped_like_the_paper() {
-        let rig = default_rig();
-        rig.validate().unwrap();
-        assert_eq!((rig.lidars.len(), rig.cameras.len(), rig.radars.len()), (1, 6, 5));
-        let headings: Vec<f64> = rig.cameras.iter().map(|c| c.heading_ego().to_degrees()).collect();
-        for (h, want) in headings.iter().zip([0.0, 60.0, -60.0, 120.0, -120.0, 180.0]) {
-            assert!(wrap_pi((h - want).to_radians()).abs() < 1e-9, "{h} vs {want}");
+        let (lidars, cameras, radars) = default_rig();
+        validate_rig(&lidars, &cameras, &radars).unwrap();
+        assert_eq!((lidars.len(), cameras.len(), radars.len()), (1, 6, 5));
+        let headings: Vec<f64> = cameras
+            .iter()
+            .map(|c| c.heading_ego().to_degrees())
+            .collect();
+        for (h, want) in headings
+            .iter()
+            .zip([0.0, 60.0, -60.0, 120.0, -120.0, 180.0])
+        {
+            assert!(
+                wrap_pi((h - want).to_radians()).abs() < 1e-9,
+                "{h} vs {want}"
+            );
         }
-        let intervals: std::collections::HashSet<u64> =
-            rig.radars.iter().map(|r| r.doppler_interval_mps.to_bits()).collect();
-        assert_eq!(intervals.len(), 5, "every radar has its own Doppler interval");
+        let intervals: std::collections::HashSet<u64> = radars
+            .iter()
+            .map(|r| r.doppler_interval_mps.to_bits())
+            .collect();
+        assert_eq!(
+            intervals.len(),
+            5,
+            "every radar has its own Doppler interval"
+        );
         // Scans per second of the default radars: ~70.
-        let rate: f64 = rig.radars.iter().map(|r| r.rate_hz).sum();
+        let rate: f64 = radars.iter().map(|r| r.rate_hz).sum();
         assert!((60.0..80.0).contains(&rate));
     }
 
     #[test]
-    fn rig_round_trips_through_toml_and_rejects_unknown_keys() {
-        let rig = default_rig();
-        let text = toml::to_string(&rig).unwrap();
-        let back: RigConfig = toml::from_str(&text).unwrap();
-        assert_eq!(back, rig);
-        let partial: RigConfig = toml::from_str("[[lidars]]\nname = \"roof\"\nbeams = 16\n").unwrap();
-        assert_eq!(partial.lidars[0].beams, 16);
-        assert_eq!(partial.lidars[0].rate_hz, LidarConfig::default().rate_hz);
-        let err = toml::from_str::<RigConfig>("[[lidars]]\nbeems = 16\n").unwrap_err();
+    fn configs_round_trip_through_toml_and_reject_unknown_keys() {
+        let (lidars, cameras, radars) = default_rig();
+        let l: LidarConfig = toml::from_str(&toml::to_string(&lidars[0]).unwrap()).unwrap();
+        assert_eq!(l, lidars[0]);
+        let c: CameraConfig = toml::from_str(&toml::to_string(&cameras[3]).unwrap()).unwrap();
+        assert_eq!(c, cameras[3]);
+        let r: RadarConfig = toml::from_str(&toml::to_string(&radars[2]).unwrap()).unwrap();
+        assert_eq!(r, radars[2]);
+        let partial: LidarConfig =
+            toml::from_str("name = \"roof\"\nbeams = 16\n[mount]\nz = 2.0\n").unwrap();
+        assert_eq!((partial.beams, partial.mount.z), (16, 2.0));
+        assert_eq!(partial.rate_hz, LidarConfig::default().rate_hz);
+        assert_eq!(partial.mount.x, Mount::default().x);
+        let err = toml::from_str::<LidarConfig>("beems = 16\n").unwrap_err();
         assert!(err.to_string().contains("beems"));
+        let err = toml::from_str::<CameraConfig>("[mount]\nyaw = 3.0\n").unwrap_err();
+        assert!(err.to_string().contains("yaw"));
     }
 
     #[test]
     fn invalid_configs_are_errors_not_panics() {
-        let mut rig = default_rig();
-        rig.lidars[0].beams = 0;
-        assert!(matches!(rig.validate(), Err(SensorConfigError::Invalid { field: "beams", .. })));
-        let mut rig = default_rig();
-        rig.cameras[1].width = 0;
-        assert!(matches!(rig.validate(), Err(SensorConfigError::Invalid { field: "width", .. })));
-        let mut rig = default_rig();
-        rig.radars[2].doppler_interval_mps = -1.0;
-        assert!(rig.validate().is_err());
-        let mut rig = default_rig();
-        rig.cameras[2].name = rig.cameras[0].name.clone();
-        assert!(matches!(rig.validate(), Err(SensorConfigError::DuplicateName { .. })));
-        let mut rig = default_rig();
-        rig.lidars[0].mount.z = f64::NAN;
-        assert!(rig.validate().is_err());
+        let (lidars, cameras, radars) = default_rig();
+        let check =
+            |l: &[LidarConfig], c: &[CameraConfig], r: &[RadarConfig]| validate_rig(l, c, r);
+        let mut l = lidars.clone();
+        l[0].beams = 0;
+        assert!(matches!(
+            check(&l, &cameras, &radars),
+            Err(SensorConfigError::Invalid { field: "beams", .. })
+        ));
+        let mut c = cameras.clone();
+        c[1].width = 0;
+        assert!(matches!(
+            check(&lidars, &c, &radars),
+            Err(SensorConfigError::Invalid { field: "width", .. })
+        ));
+        let mut r = radars.clone();
+        r[2].doppler_interval_mps = -1.0;
+        let err = check(&lidars, &cameras, &r).unwrap_err();
+        assert!(err.to_string().contains("doppler_interval_mps"), "{err}");
+        let mut c = cameras.clone();
+        c[2].name = c[0].name.clone();
+        assert!(matches!(
+            check(&lidars, &c, &radars),
+            Err(SensorConfigError::DuplicateName { .. })
+        ));
+        let mut l = lidars.clone();
+        l[0].mount.z = f64::NAN;
+        assert!(check(&l, &cameras, &radars).is_err());
+        let mut l = lidars.clone();
+        l[0].name = "top lidar".into();
+        assert!(check(&l, &cameras, &radars).is_err());
 
         // The models themselves never panic on bad input: they produce empty output.
         let w = world(vec![], still());
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let bad = LidarConfig { beams: 0, rate_hz: 0.0, azimuth_steps: 0, ..LidarConfig::default() };
-        assert!(simulate_sweep(&w, &bad, &bad.mount.pose(), 0, &mut rng).points.is_empty());
-        let bad = RadarConfig { max_points: 0, clutter_rate: f64::NAN, ..RadarConfig::default() };
-        assert!(simulate_scan(&w, &bad, &bad.mount.pose(), 0, &mut rng).points.is_empty());
-        let bad = CameraConfig { width: 0, height: 0, hfov_deg: -3.0, ..CameraConfig::default() };
-        let img = render_image(&w, &bad, &bad.mount.camera_pose(), 0, &mut rng);
-        assert!(img.rgb.width() >= 1);
+        let bad = LidarConfig {
+            beams: 0,
+            rate_hz: 0.0,
+            azimuth_steps: 0,
+            ..LidarConfig::default()
+        };
+        assert!(
+            simulate_sweep(&w, &bad, &bad.mount.pose(), 0, &mut rng)
+                .points
+                .is_empty()
+        );
+        let bad = RadarConfig {
+            max_points: 0,
+            clutter_rate: f64::NAN,
+            ..RadarConfig::default()
+        };
+        assert!(
+            simulate_scan(&w, &bad, &bad.mount.pose(), 0, &mut rng)
+                .points
+                .is_empty()
+        );
+        let bad = CameraConfig {
+            width: 0,
+            height: 0,
+            hfov_deg: -3.0,
+            jpeg_quality: 0,
+            ..CameraConfig::default()
+        };
+        let f = render_frame(&w, &bad, &bad.mount.camera_pose(), 0, &mut rng);
+        assert!(f.rgb.width() >= 1 && !f.frame.jpeg.is_empty());
     }
 
     #[test]
@@ -724,7 +899,11 @@ mod tests {
         for k in 0..2000 {
             let t = 100_000_000 + k * 500_000;
             snap.fill(&w, &all, t);
-            let o = Point3::new(rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), 1.8);
+            let o = Point3::new(
+                rng.random_range(-2.0..2.0),
+                rng.random_range(-2.0..2.0),
+                1.8,
+            );
             let d = Vector3::new(
                 rng.random_range(0.3..1.0),
                 rng.random_range(-0.5..0.5),
@@ -748,7 +927,13 @@ mod tests {
                 let a = i as f64 * TAU / 24.0;
                 box_object(
                     Vector3::new(4.0, 2.0, 1.5),
-                    Motion::Moving(linear(12.0 * a.cos(), 12.0 * a.sin(), -10.0 * a.sin(), 10.0 * a.cos(), a)),
+                    Motion::Moving(linear(
+                        12.0 * a.cos(),
+                        12.0 * a.sin(),
+                        -10.0 * a.sin(),
+                        10.0 * a.cos(),
+                        a,
+                    )),
                     Material::Metal,
                     ObjectKind::Agent(Class::Car),
                 )
@@ -770,10 +955,11 @@ mod tests {
             let d_s = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
             let d = sensor.rotation * d_s;
             let o = Point3::from(sensor.translation.vector);
-            if let Some(h) = w.raycast(&o, &d, t, 100.0, None) {
-                if let Some(i) = h.object {
-                    assert!(index.buckets[index.sector_of(az)].contains(&i), "ray {k} hit {i}");
-                }
+            if let Some(i) = w.raycast(&o, &d, t, 100.0, None).and_then(|h| h.object) {
+                assert!(
+                    index.buckets[index.sector_of(az)].contains(&i),
+                    "ray {k} hit {i}"
+                );
             }
         }
     }
@@ -783,6 +969,11 @@ mod tests {
         assert_eq!(offset_time(1_000, -2e-6), 0);
         assert_eq!(offset_time(1_000_000, 1e-3), 2_000_000);
         assert!((wrap_pi(3.0 * PI) + PI).abs() < 1e-12);
+        for x in [-2.5, -2.0, -0.1, 0.0, 0.1, 1.0, 1.9, 1e12, -1e12] {
+            assert_eq!(ifloor(x), x.floor() as i64, "{x}");
+            assert_eq!(iceil(x), x.ceil() as i64, "{x}");
+        }
+        assert_eq!(ifloor(f64::NAN), 0);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n: usize = (0..2000).map(|_| poisson(&mut rng, 3.0, 100)).sum();
         assert!((5400..6600).contains(&n), "{n}");

@@ -19,7 +19,7 @@
 //!   Doppler) or mirrored under the road surface, a few dB weaker.
 
 use super::{
-    Check, Mount, SensorConfigError, chance, gauss, object_point_velocity, poisson,
+    Check, Mount, SensorConfigError, Snapshot, chance, gauss, object_point_velocity, poisson,
     sensor_velocity, wrap_pi,
 };
 use crate::scene::{Object, ObjectKind, Shape, World};
@@ -153,7 +153,10 @@ pub fn object_rcs_dbsm(obj: &Object) -> f64 {
         std::f64::consts::PI * obj.bound_radius.powi(2)
     };
     let db = |x: f64| 10.0 * x.max(1e-6).log10();
-    let reflectivity = obj.parts.first().map_or(0.3, |p| p.material.radar_reflectivity() as f64);
+    let reflectivity = obj
+        .parts
+        .first()
+        .map_or(0.3, |p| p.material.radar_reflectivity() as f64);
     match obj.kind {
         // A 4.5 x 1.5 m car side is ~10 dBsm; vans and trucks scale with their area.
         ObjectKind::Agent(Class::Car) => 10.0 + db(area / 6.75).clamp(-3.0, 10.0),
@@ -214,10 +217,14 @@ pub fn simulate_scan_with_truth(
     t_r: Nanos,
     rng: &mut impl Rng,
 ) -> (RadarScan, Vec<RadarOrigin>) {
-    let mut scan = RadarScan { name: cfg.name.clone(), t_r, points: Vec::new() };
+    let mut scan = RadarScan {
+        name: cfg.name.clone(),
+        t_r,
+        points: Vec::new(),
+    };
     let max_range = cfg.max_range_m;
     let min_range = cfg.min_range_m.max(0.0);
-    if cfg.max_points == 0 || !(max_range > min_range) {
+    if cfg.max_points == 0 || max_range.is_nan() || max_range <= min_range {
         return (scan, Vec::new());
     }
     let half_h = (cfg.hfov_deg.to_radians() / 2.0).clamp(0.0, std::f64::consts::PI);
@@ -248,6 +255,9 @@ pub fn simulate_scan_with_truth(
         .map(|(i, _)| i)
         .collect();
 
+    // All rays of the scan share its instant: freeze the candidates once.
+    let mut snap = Snapshot::default();
+    snap.fill(world, &candidates, t_r);
     let mut dets: Vec<Detection> = Vec::new();
     for &i in &candidates {
         let obj = &world.objects[i];
@@ -255,7 +265,8 @@ pub fn simulate_scan_with_truth(
             continue;
         }
         let pose = obj.pose_at(t_r);
-        let k = reflections(obj);
+        // Scattering centres this scan: up to the kind's number (aspect changes them).
+        let k = rng.random_range(1..=reflections(obj));
         let rcs_obj = object_rcs_dbsm(obj) - 5.0 * (k as f64).log10();
         let mut found = 0;
         for _ in 0..2 * k {
@@ -265,13 +276,15 @@ pub fn simulate_scan_with_truth(
             let part = &obj.parts[rng.random_range(0..obj.parts.len())];
             let target = pose * part.offset * random_point_in(&part.shape, rng);
             let to = target - origin;
-            let Some(dir) = to.try_normalize(1e-9) else { continue };
+            let Some(dir) = to.try_normalize(1e-9) else {
+                continue;
+            };
             let d_s = sensor_from_world.rotation * dir;
             let (az, el) = (d_s.y.atan2(d_s.x), d_s.z.asin());
             if !in_fov(to.norm().min(max_range), az, el) {
                 continue;
             }
-            let Some(hit) = world.raycast(&origin, &dir, t_r, max_range, Some(&candidates)) else {
+            let Some(hit) = snap.raycast(world, &origin, &dir, max_range) else {
                 continue;
             };
             if hit.object != Some(i) || hit.distance < min_range {
@@ -300,7 +313,9 @@ pub fn simulate_scan_with_truth(
     // Ghosts of strong detections.
     let n_real = dets.len();
     for j in 0..n_real {
-        let RadarOrigin::Object(i) = dets[j].origin else { continue };
+        let RadarOrigin::Object(i) = dets[j].origin else {
+            continue;
+        };
         if dets[j].snr < cfg.snr_threshold_db + 3.0 || !chance(rng, cfg.ghost_probability) {
             continue;
         }
@@ -308,7 +323,13 @@ pub fn simulate_scan_with_truth(
         let weaker = d.snr - rng.random_range(3.0..9.0);
         let ghost = if rng.random::<bool>() {
             // Double bounce (target -> ego -> target): twice the path, twice the Doppler.
-            Detection { range: 2.0 * d.range, snr: weaker, doppler: 2.0 * d.doppler, origin: RadarOrigin::Ghost(i), ..*d }
+            Detection {
+                range: 2.0 * d.range,
+                snr: weaker,
+                doppler: 2.0 * d.doppler,
+                origin: RadarOrigin::Ghost(i),
+                ..*d
+            }
         } else {
             // Reflection off the road: the target mirrored under the ground plane.
             let dir = world_from_sensor.rotation * spherical(1.0, d.azimuth, d.elevation);
@@ -325,7 +346,8 @@ pub fn simulate_scan_with_truth(
                 origin: RadarOrigin::Ghost(i),
             }
         };
-        if ghost.snr >= cfg.snr_threshold_db && in_fov(ghost.range, ghost.azimuth, ghost.elevation) {
+        if ghost.snr >= cfg.snr_threshold_db && in_fov(ghost.range, ghost.azimuth, ghost.elevation)
+        {
             dets.push(ghost);
         }
     }
@@ -335,12 +357,20 @@ pub fn simulate_scan_with_truth(
     let n_clutter = poisson(rng, cfg.clutter_rate, cfg.max_points as usize);
     for _ in 0..n_clutter {
         let u: f64 = rng.random();
-        let range = (min_range * min_range + u * (max_range * max_range - min_range * min_range)).sqrt();
+        let range =
+            (min_range * min_range + u * (max_range * max_range - min_range * min_range)).sqrt();
         let azimuth = rng.random_range(-half_h..=half_h);
         let elevation = rng.random_range(-half_v..=half_v) * 0.3;
         let dir = world_from_sensor.rotation * spherical(1.0, azimuth, elevation);
         let snr = cfg.snr_threshold_db - 2.0 * (1.0 - rng.random::<f64>()).ln();
-        dets.push(Detection { range, azimuth, elevation, snr, doppler: -dir.dot(&v_sensor), origin: RadarOrigin::Clutter });
+        dets.push(Detection {
+            range,
+            azimuth,
+            elevation,
+            snr,
+            doppler: -dir.dot(&v_sensor),
+            origin: RadarOrigin::Clutter,
+        });
     }
 
     // Keep the strongest; sort_by is stable, so ties keep generation order (determinism).
@@ -383,7 +413,9 @@ fn random_point_in(shape: &Shape, rng: &mut impl Rng) -> Point3<f64> {
         Shape::Cylinder { radius, height } => {
             Point3::new(u() * radius * 1.4, u() * radius * 1.4, (u() + 0.5) * height)
         }
-        Shape::Sphere { radius } => Point3::new(u() * radius * 1.2, u() * radius * 1.2, u() * radius * 1.2),
+        Shape::Sphere { radius } => {
+            Point3::new(u() * radius * 1.2, u() * radius * 1.2, u() * radius * 1.2)
+        }
     }
 }
 
@@ -428,20 +460,28 @@ mod tests {
     fn doppler_is_the_radial_relative_velocity() {
         // Ego at 10 m/s along x; an oncoming car drifting left, 30 m ahead.
         let (vx, vy) = (-6.0, 2.0);
-        let w = world(vec![car(35.0, 3.0, vx, vy)], linear(0.0, 0.0, 10.0, 0.0, 0.0));
+        let w = world(
+            vec![car(35.0, 3.0, vx, vy)],
+            linear(0.0, 0.0, 10.0, 0.0, 0.0),
+        );
         let cfg = exact();
         let mount = cfg.mount.pose();
         let t: Nanos = 500_000_000;
         let mut n = 0;
         for seed in 0..10 {
-            let (scan, origins) = simulate_scan_with_truth(&w, &cfg, &mount, t, &mut ChaCha8Rng::seed_from_u64(seed));
+            let (scan, origins) =
+                simulate_scan_with_truth(&w, &cfg, &mount, t, &mut ChaCha8Rng::seed_from_u64(seed));
             for (p, o) in scan.points.iter().zip(&origins) {
                 assert_eq!(*o, RadarOrigin::Object(0));
                 let q = world_point(&w, &mount, t, p);
                 let sensor = (w.ego_pose(t) * mount).translation.vector;
                 let u = (q.coords - sensor).normalize();
                 let want = u.dot(&(Vector3::new(vx, vy, 0.0) - Vector3::new(10.0, 0.0, 0.0)));
-                assert!((p.doppler as f64 - want).abs() < 1e-4, "{} vs {want}", p.doppler);
+                assert!(
+                    (p.doppler as f64 - want).abs() < 1e-4,
+                    "{} vs {want}",
+                    p.doppler
+                );
                 assert!(want < -15.0, "closing fast: {want}");
                 // The point is on the car's surface at t.
                 let b: Box3 = w.objects[0].label_box(t);
@@ -459,12 +499,23 @@ mod tests {
         // The ego turns in place at 0.5 rad/s; a static wall seen by the front-left corner
         // radar: the only sensor motion is omega x r of the mount.
         let omega = 0.5;
-        let wall = static_box(20.0, 20.0, -std::f64::consts::FRAC_PI_4, Vector3::new(1.0, 12.0, 4.0), Material::Brick);
+        let wall = static_box(
+            20.0,
+            20.0,
+            -std::f64::consts::FRAC_PI_4,
+            Vector3::new(1.0, 12.0, 4.0),
+            Material::Brick,
+        );
         let w = world(vec![wall], linear_turning(0.0, 0.0, 0.0, 0.0, 0.0, omega));
-        let cfg = RadarConfig { mount: Mount::at(3.5, 0.8, 0.5, 45.0), hfov_deg: 150.0, ..exact() };
+        let cfg = RadarConfig {
+            mount: Mount::at(3.5, 0.8, 0.5, 45.0),
+            hfov_deg: 150.0,
+            ..exact()
+        };
         let mount = cfg.mount.pose();
         let t: Nanos = 10_000_000; // yaw still ~0 so the geometry is simple
-        let (scan, _) = simulate_scan_with_truth(&w, &cfg, &mount, t, &mut ChaCha8Rng::seed_from_u64(1));
+        let (scan, _) =
+            simulate_scan_with_truth(&w, &cfg, &mount, t, &mut ChaCha8Rng::seed_from_u64(1));
         assert!(!scan.points.is_empty());
         let ego = w.ego_pose(t);
         let r = ego.rotation * mount.translation.vector;
@@ -473,7 +524,11 @@ mod tests {
             let q = world_point(&w, &mount, t, p);
             let u = (q.coords - (ego * mount).translation.vector).normalize();
             let want = -u.dot(&v_sensor);
-            assert!((p.doppler as f64 - want).abs() < 1e-3, "{} vs {want}", p.doppler);
+            assert!(
+                (p.doppler as f64 - want).abs() < 1e-3,
+                "{} vs {want}",
+                p.doppler
+            );
             assert!(want.abs() > 0.3);
         }
     }
@@ -481,9 +536,15 @@ mod tests {
     #[test]
     fn doppler_wraps_into_the_interval() {
         let interval = 7.0;
-        let w = world(vec![car(40.0, -2.0, -12.0, 0.0), car(25.0, 4.0, 9.0, -1.0)], linear(0.0, 0.0, 14.0, 0.0, 0.0));
+        let w = world(
+            vec![car(40.0, -2.0, -12.0, 0.0), car(25.0, 4.0, 9.0, -1.0)],
+            linear(0.0, 0.0, 14.0, 0.0, 0.0),
+        );
         let wide = exact();
-        let narrow = RadarConfig { doppler_interval_mps: interval, ..exact() };
+        let narrow = RadarConfig {
+            doppler_interval_mps: interval,
+            ..exact()
+        };
         let mount = wide.mount.pose();
         let t: Nanos = 300_000_000;
         let mut wrapped = 0;
@@ -507,23 +568,52 @@ mod tests {
     #[test]
     fn clutter_and_ghosts_follow_their_probabilities() {
         let w = world(
-            vec![car(30.0, 0.0, 5.0, 0.0), car(50.0, 5.0, -5.0, 0.0), static_box(60.0, -10.0, 0.0, Vector3::new(5.0, 20.0, 8.0), Material::Brick)],
+            vec![
+                car(30.0, 0.0, 5.0, 0.0),
+                car(50.0, 5.0, -5.0, 0.0),
+                static_box(
+                    60.0,
+                    -10.0,
+                    0.0,
+                    Vector3::new(5.0, 20.0, 8.0),
+                    Material::Brick,
+                ),
+            ],
             linear(0.0, 0.0, 10.0, 0.0, 0.0),
         );
-        let base = RadarConfig { clutter_rate: 0.0, ghost_probability: 0.0, ..RadarConfig::default() };
+        let base = RadarConfig {
+            clutter_rate: 0.0,
+            ghost_probability: 0.0,
+            ..RadarConfig::default()
+        };
         let mount = base.mount.pose();
         let scans = |cfg: &RadarConfig| {
-            (0..200u64).map(|s| simulate_scan_with_truth(&w, cfg, &mount, 500_000_000, &mut ChaCha8Rng::seed_from_u64(s))).collect::<Vec<_>>()
+            (0..200u64)
+                .map(|s| {
+                    simulate_scan_with_truth(
+                        &w,
+                        cfg,
+                        &mount,
+                        500_000_000,
+                        &mut ChaCha8Rng::seed_from_u64(s),
+                    )
+                })
+                .collect::<Vec<_>>()
         };
         let count = |runs: &[(RadarScan, Vec<RadarOrigin>)], f: fn(&RadarOrigin) -> bool| {
-            runs.iter().map(|(_, o)| o.iter().filter(|x| f(x)).count()).sum::<usize>()
+            runs.iter()
+                .map(|(_, o)| o.iter().filter(|x| f(x)).count())
+                .sum::<usize>()
         };
         let clean = scans(&base);
         assert_eq!(count(&clean, |o| !matches!(o, RadarOrigin::Object(_))), 0);
         let real = count(&clean, |o| matches!(o, RadarOrigin::Object(_)));
         assert!(real > 400, "{real}");
 
-        let cl = scans(&RadarConfig { clutter_rate: 10.0, ..base.clone() });
+        let cl = scans(&RadarConfig {
+            clutter_rate: 10.0,
+            ..base.clone()
+        });
         let n = count(&cl, |o| *o == RadarOrigin::Clutter) as f64 / 200.0;
         assert!((9.0..11.0).contains(&n), "clutter per scan {n}");
         for (scan, origins) in &cl {
@@ -536,29 +626,68 @@ mod tests {
             }
         }
 
-        let gh = scans(&RadarConfig { ghost_probability: 1.0, ..base.clone() });
+        let gh = scans(&RadarConfig {
+            ghost_probability: 1.0,
+            ..base.clone()
+        });
         let ghosts = count(&gh, |o| matches!(o, RadarOrigin::Ghost(_)));
         let reals = count(&gh, |o| matches!(o, RadarOrigin::Object(_)));
-        assert!(ghosts > reals / 5 && ghosts <= reals, "{ghosts} ghosts of {reals}");
+        assert!(
+            ghosts > reals / 5 && ghosts <= reals,
+            "{ghosts} ghosts of {reals}"
+        );
     }
 
     #[test]
     fn weak_far_targets_are_not_detected_and_points_are_capped() {
-        let ped = box_object(Vector3::new(0.5, 0.5, 1.8), Motion::Static(stalefusion_geom::planar_pose(150.0, 0.0, 0.0, 0.0)), Material::Cloth, ObjectKind::Agent(Class::Ped));
+        let ped = box_object(
+            Vector3::new(0.5, 0.5, 1.8),
+            Motion::Static(stalefusion_geom::planar_pose(150.0, 0.0, 0.0, 0.0)),
+            Material::Cloth,
+            ObjectKind::Agent(Class::Ped),
+        );
         let w = world(vec![ped, car(100.0, 6.0, 0.0, 0.0)], still());
         let cfg = exact();
-        let (_, o) = simulate_scan_with_truth(&w, &cfg, &cfg.mount.pose(), 100_000_000, &mut ChaCha8Rng::seed_from_u64(3));
-        assert!(!o.contains(&RadarOrigin::Object(0)), "a pedestrian at 150 m is below the threshold");
-        assert!(o.contains(&RadarOrigin::Object(1)), "a car at 100 m is seen");
-        let capped = RadarConfig { clutter_rate: 50.0, max_points: 5, ..RadarConfig::default() };
-        let s = simulate_scan(&w, &capped, &capped.mount.pose(), 100_000_000, &mut ChaCha8Rng::seed_from_u64(3));
+        let (_, o) = simulate_scan_with_truth(
+            &w,
+            &cfg,
+            &cfg.mount.pose(),
+            100_000_000,
+            &mut ChaCha8Rng::seed_from_u64(3),
+        );
+        assert!(
+            !o.contains(&RadarOrigin::Object(0)),
+            "a pedestrian at 150 m is below the threshold"
+        );
+        assert!(
+            o.contains(&RadarOrigin::Object(1)),
+            "a car at 100 m is seen"
+        );
+        let capped = RadarConfig {
+            clutter_rate: 50.0,
+            max_points: 5,
+            ..RadarConfig::default()
+        };
+        let s = simulate_scan(
+            &w,
+            &capped,
+            &capped.mount.pose(),
+            100_000_000,
+            &mut ChaCha8Rng::seed_from_u64(3),
+        );
         assert_eq!(s.points.len(), 5);
-        assert!(s.points.windows(2).all(|p| p[0].snr >= p[1].snr), "the strongest are kept");
+        assert!(
+            s.points.windows(2).all(|p| p[0].snr >= p[1].snr),
+            "the strongest are kept"
+        );
     }
 
     #[test]
     fn same_seed_same_scan() {
-        let w = world(vec![car(30.0, 0.0, 5.0, 0.0)], linear(0.0, 0.0, 10.0, 0.0, 0.0));
+        let w = world(
+            vec![car(30.0, 0.0, 5.0, 0.0)],
+            linear(0.0, 0.0, 10.0, 0.0, 0.0),
+        );
         let cfg = RadarConfig::default();
         let m = cfg.mount.pose();
         let a = simulate_scan(&w, &cfg, &m, 250_000_000, &mut ChaCha8Rng::seed_from_u64(5));

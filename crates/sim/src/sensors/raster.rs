@@ -2,15 +2,42 @@
 //! G-buffer (inverse depth, object, face, face-space texture coordinates). The camera shades
 //! the G-buffer afterwards, so hidden fragments cost no shading.
 
+use super::{iceil, ifloor};
 use crate::scene::{Part, Shape};
 use nalgebra::{Point3, Vector3};
 use std::f64::consts::TAU;
+use std::sync::LazyLock;
 
 /// Segments around a cylinder.
 const CYL_SEGMENTS: usize = 12;
 /// Slices (longitude) and stacks (latitude) of a sphere.
 const SPHERE_SLICES: usize = 12;
 const SPHERE_STACKS: usize = 7;
+
+/// `(cos, sin)` of the cylinder segment boundaries, `CYL_SEGMENTS + 1` entries.
+static RING: LazyLock<Vec<(f64, f64)>> = LazyLock::new(|| {
+    (0..=CYL_SEGMENTS)
+        .map(|i| {
+            let (s, c) = (TAU * i as f64 / CYL_SEGMENTS as f64).sin_cos();
+            (c, s)
+        })
+        .collect()
+});
+
+/// Unit directions of the sphere's latitude-longitude grid with their (longitude, latitude),
+/// row-major over `(SPHERE_STACKS + 1) x (SPHERE_SLICES + 1)`.
+static SPHERE_GRID: LazyLock<Vec<(Vector3<f64>, f64, f64)>> = LazyLock::new(|| {
+    let mut g = Vec::new();
+    for j in 0..=SPHERE_STACKS {
+        for i in 0..=SPHERE_SLICES {
+            let lon = TAU * i as f64 / SPHERE_SLICES as f64;
+            let lat = std::f64::consts::PI * (j as f64 / SPHERE_STACKS as f64 - 0.5);
+            let d = Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
+            g.push((d, lon, lat));
+        }
+    }
+    g
+});
 
 /// A mesh vertex: object-frame position and face-space texture coordinates in metres.
 #[derive(Debug, Clone, Copy)]
@@ -72,7 +99,11 @@ impl Mesh {
                             // Walls: s runs along the horizontal in-plane axis, t is height;
                             // roofs and floors: the two in-plane axes.
                             let (s, t) = if vertical {
-                                let horiz = if (off.rotation * unit(a)).z.abs() < 0.5 { a } else { b };
+                                let horiz = if (off.rotation * unit(a)).z.abs() < 0.5 {
+                                    a
+                                } else {
+                                    b
+                                };
                                 (l[horiz] + h[horiz], p.z)
                             } else {
                                 (l[a] + h[a], l[b] + h[b])
@@ -89,25 +120,43 @@ impl Mesh {
                 let n = CYL_SEGMENTS;
                 let r = radius * ((TAU / n as f64) / (TAU / n as f64).sin()).sqrt();
                 let side = self.push_face(part_index, true);
+                let ring = &*RING;
                 for i in 0..n {
-                    let (a0, a1) = (TAU * i as f64 / n as f64, TAU * (i + 1) as f64 / n as f64);
                     let base = self.verts.len() as u32;
-                    for (a, z) in [(a0, 0.0), (a1, 0.0), (a1, height), (a0, height)] {
-                        let p = off * Point3::new(r * a.cos(), r * a.sin(), z);
-                        self.verts.push(Vertex { p, s: a * radius, t: p.z });
+                    for (k, z) in [(i, 0.0), (i + 1, 0.0), (i + 1, height), (i, height)] {
+                        let (c, s) = ring[k];
+                        let p = off * Point3::new(r * c, r * s, z);
+                        let a = TAU * k as f64 / n as f64;
+                        self.verts.push(Vertex {
+                            p,
+                            s: a * radius,
+                            t: p.z,
+                        });
                     }
-                    let am = (a0 + a1) / 2.0;
-                    self.quad(base, side, off.rotation * Vector3::new(am.cos(), am.sin(), 0.0));
+                    let (c0, s0) = ring[i];
+                    let (c1, s1) = ring[i + 1];
+                    self.quad(
+                        base,
+                        side,
+                        off.rotation * Vector3::new(c0 + c1, s0 + s1, 0.0),
+                    );
                 }
                 for (z, nz) in [(height, 1.0), (0.0, -1.0)] {
                     let nrm = off.rotation * Vector3::new(0.0, 0.0, nz);
                     let cap = self.push_face(part_index, false);
                     let center = self.verts.len() as u32;
-                    self.verts.push(Vertex { p: off * Point3::new(0.0, 0.0, z), s: 0.0, t: 0.0 });
-                    for i in 0..n {
-                        let a = TAU * i as f64 / n as f64;
-                        let (x, y) = (r * a.cos(), r * a.sin());
-                        self.verts.push(Vertex { p: off * Point3::new(x, y, z), s: x, t: y });
+                    self.verts.push(Vertex {
+                        p: off * Point3::new(0.0, 0.0, z),
+                        s: 0.0,
+                        t: 0.0,
+                    });
+                    for &(c, s) in &ring[..n] {
+                        let (x, y) = (r * c, r * s);
+                        self.verts.push(Vertex {
+                            p: off * Point3::new(x, y, z),
+                            s: x,
+                            t: y,
+                        });
                     }
                     for i in 0..n as u32 {
                         let (a, b) = (center + 1 + i, center + 1 + (i + 1) % n as u32);
@@ -120,21 +169,20 @@ impl Mesh {
                 // Scaled so the low-poly sphere's volume roughly matches the true one.
                 let r = radius * 1.04;
                 let face = self.push_face(part_index, false);
-                let ll = |i: usize, j: usize| {
-                    let lon = TAU * i as f64 / ns as f64;
-                    let lat = std::f64::consts::PI * (j as f64 / nt as f64 - 0.5);
-                    (lon, lat)
-                };
+                let grid = &*SPHERE_GRID;
                 for j in 0..nt {
                     for i in 0..ns {
                         let base = self.verts.len() as u32;
-                        let corners = [ll(i, j), ll(i + 1, j), ll(i + 1, j + 1), ll(i, j + 1)];
                         let mut mid = Vector3::zeros();
-                        for (lon, lat) in corners {
-                            let d = Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
+                        for (a, b) in [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)] {
+                            let (d, lon, lat) = grid[b * (ns + 1) + a];
                             mid += d;
                             let p = off * Point3::from(d * r);
-                            self.verts.push(Vertex { p, s: lon * radius, t: lat * radius });
+                            self.verts.push(Vertex {
+                                p,
+                                s: lon * radius,
+                                t: lat * radius,
+                            });
                         }
                         // Degenerate quads at the poles still rasterize as one triangle.
                         self.quad(base, face, off.rotation * mid.normalize());
@@ -191,8 +239,28 @@ pub struct GBuffer {
 
 impl GBuffer {
     pub fn new(width: usize, height: usize) -> Self {
+        let mut gb = Self {
+            width: 0,
+            inv_z: vec![],
+            face: vec![],
+            s: vec![],
+            t: vec![],
+        };
+        gb.reset(width, height);
+        gb
+    }
+
+    /// Clears the buffer for an image of the given size, reusing the allocations.
+    pub fn reset(&mut self, width: usize, height: usize) {
         let n = width * height;
-        Self { width, inv_z: vec![0.0; n], face: vec![u32::MAX; n], s: vec![0.0; n], t: vec![0.0; n] }
+        self.width = width;
+        self.inv_z.clear();
+        self.inv_z.resize(n, 0.0);
+        self.face.clear();
+        self.face.resize(n, u32::MAX);
+        // Texture coordinates are only read where a face was written: no need to clear.
+        self.s.resize(n, 0.0);
+        self.t.resize(n, 0.0);
     }
 }
 
@@ -218,10 +286,24 @@ pub const NEAR: f64 = 0.05;
 
 /// Clips a camera-space triangle against the near plane and rasterizes the rows
 /// `[row0, row1)` of what is left.
-pub fn draw_triangle(gb: &mut GBuffer, k: &Intrinsics, v: [CamVert; 3], row0: usize, row1: usize, face: u32) {
+pub fn draw_triangle(
+    gb: &mut GBuffer,
+    k: &Intrinsics,
+    v: [CamVert; 3],
+    row0: usize,
+    row1: usize,
+    face: u32,
+) {
     let inside = v.map(|c| c.p.z >= NEAR);
     if inside.iter().all(|&i| i) {
-        raster(gb, k, [project(k, &v[0]), project(k, &v[1]), project(k, &v[2])], row0, row1, face);
+        raster(
+            gb,
+            k,
+            [project(k, &v[0]), project(k, &v[1]), project(k, &v[2])],
+            row0,
+            row1,
+            face,
+        );
         return;
     }
     if !inside.iter().any(|&i| i) {
@@ -268,26 +350,39 @@ struct ScreenVert {
 
 fn project(k: &Intrinsics, c: &CamVert) -> ScreenVert {
     let w = 1.0 / c.p.z;
-    ScreenVert { x: k.fx * c.p.x * w + k.cx, y: k.fy * c.p.y * w + k.cy, w, sw: c.s * w, tw: c.t * w }
+    ScreenVert {
+        x: k.fx * c.p.x * w + k.cx,
+        y: k.fy * c.p.y * w + k.cy,
+        w,
+        sw: c.s * w,
+        tw: c.t * w,
+    }
 }
 
 /// Rasterizes a screen-space triangle: pixels whose centres lie inside, rows `[row0, row1)`.
 /// `1/z`, `s/z` and `t/z` are affine in screen space (perspective-correct interpolation).
-fn raster(gb: &mut GBuffer, _k: &Intrinsics, v: [ScreenVert; 3], row0: usize, row1: usize, face: u32) {
+fn raster(
+    gb: &mut GBuffer,
+    _k: &Intrinsics,
+    v: [ScreenVert; 3],
+    row0: usize,
+    row1: usize,
+    face: u32,
+) {
     let [a, b, c] = v;
     let area = (b.x - a.x) * (c.y - a.y) - (c.x - a.x) * (b.y - a.y);
-    if !(area.abs() > 1e-12) {
+    if area.is_nan() || area.abs() <= 1e-12 {
         return;
     }
     let ymin = a.y.min(b.y).min(c.y);
     let ymax = a.y.max(b.y).max(c.y);
     // Rows whose centre (r + 0.5) lies in [ymin, ymax].
-    let r_lo = ((ymin - 0.5).ceil().max(row0 as f64)) as usize;
-    let r_hi_f = (ymax - 0.5).floor().min(row1 as f64 - 1.0);
-    if r_hi_f < r_lo as f64 {
+    let r_lo = iceil(ymin - 0.5).max(row0 as i64);
+    let r_hi = ifloor(ymax - 0.5).min(row1 as i64 - 1);
+    if r_hi < r_lo {
         return;
     }
-    let r_hi = r_hi_f as usize;
+    let (r_lo, r_hi) = (r_lo as usize, r_hi as usize);
     let inv_area = 1.0 / area;
     // Attribute planes: value = v0 + dx * (x - a.x) + dy * (y - a.y).
     let plane = |fa: f64, fb: f64, fc: f64| {
@@ -327,12 +422,12 @@ fn raster(gb: &mut GBuffer, _k: &Intrinsics, v: [ScreenVert; 3], row0: usize, ro
             continue;
         }
         // Pixels whose centre px + 0.5 lies in [x_lo, x_hi].
-        let c_lo = (x_lo - 0.5).ceil().max(0.0) as usize;
-        let c_hi_f = (x_hi - 0.5).floor().min(w - 1.0);
-        if c_hi_f < c_lo as f64 {
+        let c_lo = iceil(x_lo - 0.5).max(0);
+        let c_hi = ifloor(x_hi - 0.5).min(gb.width as i64 - 1);
+        if c_hi < c_lo {
             continue;
         }
-        let c_hi = c_hi_f as usize;
+        let (c_lo, c_hi) = (c_lo as usize, c_hi as usize);
         let dy = y - a.y;
         let x0 = c_lo as f64 + 0.5 - a.x;
         let mut wv = pw.0 + pw.1 * x0 + pw.2 * dy;
@@ -362,9 +457,18 @@ mod tests {
     #[test]
     fn rasterizes_a_square_exactly_once_per_pixel() {
         let mut gb = GBuffer::new(20, 20);
-        let k = Intrinsics { fx: 10.0, fy: 10.0, cx: 10.0, cy: 10.0 };
+        let k = Intrinsics {
+            fx: 10.0,
+            fy: 10.0,
+            cx: 10.0,
+            cy: 10.0,
+        };
         // Square from pixel 5 to 15 at depth 1: x in [-0.5, 0.5].
-        let cv = |x: f64, y: f64| CamVert { p: Vector3::new(x, y, 1.0), s: x, t: y };
+        let cv = |x: f64, y: f64| CamVert {
+            p: Vector3::new(x, y, 1.0),
+            s: x,
+            t: y,
+        };
         let q = [cv(-0.5, -0.5), cv(0.5, -0.5), cv(0.5, 0.5), cv(-0.5, 0.5)];
         draw_triangle(&mut gb, &k, [q[0], q[1], q[2]], 0, 20, 1);
         draw_triangle(&mut gb, &k, [q[0], q[2], q[3]], 0, 20, 2);
@@ -380,10 +484,26 @@ mod tests {
     #[test]
     fn near_plane_clipping_keeps_the_visible_part() {
         let mut gb = GBuffer::new(40, 40);
-        let k = Intrinsics { fx: 20.0, fy: 20.0, cx: 20.0, cy: 20.0 };
+        let k = Intrinsics {
+            fx: 20.0,
+            fy: 20.0,
+            cx: 20.0,
+            cy: 20.0,
+        };
         // A floor triangle reaching behind the camera.
-        let cv = |x: f64, z: f64| CamVert { p: Vector3::new(x, 1.0, z), s: 0.0, t: 0.0 };
-        draw_triangle(&mut gb, &k, [cv(-1.0, -2.0), cv(1.0, -2.0), cv(0.0, 10.0)], 0, 40, 0);
+        let cv = |x: f64, z: f64| CamVert {
+            p: Vector3::new(x, 1.0, z),
+            s: 0.0,
+            t: 0.0,
+        };
+        draw_triangle(
+            &mut gb,
+            &k,
+            [cv(-1.0, -2.0), cv(1.0, -2.0), cv(0.0, 10.0)],
+            0,
+            40,
+            0,
+        );
         let covered = gb.face.iter().filter(|&&f| f != u32::MAX).count();
         assert!(covered > 50, "{covered}");
         // Nothing in the upper half (the floor is below the horizon).
@@ -394,16 +514,39 @@ mod tests {
     fn meshes_have_consistent_sizes() {
         use crate::scene::Material;
         use stalefusion_geom::planar_pose;
-        let mk = |shape| Part { shape, offset: planar_pose(0.0, 0.0, 0.0, 0.3), material: Material::Metal, color: [0; 3] };
+        let mk = |shape| Part {
+            shape,
+            offset: planar_pose(0.0, 0.0, 0.0, 0.3),
+            material: Material::Metal,
+            color: [0; 3],
+        };
         let mut m = Mesh::default();
-        m.add_part(0, &mk(Shape::Cuboid { size: Vector3::new(1.0, 2.0, 3.0) }));
+        m.add_part(
+            0,
+            &mk(Shape::Cuboid {
+                size: Vector3::new(1.0, 2.0, 3.0),
+            }),
+        );
         assert_eq!((m.verts.len(), m.tris.len()), (24, 12));
-        m.add_part(1, &mk(Shape::Cylinder { radius: 0.5, height: 2.0 }));
+        m.add_part(
+            1,
+            &mk(Shape::Cylinder {
+                radius: 0.5,
+                height: 2.0,
+            }),
+        );
         m.add_part(2, &mk(Shape::Sphere { radius: 1.0 }));
-        assert!(m.tris.iter().all(|t| t.v.iter().all(|&i| (i as usize) < m.verts.len())));
+        assert!(
+            m.tris
+                .iter()
+                .all(|t| t.v.iter().all(|&i| (i as usize) < m.verts.len()))
+        );
         // Outward normals: from the part centre towards each triangle.
         for t in &m.tris[..12] {
-            let c = (m.verts[t.v[0] as usize].p.coords + m.verts[t.v[1] as usize].p.coords + m.verts[t.v[2] as usize].p.coords) / 3.0;
+            let c = (m.verts[t.v[0] as usize].p.coords
+                + m.verts[t.v[1] as usize].p.coords
+                + m.verts[t.v[2] as usize].p.coords)
+                / 3.0;
             assert!(c.dot(&t.normal) > 0.0);
         }
     }

@@ -19,7 +19,9 @@ pub(crate) struct Body {
 
 fn cuboid(size: [f64; 3], center: [f64; 3], material: Material, color: [u8; 3]) -> Part {
     Part {
-        shape: Shape::Cuboid { size: Vector3::new(size[0], size[1], size[2]) },
+        shape: Shape::Cuboid {
+            size: Vector3::new(size[0], size[1], size[2]),
+        },
         offset: planar_pose(center[0], center[1], center[2], 0.0),
         material,
         color,
@@ -27,11 +29,21 @@ fn cuboid(size: [f64; 3], center: [f64; 3], material: Material, color: [u8; 3]) 
 }
 
 fn sphere(radius: f64, center: [f64; 3], material: Material, color: [u8; 3]) -> Part {
-    Part { shape: Shape::Sphere { radius }, offset: planar_pose(center[0], center[1], center[2], 0.0), material, color }
+    Part {
+        shape: Shape::Sphere { radius },
+        offset: planar_pose(center[0], center[1], center[2], 0.0),
+        material,
+        color,
+    }
 }
 
 fn cylinder(radius: f64, height: f64, base: [f64; 3], material: Material, color: [u8; 3]) -> Part {
-    Part { shape: Shape::Cylinder { radius, height }, offset: planar_pose(base[0], base[1], base[2], 0.0), material, color }
+    Part {
+        shape: Shape::Cylinder { radius, height },
+        offset: planar_pose(base[0], base[1], base[2], 0.0),
+        material,
+        color,
+    }
 }
 
 /// Radius of the sphere about the object origin that holds every part.
@@ -71,6 +83,12 @@ fn jitter(rng: &mut ChaCha8Rng, c: [u8; 3], amount: i32) -> [u8; 3] {
     c.map(|v| (v as i32 + d + rng.random_range(-amount / 3..=amount / 3)).clamp(0, 255) as u8)
 }
 
+/// A palette colour, jittered.
+fn color(rng: &mut ChaCha8Rng, palette: &[([u8; 3], f64)], amount: i32) -> [u8; 3] {
+    let c = pick(rng, palette);
+    jitter(rng, c, amount)
+}
+
 fn pick<T: Copy>(rng: &mut ChaCha8Rng, items: &[(T, f64)]) -> T {
     let total: f64 = items.iter().map(|i| i.1).sum();
     let mut x = rng.random_range(0.0..total);
@@ -107,19 +125,56 @@ pub(crate) fn car(rng: &mut ChaCha8Rng, max_width: f64) -> Body {
         Suv,
         Van,
     }
-    let kind = pick(rng, &[(Kind::Compact, 0.25), (Kind::Sedan, 0.4), (Kind::Suv, 0.25), (Kind::Van, 0.1)]);
-    let (l, w, h, cabin_frac) = match kind {
-        Kind::Compact => (rng.random_range(3.6..4.1), rng.random_range(1.65..1.76), rng.random_range(1.42..1.55), 0.55),
-        Kind::Sedan => (rng.random_range(4.2..4.9), rng.random_range(1.74..1.88), rng.random_range(1.38..1.52), 0.5),
-        Kind::Suv => (rng.random_range(4.4..5.0), rng.random_range(1.82..1.98), rng.random_range(1.62..1.85), 0.58),
-        Kind::Van => (rng.random_range(4.8..5.4), rng.random_range(1.9..2.05), rng.random_range(1.9..2.2), 0.75),
+    let kind = pick(
+        rng,
+        &[
+            (Kind::Compact, 0.25),
+            (Kind::Sedan, 0.4),
+            (Kind::Suv, 0.25),
+            (Kind::Van, 0.1),
+        ],
+    );
+    let (l, w, h, cabin_frac): (f64, f64, f64, f64) = match kind {
+        Kind::Compact => (
+            rng.random_range(3.6..4.1),
+            rng.random_range(1.65..1.76),
+            rng.random_range(1.42..1.55),
+            0.55,
+        ),
+        Kind::Sedan => (
+            rng.random_range(4.2..4.9),
+            rng.random_range(1.74..1.88),
+            rng.random_range(1.38..1.52),
+            0.5,
+        ),
+        Kind::Suv => (
+            rng.random_range(4.4..5.0),
+            rng.random_range(1.82..1.98),
+            rng.random_range(1.62..1.85),
+            0.58,
+        ),
+        Kind::Van => (
+            rng.random_range(4.8..5.4),
+            rng.random_range(1.9..2.05),
+            rng.random_range(1.9..2.2),
+            0.75,
+        ),
     };
     let w = w.min(max_width);
-    let paint = jitter(rng, pick(rng, &PAINT), 8);
+    let paint = color(rng, &PAINT, 8);
     let clearance = 0.28;
-    let body_h = (h - clearance) * if matches!(kind, Kind::Van) { 0.45 } else { rng.random_range(0.46..0.54) };
+    let body_h = (h - clearance)
+        * if matches!(kind, Kind::Van) {
+            0.45
+        } else {
+            rng.random_range(0.46..0.54)
+        };
     let cabin_len = l * cabin_frac;
-    let cabin_x = if matches!(kind, Kind::Van) { 0.08 * l } else { -l * rng.random_range(0.02..0.1) };
+    let cabin_x = if matches!(kind, Kind::Van) {
+        0.08 * l
+    } else {
+        -l * rng.random_range(0.02..0.1)
+    };
     let cabin_bottom = clearance + body_h;
     let roof = 0.06;
     let cabin_h = h - cabin_bottom - roof;
@@ -129,7 +184,12 @@ pub(crate) fn car(rng: &mut ChaCha8Rng, max_width: f64) -> Body {
     let mut parts = Vec::with_capacity(9);
     // Body spans the full width and (with the plates) the full length.
     let body_len = l - 0.04;
-    parts.push(cuboid([body_len, w, body_h], [0.0, 0.0, clearance + body_h / 2.0], Material::Metal, paint));
+    parts.push(cuboid(
+        [body_len, w, body_h],
+        [0.0, 0.0, clearance + body_h / 2.0],
+        Material::Metal,
+        paint,
+    ));
     let wheel = 0.62_f64.min(clearance + body_h);
     let wx = l / 2.0 - 0.75;
     for (sx, sy) in [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)] {
@@ -140,8 +200,18 @@ pub(crate) fn car(rng: &mut ChaCha8Rng, max_width: f64) -> Body {
             tyre,
         ));
     }
-    parts.push(cuboid([cabin_len, w - 0.12, cabin_h], [cabin_x, 0.0, cabin_bottom + cabin_h / 2.0], Material::Glass, glass));
-    parts.push(cuboid([cabin_len - 0.1, w - 0.16, roof], [cabin_x, 0.0, h - roof / 2.0], Material::Metal, paint));
+    parts.push(cuboid(
+        [cabin_len, w - 0.12, cabin_h],
+        [cabin_x, 0.0, cabin_bottom + cabin_h / 2.0],
+        Material::Glass,
+        glass,
+    ));
+    parts.push(cuboid(
+        [cabin_len - 0.1, w - 0.16, roof],
+        [cabin_x, 0.0, h - roof / 2.0],
+        Material::Metal,
+        paint,
+    ));
     for sx in [1.0, -1.0] {
         parts.push(cuboid(
             [0.03, 0.5, 0.12],
@@ -150,7 +220,10 @@ pub(crate) fn car(rng: &mut ChaCha8Rng, max_width: f64) -> Body {
             plate,
         ));
     }
-    Body { parts, size: Vector3::new(l, w, h) }
+    Body {
+        parts,
+        size: Vector3::new(l, w, h),
+    }
 }
 
 const CLOTH: [([u8; 3], f64); 9] = [
@@ -177,41 +250,95 @@ const SKIN: [([u8; 3], f64); 5] = [
 pub(crate) fn cyclist(rng: &mut ChaCha8Rng) -> Body {
     let motorbike = rng.random_bool(0.15);
     let (l, w, h) = if motorbike {
-        (rng.random_range(1.9..2.2), rng.random_range(0.7..0.8), rng.random_range(1.45..1.62))
+        (
+            rng.random_range(1.9..2.2),
+            rng.random_range(0.7..0.8),
+            rng.random_range(1.45..1.62),
+        )
     } else {
-        (rng.random_range(1.65..1.9), rng.random_range(0.55..0.68), rng.random_range(1.6..1.85))
+        (
+            rng.random_range(1.65..1.9),
+            rng.random_range(0.55..0.68),
+            rng.random_range(1.6..1.85),
+        )
     };
-    let frame = jitter(rng, pick(rng, &PAINT), 10);
-    let shirt = jitter(rng, pick(rng, &CLOTH), 10);
-    let trousers = jitter(rng, pick(rng, &CLOTH), 10);
-    let skin = jitter(rng, pick(rng, &SKIN), 6);
+    let frame = color(rng, &PAINT, 10);
+    let shirt = color(rng, &CLOTH, 10);
+    let trousers = color(rng, &CLOTH, 10);
+    let skin = color(rng, &SKIN, 6);
     let mut parts = Vec::with_capacity(8);
     let seat = if motorbike { 0.8 } else { 0.9 };
     if motorbike {
-        parts.push(cuboid([l, 0.14, 0.66], [0.0, 0.0, 0.33], Material::Metal, [25, 25, 25]));
-        parts.push(cuboid([0.55 * l, 0.42, 0.42], [0.05 * l, 0.0, 0.55], Material::Metal, frame));
+        parts.push(cuboid(
+            [l, 0.14, 0.66],
+            [0.0, 0.0, 0.33],
+            Material::Metal,
+            [25, 25, 25],
+        ));
+        parts.push(cuboid(
+            [0.55 * l, 0.42, 0.42],
+            [0.05 * l, 0.0, 0.55],
+            Material::Metal,
+            frame,
+        ));
     } else {
         // Wheels and frame as one thin slab: what LiDAR sees from the side.
-        parts.push(cuboid([l, 0.08, seat], [0.0, 0.0, seat / 2.0], Material::Metal, frame));
+        parts.push(cuboid(
+            [l, 0.08, seat],
+            [0.0, 0.0, seat / 2.0],
+            Material::Metal,
+            frame,
+        ));
     }
     // Handlebar spans the full width.
-    parts.push(cuboid([0.06, w, 0.05], [0.3 * l, 0.0, seat + 0.12], Material::Metal, [40, 40, 40]));
+    parts.push(cuboid(
+        [0.06, w, 0.05],
+        [0.3 * l, 0.0, seat + 0.12],
+        Material::Metal,
+        [40, 40, 40],
+    ));
     let head_r = if motorbike { 0.15 } else { 0.11 };
     let torso_top = h - 2.0 * head_r - 0.03;
     let torso_bottom = seat + 0.05;
     let legs_bottom = seat - 0.45;
-    parts.push(cuboid([0.36, 0.32, seat + 0.05 - legs_bottom], [-0.05 * l, 0.0, (legs_bottom + seat + 0.05) / 2.0], Material::Cloth, trousers));
+    parts.push(cuboid(
+        [0.36, 0.32, seat + 0.05 - legs_bottom],
+        [-0.05 * l, 0.0, (legs_bottom + seat + 0.05) / 2.0],
+        Material::Cloth,
+        trousers,
+    ));
     parts.push(cuboid(
         [0.32, (w - 0.12).min(0.45), torso_top - torso_bottom],
         [0.0, 0.0, (torso_top + torso_bottom) / 2.0],
         Material::Cloth,
         shirt,
     ));
-    let head_color = if motorbike { jitter(rng, pick(rng, &PAINT), 10) } else { skin };
-    let head_material = if motorbike { Material::Metal } else { Material::Cloth };
-    parts.push(sphere(head_r, [0.06 * l, 0.0, h - head_r], head_material, head_color));
-    parts.push(cuboid([0.02, 0.07, 0.05], [-l / 2.0 + 0.01, 0.0, 0.6 * seat], Material::Retroreflector, [220, 40, 30]));
-    Body { parts, size: Vector3::new(l, w, h) }
+    let head_color = if motorbike {
+        color(rng, &PAINT, 10)
+    } else {
+        skin
+    };
+    let head_material = if motorbike {
+        Material::Metal
+    } else {
+        Material::Cloth
+    };
+    parts.push(sphere(
+        head_r,
+        [0.06 * l, 0.0, h - head_r],
+        head_material,
+        head_color,
+    ));
+    parts.push(cuboid(
+        [0.02, 0.07, 0.05],
+        [-l / 2.0 + 0.01, 0.0, 0.6 * seat],
+        Material::Retroreflector,
+        [220, 40, 30],
+    ));
+    Body {
+        parts,
+        size: Vector3::new(l, w, h),
+    }
 }
 
 /// A pedestrian (10 % children): legs (apart when `walking`), torso, arms, neck, head.
@@ -222,27 +349,66 @@ pub(crate) fn pedestrian(rng: &mut ChaCha8Rng, walking: bool) -> Body {
     } else {
         (rng.random_range(1.55..1.95), rng.random_range(0.5..0.66))
     };
-    let l = if walking { rng.random_range(0.55..0.78) * h / 1.75 } else { rng.random_range(0.3..0.4) * h / 1.75 };
-    let shirt = jitter(rng, pick(rng, &CLOTH), 12);
-    let trousers = jitter(rng, pick(rng, &CLOTH), 12);
-    let skin = jitter(rng, pick(rng, &SKIN), 6);
+    let l = if walking {
+        rng.random_range(0.55..0.78) * h / 1.75
+    } else {
+        rng.random_range(0.3..0.4) * h / 1.75
+    };
+    let shirt = color(rng, &CLOTH, 12);
+    let trousers = color(rng, &CLOTH, 12);
+    let skin = color(rng, &SKIN, 6);
     let leg_h = 0.47 * h;
     let torso_top = 0.8 * h;
     let head_r = 0.062 * h;
     let mut parts = Vec::with_capacity(7);
-    // Legs: one forward and one back while walking, so the parts span the stride (length).
+    // Legs: one forward and one back (a stride while walking, feet apart when standing), so
+    // the parts span the label length.
     let leg = [0.16_f64.min(l), 0.15, leg_h];
-    let lx = if walking { l / 2.0 - leg[0] / 2.0 } else { 0.0 };
-    parts.push(cuboid(leg, [lx, 0.09, leg_h / 2.0], Material::Cloth, trousers));
-    parts.push(cuboid(leg, [-lx, -0.09, leg_h / 2.0], Material::Cloth, trousers));
-    parts.push(cuboid([0.24_f64.min(l), w - 0.16, torso_top - leg_h], [0.0, 0.0, (torso_top + leg_h) / 2.0], Material::Cloth, shirt));
+    let lx = l / 2.0 - leg[0] / 2.0;
+    parts.push(cuboid(
+        leg,
+        [lx, 0.09, leg_h / 2.0],
+        Material::Cloth,
+        trousers,
+    ));
+    parts.push(cuboid(
+        leg,
+        [-lx, -0.09, leg_h / 2.0],
+        Material::Cloth,
+        trousers,
+    ));
+    parts.push(cuboid(
+        [0.24_f64.min(l), w - 0.16, torso_top - leg_h],
+        [0.0, 0.0, (torso_top + leg_h) / 2.0],
+        Material::Cloth,
+        shirt,
+    ));
     // Arms at the sides span the full width.
     for sy in [1.0, -1.0] {
-        parts.push(cuboid([0.09, 0.08, 0.33 * h], [0.0, sy * (w / 2.0 - 0.04), torso_top - 0.165 * h], Material::Cloth, shirt));
+        parts.push(cuboid(
+            [0.09, 0.08, 0.33 * h],
+            [0.0, sy * (w / 2.0 - 0.04), torso_top - 0.165 * h],
+            Material::Cloth,
+            shirt,
+        ));
     }
-    parts.push(cylinder(0.045 * h / 1.75, h - 2.0 * head_r - torso_top + 0.01, [0.0, 0.0, torso_top - 0.005], Material::Cloth, skin));
-    parts.push(sphere(head_r, [0.0, 0.0, h - head_r], Material::Cloth, skin));
-    Body { parts, size: Vector3::new(l, w, h) }
+    parts.push(cylinder(
+        0.045 * h / 1.75,
+        h - 2.0 * head_r - torso_top + 0.01,
+        [0.0, 0.0, torso_top - 0.005],
+        Material::Cloth,
+        skin,
+    ));
+    parts.push(sphere(
+        head_r,
+        [0.0, 0.0, h - head_r],
+        Material::Cloth,
+        skin,
+    ));
+    Body {
+        parts,
+        size: Vector3::new(l, w, h),
+    }
 }
 
 const WALLS: [([u8; 3], f64); 9] = [
@@ -260,11 +426,16 @@ const WALLS: [([u8; 3], f64); 9] = [
 /// A building of footprint `frontage x depth` and `height`, its street face at local +y, with
 /// glass window bands on the street face (one per floor, up to 10).
 pub(crate) fn building(rng: &mut ChaCha8Rng, frontage: f64, depth: f64, height: f64) -> Body {
-    let wall = jitter(rng, pick(rng, &WALLS), 10);
+    let wall = color(rng, &WALLS, 10);
     let glass = jitter(rng, [55, 72, 92], 10);
-    let mut parts = vec![cuboid([frontage, depth, height], [0.0, 0.0, height / 2.0], Material::Brick, wall)];
+    let mut parts = vec![cuboid(
+        [frontage, depth, height],
+        [0.0, 0.0, height / 2.0],
+        Material::Brick,
+        wall,
+    )];
     let floor_h = rng.random_range(3.0..3.6);
-    let band_h = rng.random_range(1.1..1.7).min(floor_h - 0.6);
+    let band_h = rng.random_range(1.1..1.7_f64).min(floor_h - 0.6);
     let floors = ((height - 0.8) / floor_h).floor().clamp(0.0, 10.0) as usize;
     if frontage > 4.0 {
         for f in 0..floors {
@@ -273,33 +444,71 @@ pub(crate) fn building(rng: &mut ChaCha8Rng, frontage: f64, depth: f64, height: 
                 break;
             }
             // 10 cm thick, half sunk into the wall so it shows 5 cm proud of the facade.
-            parts.push(cuboid([frontage - 1.2, 0.1, band_h], [0.0, depth / 2.0, z], Material::Glass, glass));
+            parts.push(cuboid(
+                [frontage - 1.2, 0.1, band_h],
+                [0.0, depth / 2.0, z],
+                Material::Glass,
+                glass,
+            ));
         }
     }
-    Body { parts, size: Vector3::new(frontage, depth, height) }
+    Body {
+        parts,
+        size: Vector3::new(frontage, depth, height),
+    }
 }
 
-/// A street light (arm with a lamp head towards local +x) or (40 %) a sign pole with a
-/// retro-reflective plate facing along local x.
-pub(crate) fn pole(rng: &mut ChaCha8Rng) -> Body {
+/// A street light (arm with a lamp head towards local +x; the flag is `true`) or (40 %) a sign
+/// pole with a retro-reflective plate facing along local x.
+pub(crate) fn pole(rng: &mut ChaCha8Rng) -> (Body, bool) {
     let grey = jitter(rng, [120, 122, 125], 12);
     if rng.random_bool(0.6) {
         let r = rng.random_range(0.08..0.14);
         let h = rng.random_range(4.5..8.0);
         let parts = vec![
             cylinder(r, h, [0.0, 0.0, 0.0], Material::Metal, grey),
-            cuboid([1.0, 0.28, 0.18], [0.5, 0.0, h - 0.09], Material::Metal, grey),
+            cuboid(
+                [1.0, 0.28, 0.18],
+                [0.5, 0.0, h - 0.09],
+                Material::Metal,
+                grey,
+            ),
         ];
-        Body { parts, size: Vector3::new(1.0 + r, 2.0 * r, h) }
+        (
+            Body {
+                parts,
+                size: Vector3::new(1.0 + r, 2.0 * r, h),
+            },
+            true,
+        )
     } else {
         let r = rng.random_range(0.04..0.07);
         let h = rng.random_range(2.6..3.3);
-        let sign = jitter(rng, pick(rng, &[([230, 230, 230], 0.4), ([30, 80, 170], 0.3), ([200, 30, 30], 0.3)]), 8);
+        let sign = color(
+            rng,
+            &[
+                ([230, 230, 230], 0.4),
+                ([30, 80, 170], 0.3),
+                ([200, 30, 30], 0.3),
+            ],
+            8,
+        );
         let parts = vec![
             cylinder(r, h, [0.0, 0.0, 0.0], Material::Metal, grey),
-            cuboid([0.05, 0.6, 0.6], [0.0, 0.0, h - 0.3], Material::Retroreflector, sign),
+            cuboid(
+                [0.05, 0.6, 0.6],
+                [0.0, 0.0, h - 0.3],
+                Material::Retroreflector,
+                sign,
+            ),
         ];
-        Body { parts, size: Vector3::new(0.1, 0.6, h) }
+        (
+            Body {
+                parts,
+                size: Vector3::new(0.1, 0.6, h),
+            },
+            false,
+        )
     }
 }
 
@@ -308,9 +517,17 @@ pub(crate) fn signal_pole(rng: &mut ChaCha8Rng) -> Body {
     let h = rng.random_range(3.2..3.8);
     let parts = vec![
         cylinder(0.1, h, [0.0, 0.0, 0.0], Material::Metal, [70, 72, 70]),
-        cuboid([0.32, 0.32, 0.95], [0.0, 0.0, h + 0.475], Material::Metal, [25, 27, 25]),
+        cuboid(
+            [0.32, 0.32, 0.95],
+            [0.0, 0.0, h + 0.475],
+            Material::Metal,
+            [25, 27, 25],
+        ),
     ];
-    Body { parts, size: Vector3::new(0.32, 0.32, h + 0.95) }
+    Body {
+        parts,
+        size: Vector3::new(0.32, 0.32, h + 0.95),
+    }
 }
 
 /// A tree: a bark trunk and one or two foliage spheres.
@@ -319,21 +536,42 @@ pub(crate) fn tree(rng: &mut ChaCha8Rng) -> Body {
     let trunk_h = rng.random_range(1.8..3.5);
     let crown_r = rng.random_range(1.3..2.6);
     let bark = jitter(rng, [88, 64, 44], 10);
-    let leaves = jitter(rng, pick(rng, &[([48, 92, 38], 0.5), ([70, 110, 45], 0.3), ([35, 70, 40], 0.2)]), 12);
+    let leaves = color(
+        rng,
+        &[
+            ([48, 92, 38], 0.5),
+            ([70, 110, 45], 0.3),
+            ([35, 70, 40], 0.2),
+        ],
+        12,
+    );
     let crown_z = trunk_h + 0.6 * crown_r;
     let mut parts = vec![
-        cylinder(trunk_r, trunk_h + 0.3 * crown_r, [0.0, 0.0, 0.0], Material::Bark, bark),
+        cylinder(
+            trunk_r,
+            trunk_h + 0.3 * crown_r,
+            [0.0, 0.0, 0.0],
+            Material::Bark,
+            bark,
+        ),
         sphere(crown_r, [0.0, 0.0, crown_z], Material::Foliage, leaves),
     ];
     let mut top = crown_z + crown_r;
     if rng.random_bool(0.4) {
         let r2 = 0.7 * crown_r;
         let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-        let c = [0.5 * crown_r * a.cos(), 0.5 * crown_r * a.sin(), crown_z + 0.5 * crown_r];
+        let c = [
+            0.5 * crown_r * a.cos(),
+            0.5 * crown_r * a.sin(),
+            crown_z + 0.5 * crown_r,
+        ];
         top = top.max(c[2] + r2);
         parts.push(sphere(r2, c, Material::Foliage, jitter(rng, leaves, 8)));
     }
-    Body { parts, size: Vector3::new(2.0 * crown_r, 2.0 * crown_r, top) }
+    Body {
+        parts,
+        size: Vector3::new(2.0 * crown_r, 2.0 * crown_r, top),
+    }
 }
 
 #[cfg(test)]
@@ -368,18 +606,37 @@ mod tests {
                     }
                     Shape::Cylinder { radius, height } => {
                         let c = p.offset.translation.vector;
-                        (Vector3::new(c.x - radius, c.y - radius, c.z), Vector3::new(c.x + radius, c.y + radius, c.z + height))
+                        (
+                            Vector3::new(c.x - radius, c.y - radius, c.z),
+                            Vector3::new(c.x + radius, c.y + radius, c.z + height),
+                        )
                     }
                 };
-                assert!(lo.x >= -h.x - 1e-9 && hi.x <= h.x + 1e-9, "part outside length: {k} {p:?}");
-                assert!(lo.y >= -h.y - 1e-9 && hi.y <= h.y + 1e-9, "part outside width: {k} {p:?}");
-                assert!(lo.z >= -1e-9 && hi.z <= body.size.z + 1e-9, "part outside height: {k} {p:?}");
+                assert!(
+                    lo.x >= -h.x - 1e-9 && hi.x <= h.x + 1e-9,
+                    "part outside length: {k} {p:?}"
+                );
+                assert!(
+                    lo.y >= -h.y - 1e-9 && hi.y <= h.y + 1e-9,
+                    "part outside width: {k} {p:?}"
+                );
+                assert!(
+                    lo.z >= -1e-9 && hi.z <= body.size.z + 1e-9,
+                    "part outside height: {k} {p:?}"
+                );
                 max.x = max.x.max(hi.x).max(-lo.x);
                 max.y = max.y.max(hi.y).max(-lo.y);
                 top = top.max(hi.z);
             }
-            assert!((max.x - h.x).abs() < 1e-9 && (max.y - h.y).abs() < 1e-9, "{k}: {max:?} vs {h:?}");
-            assert!((top - body.size.z).abs() < 1e-9, "{k}: top {top} vs {}", body.size.z);
+            assert!(
+                (max.x - h.x).abs() < 1e-9 && (max.y - h.y).abs() < 1e-9,
+                "{k}: {max:?} vs {h:?}"
+            );
+            assert!(
+                (top - body.size.z).abs() < 1e-9,
+                "{k}: top {top} vs {}",
+                body.size.z
+            );
             // bound_radius covers every part: a ray from far away hitting any part hits within
             // the sphere.
             let r = bound_radius(&body.parts);
@@ -388,7 +645,9 @@ mod tests {
                 let inv = p.offset.inverse();
                 let target = p.offset.translation.vector + Vector3::new(0.0, 0.0, 0.01);
                 let d = (Point3::from(target) - o).normalize();
-                if let Some((t, _)) = intersect_shape(&p.shape, &(inv * o), &(inv.rotation * d), 100.0) {
+                if let Some((t, _)) =
+                    intersect_shape(&p.shape, &(inv * o), &(inv.rotation * d), 100.0)
+                {
                     assert!((o + d * t).coords.norm() <= r + 1e-9);
                 }
             }
@@ -400,11 +659,24 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         for _ in 0..200 {
             let c = car(&mut rng, 3.5).size;
-            assert!((3.5..5.5).contains(&c.x) && (1.6..2.1).contains(&c.y) && (1.3..2.3).contains(&c.z), "{c:?}");
+            assert!(
+                (3.5..5.5).contains(&c.x) && (1.6..2.1).contains(&c.y) && (1.3..2.3).contains(&c.z),
+                "{c:?}"
+            );
             let b = cyclist(&mut rng).size;
-            assert!((1.6..2.3).contains(&b.x) && (0.5..0.85).contains(&b.y) && (1.4..1.9).contains(&b.z), "{b:?}");
+            assert!(
+                (1.6..2.3).contains(&b.x)
+                    && (0.5..0.85).contains(&b.y)
+                    && (1.4..1.9).contains(&b.z),
+                "{b:?}"
+            );
             let p = pedestrian(&mut rng, true).size;
-            assert!((0.3..0.9).contains(&p.x) && (0.35..0.7).contains(&p.y) && (1.0..2.0).contains(&p.z), "{p:?}");
+            assert!(
+                (0.3..0.9).contains(&p.x)
+                    && (0.35..0.7).contains(&p.y)
+                    && (1.0..2.0).contains(&p.z),
+                "{p:?}"
+            );
         }
     }
 }

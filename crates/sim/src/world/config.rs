@@ -39,8 +39,9 @@ pub struct WorldConfig {
     pub sidewalk_width_m: f64,
     /// Kerb radius at intersection corners (also sets how wide cars turn).
     pub corner_radius_m: f64,
-    /// Traffic signals at every intersection (two phases: one per road axis).
-    pub signals: bool,
+    /// Fraction of intersections with traffic signals (two phases, one per road axis); the
+    /// others give priority to one road, whose crossing traffic stops and yields.
+    pub signal_fraction: f64,
     /// Full signal cycle; each axis is green for half of it minus 4 s of amber and all-red.
     pub signal_cycle_s: f64,
 
@@ -128,10 +129,10 @@ impl Default for WorldConfig {
             parking_lane_width_m: 2.2,
             sidewalk_width_m: 3.0,
             corner_radius_m: 4.5,
-            signals: true,
-            signal_cycle_s: 40.0,
+            signal_fraction: 0.5,
+            signal_cycle_s: 30.0,
             clutter_radius_m: 120.0,
-            buildings_per_100m: 3.0,
+            buildings_per_100m: 5.0,
             building_height_min_m: 6.0,
             building_height_max_m: 30.0,
             poles_per_100m: 2.5,
@@ -179,15 +180,26 @@ fn in_range(field: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), WorldEr
     if v.is_finite() && (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(invalid(field, format!("must lie in [{lo}, {hi}] (got {v})")))
+        Err(invalid(
+            field,
+            format!("must lie in [{lo}, {hi}] (got {v})"),
+        ))
     }
 }
 
-fn ordered(lo_field: &'static str, lo: f64, hi_field: &'static str, hi: f64) -> Result<(), WorldError> {
+fn ordered(
+    lo_field: &'static str,
+    lo: f64,
+    hi_field: &'static str,
+    hi: f64,
+) -> Result<(), WorldError> {
     if lo <= hi {
         Ok(())
     } else {
-        Err(invalid(hi_field, format!("must be >= `{lo_field}` ({lo}) (got {hi})")))
+        Err(invalid(
+            hi_field,
+            format!("must be >= `{lo_field}` ({lo}) (got {hi})"),
+        ))
     }
 }
 
@@ -210,7 +222,10 @@ impl WorldConfig {
         if self.parking_lane_width_m > 0.0 && self.parking_lane_width_m < 2.0 {
             return Err(invalid(
                 "parking_lane_width_m",
-                format!("must be 0 (no parking) or at least 2.0 (got {})", self.parking_lane_width_m),
+                format!(
+                    "must be 0 (no parking) or at least 2.0 (got {})",
+                    self.parking_lane_width_m
+                ),
             ));
         }
         in_range("sidewalk_width_m", self.sidewalk_width_m, 1.5, 10.0)?;
@@ -221,12 +236,20 @@ impl WorldConfig {
         if self.corner_radius_m < min_corner {
             return Err(invalid(
                 "corner_radius_m",
-                format!("must be >= sidewalk_width_m / 2 + 1 = {min_corner} (got {})", self.corner_radius_m),
+                format!(
+                    "must be >= sidewalk_width_m / 2 + 1 = {min_corner} (got {})",
+                    self.corner_radius_m
+                ),
             ));
         }
         in_range("block_size_min_m", self.block_size_min_m, 20.0, 1000.0)?;
         in_range("block_size_max_m", self.block_size_max_m, 20.0, 1000.0)?;
-        ordered("block_size_min_m", self.block_size_min_m, "block_size_max_m", self.block_size_max_m)?;
+        ordered(
+            "block_size_min_m",
+            self.block_size_min_m,
+            "block_size_max_m",
+            self.block_size_max_m,
+        )?;
         // Every road segment between two intersections needs some straight length.
         let min_block = 2.0 * (self.half_road() + self.corner_radius_m) + 20.0;
         if self.block_size_min_m < min_block {
@@ -243,8 +266,18 @@ impl WorldConfig {
 
         in_range("clutter_radius_m", self.clutter_radius_m, 0.0, 2000.0)?;
         in_range("buildings_per_100m", self.buildings_per_100m, 0.0, 20.0)?;
-        in_range("building_height_min_m", self.building_height_min_m, 2.0, 500.0)?;
-        in_range("building_height_max_m", self.building_height_max_m, 2.0, 500.0)?;
+        in_range(
+            "building_height_min_m",
+            self.building_height_min_m,
+            2.0,
+            500.0,
+        )?;
+        in_range(
+            "building_height_max_m",
+            self.building_height_max_m,
+            2.0,
+            500.0,
+        )?;
         ordered(
             "building_height_min_m",
             self.building_height_min_m,
@@ -267,17 +300,42 @@ impl WorldConfig {
         in_range("spawn_radius_m", self.spawn_radius_m, 10.0, 2000.0)?;
         in_range("car_speed_min_mps", self.car_speed_min_mps, 0.5, 40.0)?;
         in_range("car_speed_max_mps", self.car_speed_max_mps, 0.5, 40.0)?;
-        ordered("car_speed_min_mps", self.car_speed_min_mps, "car_speed_max_mps", self.car_speed_max_mps)?;
-        in_range("cyclist_speed_min_mps", self.cyclist_speed_min_mps, 0.5, 20.0)?;
-        in_range("cyclist_speed_max_mps", self.cyclist_speed_max_mps, 0.5, 20.0)?;
+        ordered(
+            "car_speed_min_mps",
+            self.car_speed_min_mps,
+            "car_speed_max_mps",
+            self.car_speed_max_mps,
+        )?;
+        in_range(
+            "cyclist_speed_min_mps",
+            self.cyclist_speed_min_mps,
+            0.5,
+            20.0,
+        )?;
+        in_range(
+            "cyclist_speed_max_mps",
+            self.cyclist_speed_max_mps,
+            0.5,
+            20.0,
+        )?;
         ordered(
             "cyclist_speed_min_mps",
             self.cyclist_speed_min_mps,
             "cyclist_speed_max_mps",
             self.cyclist_speed_max_mps,
         )?;
-        in_range("pedestrian_speed_min_mps", self.pedestrian_speed_min_mps, 0.1, 4.0)?;
-        in_range("pedestrian_speed_max_mps", self.pedestrian_speed_max_mps, 0.1, 4.0)?;
+        in_range(
+            "pedestrian_speed_min_mps",
+            self.pedestrian_speed_min_mps,
+            0.1,
+            4.0,
+        )?;
+        in_range(
+            "pedestrian_speed_max_mps",
+            self.pedestrian_speed_max_mps,
+            0.1,
+            4.0,
+        )?;
         ordered(
             "pedestrian_speed_min_mps",
             self.pedestrian_speed_min_mps,
@@ -285,23 +343,45 @@ impl WorldConfig {
             self.pedestrian_speed_max_mps,
         )?;
         for (field, p) in [
-            ("pedestrian_standing_fraction", self.pedestrian_standing_fraction),
-            ("pedestrian_crossing_fraction", self.pedestrian_crossing_fraction),
+            (
+                "pedestrian_standing_fraction",
+                self.pedestrian_standing_fraction,
+            ),
+            (
+                "pedestrian_crossing_fraction",
+                self.pedestrian_crossing_fraction,
+            ),
             ("turn_probability", self.turn_probability),
             ("stop_probability", self.stop_probability),
             ("ego_turn_probability", self.ego_turn_probability),
             ("ego_stop_probability", self.ego_stop_probability),
+            ("signal_fraction", self.signal_fraction),
         ] {
             in_range(field, p, 0.0, 1.0)?;
         }
-        in_range("turn_lateral_accel_mps2", self.turn_lateral_accel_mps2, 0.5, 10.0)?;
+        in_range(
+            "turn_lateral_accel_mps2",
+            self.turn_lateral_accel_mps2,
+            0.5,
+            10.0,
+        )?;
 
         in_range("ego_max_speed_mps", self.ego_max_speed_mps, 1.0, 40.0)?;
         in_range("ego_max_accel_mps2", self.ego_max_accel_mps2, 0.3, 10.0)?;
-        in_range("ego_comfort_decel_mps2", self.ego_comfort_decel_mps2, 0.5, 10.0)?;
+        in_range(
+            "ego_comfort_decel_mps2",
+            self.ego_comfort_decel_mps2,
+            0.5,
+            10.0,
+        )?;
         in_range("ego_length_m", self.ego_length_m, 2.0, 20.0)?;
         in_range("ego_width_m", self.ego_width_m, 1.0, self.lane_width_m)?;
-        in_range("ego_rear_overhang_m", self.ego_rear_overhang_m, 0.0, self.ego_length_m / 2.0)?;
+        in_range(
+            "ego_rear_overhang_m",
+            self.ego_rear_overhang_m,
+            0.0,
+            self.ego_length_m / 2.0,
+        )?;
         Ok(())
     }
 }

@@ -15,7 +15,12 @@ pub(crate) enum Geom {
     Line { start: [f64; 2], dir: [f64; 2] },
     /// Around `center` with `radius`, from polar angle `angle0`; `sign` +1 is counter-clockwise
     /// (a left turn), -1 clockwise.
-    Arc { center: [f64; 2], radius: f64, angle0: f64, sign: f64 },
+    Arc {
+        center: [f64; 2],
+        radius: f64,
+        angle0: f64,
+        sign: f64,
+    },
 }
 
 /// What an intersection crossing is, for signals and yielding.
@@ -60,10 +65,23 @@ impl Piece {
     pub fn at(&self, s: f64) -> (f64, f64, f64) {
         let t = (s - self.s0).clamp(0.0, self.len);
         match self.geom {
-            Geom::Line { start, dir } => (start[0] + dir[0] * t, start[1] + dir[1] * t, dir[1].atan2(dir[0])),
-            Geom::Arc { center, radius, angle0, sign } => {
+            Geom::Line { start, dir } => (
+                start[0] + dir[0] * t,
+                start[1] + dir[1] * t,
+                dir[1].atan2(dir[0]),
+            ),
+            Geom::Arc {
+                center,
+                radius,
+                angle0,
+                sign,
+            } => {
                 let a = angle0 + sign * t / radius;
-                (center[0] + radius * a.cos(), center[1] + radius * a.sin(), wrap(a + sign * FRAC_PI_2))
+                (
+                    center[0] + radius * a.cos(),
+                    center[1] + radius * a.sin(),
+                    wrap(a + sign * FRAC_PI_2),
+                )
             }
         }
     }
@@ -86,7 +104,12 @@ impl Piece {
                     heading: dir[1].atan2(dir[0]),
                 })
             }
-            Geom::Arc { center, radius, angle0, sign } => {
+            Geom::Arc {
+                center,
+                radius,
+                angle0,
+                sign,
+            } => {
                 let (dx, dy) = (p[0] - center[0], p[1] - center[1]);
                 let r = dx.hypot(dy);
                 let lateral = (r - radius).abs();
@@ -124,7 +147,10 @@ impl Path {
     pub fn line(start: [f64; 2], yaw: f64, len: f64) -> Path {
         Path {
             pieces: vec![Piece {
-                geom: Geom::Line { start, dir: [yaw.cos(), yaw.sin()] },
+                geom: Geom::Line {
+                    start,
+                    dir: [yaw.cos(), yaw.sin()],
+                },
                 s0: 0.0,
                 len,
                 junction: None,
@@ -158,7 +184,12 @@ impl Path {
 
     fn push(&mut self, geom: Geom, len: f64, junction: Option<Junction>) {
         let s0 = self.len();
-        self.pieces.push(Piece { geom, s0, len, junction });
+        self.pieces.push(Piece {
+            geom,
+            s0,
+            len,
+            junction,
+        });
     }
 }
 
@@ -187,29 +218,49 @@ pub(crate) fn allowed_turns(grid: &Grid, node: Node, d: Dir, lane: Option<usize>
     out
 }
 
-/// A route along the grid: starts at the beginning of the straight road leaving `start` in
-/// direction `dir`, at lateral offset `o` (to the right of the travel direction), and goes on
-/// through intersections chosen by `choose(node, approach, allowed)` until it is at least
-/// `min_len` long or reaches the grid's edge. `lane` restricts turns as [`allowed_turns`];
-/// `None` allows any (walkers). Pass `walker = true` for sidewalk paths (their wait point is at
-/// the kerb, not a stop line).
+/// Where a route starts and how it may turn.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RouteStart {
+    /// The route begins at the start of the straight road leaving this intersection...
+    pub node: Node,
+    /// ...in this direction.
+    pub dir: Dir,
+    /// Lateral offset to the right of the travel direction (lane or sidewalk line).
+    pub offset: f64,
+    /// The travel lane, restricting turns as [`allowed_turns`]; `None` allows any (walkers).
+    pub lane: Option<usize>,
+    /// A sidewalk path: its wait point at crossings is at the kerb, not a stop line.
+    pub walker: bool,
+}
+
+/// A route along the grid from `start`, going on through intersections chosen by
+/// `choose(node, approach, allowed)` until it is at least `min_len` long or reaches the grid's
+/// edge.
 pub(crate) fn build_route(
     grid: &Grid,
-    start: Node,
-    dir: Dir,
-    o: f64,
-    lane: Option<usize>,
-    walker: bool,
+    start: RouteStart,
     min_len: f64,
     mut choose: impl FnMut(Node, Dir, &[Turn]) -> Turn,
 ) -> Path {
+    let RouteStart {
+        node: start,
+        dir,
+        offset: o,
+        lane,
+        walker,
+    } = start;
     let mut path = Path { pieces: Vec::new() };
     let (mut node, mut d) = (start, dir);
     let reach = grid.reach();
-    loop {
-        let Some(len) = grid.edge_len(node, d) else { break };
-        let Some(next) = grid.neighbour(node, d) else { break };
-        path.push(Geom::Line { start: grid.edge_point(node, d, 0.0, o), dir: d.vec() }, len, None);
+    while let (Some(len), Some(next)) = (grid.edge_len(node, d), grid.neighbour(node, d)) {
+        path.push(
+            Geom::Line {
+                start: grid.edge_point(node, d, 0.0, o),
+                dir: d.vec(),
+            },
+            len,
+            None,
+        );
         if path.len() >= min_len {
             break;
         }
@@ -218,10 +269,17 @@ pub(crate) fn build_route(
             break;
         }
         let turn = choose(next, d, &options);
-        let turn = if options.contains(&turn) { turn } else { options[0] };
+        let turn = if options.contains(&turn) {
+            turn
+        } else {
+            options[0]
+        };
         let c = grid.node_pos(next);
         let (v, r) = (d.vec(), d.right());
-        let entry = [c[0] - v[0] * reach + r[0] * o, c[1] - v[1] * reach + r[1] * o];
+        let entry = [
+            c[0] - v[0] * reach + r[0] * o,
+            c[1] - v[1] * reach + r[1] * o,
+        ];
         let s_entry = path.len();
         let stop_s = if walker {
             s_entry + reach - (grid.kerb_dist_at(o) + 0.1)
@@ -229,13 +287,29 @@ pub(crate) fn build_route(
             s_entry + reach - grid.stop_line_dist()
         };
         let (geom, len, yield_s) = match turn {
-            Turn::Straight => (Geom::Line { start: entry, dir: v }, 2.0 * reach, stop_s),
+            Turn::Straight => (
+                Geom::Line {
+                    start: entry,
+                    dir: v,
+                },
+                2.0 * reach,
+                stop_s,
+            ),
             Turn::Right => {
                 // Concentric with the kerb arc of the corner on the right.
                 let center = [c[0] + (r[0] - v[0]) * reach, c[1] + (r[1] - v[1]) * reach];
                 let radius = reach - o;
                 let angle0 = (-r[1]).atan2(-r[0]);
-                (Geom::Arc { center, radius, angle0, sign: -1.0 }, radius * FRAC_PI_2, stop_s)
+                (
+                    Geom::Arc {
+                        center,
+                        radius,
+                        angle0,
+                        sign: -1.0,
+                    },
+                    radius * FRAC_PI_2,
+                    stop_s,
+                )
             }
             Turn::Left => {
                 let center = [c[0] + (-r[0] - v[0]) * reach, c[1] + (-r[1] - v[1]) * reach];
@@ -243,10 +317,25 @@ pub(crate) fn build_route(
                 let angle0 = r[1].atan2(r[0]);
                 // Wait just before the arc reaches the centre line, where oncoming lanes begin.
                 let to_centre = radius * (reach / radius).clamp(-1.0, 1.0).acos();
-                (Geom::Arc { center, radius, angle0, sign: 1.0 }, radius * FRAC_PI_2, s_entry + to_centre - 0.8)
+                (
+                    Geom::Arc {
+                        center,
+                        radius,
+                        angle0,
+                        sign: 1.0,
+                    },
+                    radius * FRAC_PI_2,
+                    s_entry + to_centre - 0.8,
+                )
             }
         };
-        let junction = Junction { node: next, approach: d, turn, stop_s, yield_s };
+        let junction = Junction {
+            node: next,
+            approach: d,
+            turn,
+            stop_s,
+            yield_s,
+        };
         path.push(geom, len, Some(junction));
         node = next;
         d = d.after(turn);
@@ -269,18 +358,32 @@ mod tests {
     fn routes_are_continuous_in_position_and_heading() {
         let g = grid();
         let start = Node { i: 3, j: 3 };
-        for (k, turns) in [[Turn::Right, Turn::Left, Turn::Straight], [Turn::Left, Turn::Right, Turn::Right]]
-            .iter()
-            .enumerate()
+        for (k, turns) in [
+            [Turn::Right, Turn::Left, Turn::Straight],
+            [Turn::Left, Turn::Right, Turn::Right],
+        ]
+        .iter()
+        .enumerate()
         {
             let mut n = 0;
             let lane = if k == 0 { 1 } else { 0 };
             let o = g.lane_offset(lane);
             // Unrestricted lanes so every turn is taken as asked.
-            let path = build_route(&g, start, Dir::N, o, None, false, 400.0, |_, _, _| {
-                n += 1;
-                turns[(n - 1) % 3]
-            });
+            let path = build_route(
+                &g,
+                RouteStart {
+                    node: start,
+                    dir: Dir::N,
+                    offset: o,
+                    lane: None,
+                    walker: false,
+                },
+                400.0,
+                |_, _, _| {
+                    n += 1;
+                    turns[(n - 1) % 3]
+                },
+            );
             assert!(path.len() >= 400.0);
             for w in path.pieces.windows(2) {
                 let (a, b) = (&w[0], &w[1]);
@@ -295,7 +398,11 @@ mod tests {
                 let s = p.s0 + 0.37 * p.len;
                 let (x, y, h) = p.at(s);
                 let pr = p.project([x, y], 0.1, 0.0).unwrap();
-                assert!((pr.s - s).abs() < 1e-9 && pr.lateral < 1e-9 && wrap(pr.heading - h).abs() < 1e-9);
+                assert!(
+                    (pr.s - s).abs() < 1e-9
+                        && pr.lateral < 1e-9
+                        && wrap(pr.heading - h).abs() < 1e-9
+                );
             }
         }
     }
@@ -304,10 +411,19 @@ mod tests {
     fn lane_restrictions_hold() {
         let g = grid();
         let n = Node { i: 3, j: 3 };
-        assert_eq!(allowed_turns(&g, n, Dir::E, Some(0)), vec![Turn::Straight, Turn::Left]);
-        assert_eq!(allowed_turns(&g, n, Dir::E, Some(1)), vec![Turn::Straight, Turn::Right]);
+        assert_eq!(
+            allowed_turns(&g, n, Dir::E, Some(0)),
+            vec![Turn::Straight, Turn::Left]
+        );
+        assert_eq!(
+            allowed_turns(&g, n, Dir::E, Some(1)),
+            vec![Turn::Straight, Turn::Right]
+        );
         // At the grid's corner, heading out of the grid: only the turns that stay in it.
-        let corner = Node { i: g.xs.len() - 1, j: g.ys.len() - 1 };
+        let corner = Node {
+            i: g.xs.len() - 1,
+            j: g.ys.len() - 1,
+        };
         assert_eq!(allowed_turns(&g, corner, Dir::E, None), vec![Turn::Right]);
     }
 }

@@ -125,17 +125,25 @@ impl Grid {
     /// Road lines spaced by uniform draws in the block size range, covering `[-extent, extent]`
     /// in both axes, with one line of each axis through the origin so the ego starts near it.
     pub fn generate(config: &WorldConfig, extent: f64, rng: &mut ChaCha8Rng) -> Grid {
-        let mut lines = |rng: &mut ChaCha8Rng| {
+        let lines = |rng: &mut ChaCha8Rng| {
             let (lo, hi) = (config.block_size_min_m, config.block_size_max_m);
             let mut pos = vec![0.0];
             let mut x = 0.0;
             while x < extent {
-                x += if hi > lo { rng.random_range(lo..hi) } else { lo };
+                x += if hi > lo {
+                    rng.random_range(lo..hi)
+                } else {
+                    lo
+                };
                 pos.push(x);
             }
             let mut x = 0.0;
             while x > -extent {
-                x -= if hi > lo { rng.random_range(lo..hi) } else { lo };
+                x -= if hi > lo {
+                    rng.random_range(lo..hi)
+                } else {
+                    lo
+                };
                 pos.push(x);
             }
             pos.sort_by(f64::total_cmp);
@@ -170,7 +178,10 @@ impl Grid {
             Dir::S => (i, j - 1),
         };
         (i >= 0 && j >= 0 && (i as usize) < self.xs.len() && (j as usize) < self.ys.len())
-            .then_some(Node { i: i as usize, j: j as usize })
+            .then_some(Node {
+                i: i as usize,
+                j: j as usize,
+            })
     }
 
     /// Distance from an intersection centre to where turning paths start (the end of the
@@ -195,7 +206,10 @@ impl Grid {
         let v = d.vec();
         let r = d.right();
         let along = self.reach() + s;
-        [c[0] + v[0] * along + r[0] * o, c[1] + v[1] * along + r[1] * o]
+        [
+            c[0] + v[0] * along + r[0] * o,
+            c[1] + v[1] * along + r[1] * o,
+        ]
     }
 
     /// Lateral offset of the centre of travel lane `k` (0 next to the centre line).
@@ -229,8 +243,16 @@ impl Grid {
     #[inline]
     fn nearest(lines: &[f64], v: f64) -> f64 {
         let k = lines.partition_point(|&l| l < v);
-        let hi = if k < lines.len() { lines[k] - v } else { f64::INFINITY };
-        let lo = if k > 0 { v - lines[k - 1] } else { f64::INFINITY };
+        let hi = if k < lines.len() {
+            lines[k] - v
+        } else {
+            f64::INFINITY
+        };
+        let lo = if k > 0 {
+            v - lines[k - 1]
+        } else {
+            f64::INFINITY
+        };
         if hi < lo { -hi } else { lo }
     }
 
@@ -241,6 +263,7 @@ impl Grid {
     }
 
     /// What the ground is at `(x, y)`, without colour.
+    #[cfg(test)]
     pub fn zone(&self, x: f64, y: f64) -> Zone {
         let (u, v) = self.offsets(x, y);
         self.zone_from_offsets(u, v)
@@ -255,14 +278,28 @@ impl Grid {
         }
         if du <= h {
             // On a road along y: lateral offset u, distance from the intersection dv.
-            return Zone::Road { lateral: u, from_node: dv, along_sign: v.signum(), axis: 1 };
+            return Zone::Road {
+                lateral: u,
+                from_node: dv,
+                along_sign: v.signum(),
+                axis: 1,
+            };
         }
         if dv <= h {
-            return Zone::Road { lateral: v, from_node: du, along_sign: u.signum(), axis: 0 };
+            return Zone::Road {
+                lateral: v,
+                from_node: du,
+                along_sign: u.signum(),
+                axis: 0,
+            };
         }
         let (a, b) = (du - h, dv - h);
         let rc = self.corner_r;
-        let kerb = if a < rc && b < rc { rc - (rc - a).hypot(rc - b) } else { a.min(b) };
+        let kerb = if a < rc && b < rc {
+            rc - (rc - a).hypot(rc - b)
+        } else {
+            a.min(b)
+        };
         if kerb < 0.0 {
             Zone::CornerRoad
         } else if kerb <= self.sidewalk_w {
@@ -301,6 +338,7 @@ pub(crate) enum Zone {
     Lot,
 }
 
+#[cfg(test)]
 impl Zone {
     /// Road surface (asphalt or markings).
     pub fn is_road(self) -> bool {
@@ -331,7 +369,14 @@ impl CityGround {
 
     /// Whether a point on the road at (`lateral`, `from_node`, `along`) is painted.
     #[inline]
-    fn marking(&self, lateral: f64, from_node: f64, along_sign: f64, axis: usize, along: f64) -> bool {
+    fn marking(
+        &self,
+        lateral: f64,
+        from_node: f64,
+        along_sign: f64,
+        axis: usize,
+        along: f64,
+    ) -> bool {
         let g = &self.grid;
         let h = g.half_road;
         let dl = lateral.abs();
@@ -353,7 +398,11 @@ impl CityGround {
             // Stop line across the approaching lanes only. Approaching traffic keeps right:
             // on a road along y north of the node (along_sign > 0) it drives south, its lanes
             // at negative x; on a road along x east of the node it drives west, lanes at +y.
-            let approaching = if axis == 1 { lateral * along_sign < 0.0 } else { lateral * along_sign > 0.0 };
+            let approaching = if axis == 1 {
+                lateral * along_sign < 0.0
+            } else {
+                lateral * along_sign > 0.0
+            };
             return from_node >= stop_far - STOP_LINE_WIDTH && approaching && dl <= travel;
         }
         let dashed = along.rem_euclid(DASH_PERIOD) < DASH_LEN;
@@ -392,12 +441,21 @@ impl GroundMap for CityGround {
         let salt = self.salt;
         match zone {
             Zone::Junction | Zone::CornerRoad | Zone::Road { .. } => {
-                if let Zone::Road { lateral, from_node, along_sign, axis } = zone {
+                if let Zone::Road {
+                    lateral,
+                    from_node,
+                    along_sign,
+                    axis,
+                } = zone
+                {
                     let along = if axis == 1 { y } else { x };
                     if self.marking(lateral, from_node, along_sign, axis, along) {
                         // Worn paint: a little of the asphalt shows through in places.
                         let wear = noise::value(x, y, 0.7, salt ^ 0x11) as f32;
-                        return (Material::LaneMarking, shade([226.0, 226.0, 218.0], -28.0 * wear * wear));
+                        return (
+                            Material::LaneMarking,
+                            shade([226.0, 226.0, 218.0], -28.0 * wear * wear),
+                        );
                     }
                 }
                 // Large-scale tone, repair patches on a 6 m cell grid, fine grain.
@@ -411,7 +469,11 @@ impl GroundMap for CityGround {
                 } else {
                     0.0
                 };
-                let grain = noise::hash_unit((x * 4.0).floor() as i64, (y * 4.0).floor() as i64, salt ^ 0x33) as f32;
+                let grain = noise::hash_unit(
+                    (x * 4.0).floor() as i64,
+                    (y * 4.0).floor() as i64,
+                    salt ^ 0x33,
+                ) as f32;
                 let d = 14.0 * tone + patch_delta + 5.0 * (grain - 0.5);
                 (Material::Asphalt, shade([66.0, 66.0, 69.0], d))
             }
@@ -429,10 +491,18 @@ impl GroundMap for CityGround {
             Zone::Lot => {
                 let tone = noise::value(x, y, 4.0, salt ^ 0x55) as f32 - 0.5;
                 let dry = noise::value(x, y, 13.0, salt ^ 0x66) as f32;
-                let grain = noise::hash_unit((x * 3.0).floor() as i64, (y * 3.0).floor() as i64, salt ^ 0x77) as f32;
+                let grain = noise::hash_unit(
+                    (x * 3.0).floor() as i64,
+                    (y * 3.0).floor() as i64,
+                    salt ^ 0x77,
+                ) as f32;
                 let g0 = 100.0 + 30.0 * tone + 6.0 * (grain - 0.5);
                 let r0 = 58.0 + 40.0 * dry * dry + 5.0 * tone;
-                let c = [r0.clamp(0.0, 255.0) as u8, g0.clamp(0.0, 255.0) as u8, (40.0 + 8.0 * tone) as u8];
+                let c = [
+                    r0.clamp(0.0, 255.0) as u8,
+                    g0.clamp(0.0, 255.0) as u8,
+                    (40.0 + 8.0 * tone) as u8,
+                ];
                 (Material::Grass, c)
             }
         }

@@ -6,7 +6,8 @@
 //!   projecting the other's centre onto the path), so queues form behind the ego, turning cars,
 //!   cyclists and crossing pedestrians alike;
 //! - curves: the cruise speed drops to `sqrt(a_lat R)` on arcs, with braking ahead of them;
-//! - traffic signals (vehicles stop at the stop line unless they cannot stop comfortably);
+//! - intersection control: signals (vehicles stop at the stop line unless they cannot stop
+//!   comfortably) or priority (minor-road vehicles stop, then go when the major road is clear);
 //! - yielding: left turns wait inside the junction for oncoming traffic; walkers wait at the
 //!   kerb until no vehicle is about to cross their crossing;
 //! - one optional random stop.
@@ -16,7 +17,7 @@
 
 use super::noise;
 use super::path::{Junction, Path};
-use super::roads::{Grid, Node, Turn};
+use super::roads::{Node, Turn};
 use crate::scene::State;
 
 /// Simulation step, seconds (the ego's 100 Hz pose rate).
@@ -85,6 +86,9 @@ pub(crate) struct Mover {
     /// Index of the junction piece this vehicle has committed to cross (past its stop line, or
     /// too close to stop when the light changed).
     pub committed: Option<usize>,
+    /// Index of the junction piece at whose stop line this vehicle has come to a halt (minor
+    /// roads stop before entering).
+    pub halted: Option<usize>,
     pub states: Vec<State>,
 }
 
@@ -101,7 +105,11 @@ impl Mover {
         let mut k = self.cursor;
         while k < pieces.len() && pieces[k].s0 < front + 150.0 {
             if let Some(j) = pieces[k].junction {
-                let limit = if j.turn == Turn::Left { j.yield_s.max(j.stop_s) } else { j.stop_s };
+                let limit = if j.turn == Turn::Left {
+                    j.yield_s.max(j.stop_s)
+                } else {
+                    j.stop_s
+                };
                 if front < limit + 0.5 {
                     return Some((k, j));
                 }
@@ -134,46 +142,70 @@ struct Snap {
     junction: Option<(Node, super::roads::Dir, Turn, f64, bool)>,
 }
 
-/// Signal timing: two phases per intersection, offsets hashed from the node.
-#[derive(Debug, Clone)]
-pub(crate) struct Signals {
-    pub enabled: bool,
-    pub cycle: f64,
-    pub salt: u64,
-    /// Intersections with a fixed offset (the ego's first one gets green at the start).
-    pub overrides: Vec<(Node, f64)>,
+/// How an intersection is controlled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum NodeControl {
+    /// Two-phase traffic signal (one phase per road axis) with this cycle offset, seconds.
+    Signal { offset: f64 },
+    /// No signal: the `major` axis (0: roads along x, 1: along y) has priority; traffic on
+    /// the other axis stops at the stop line, then goes when the major road is clear.
+    Priority { major: usize },
 }
 
-impl Signals {
-    fn offset(&self, n: Node) -> f64 {
-        if let Some(&(_, off)) = self.overrides.iter().find(|(m, _)| *m == n) {
-            return off;
+/// Intersection control for the whole grid, hashed from the node so it needs no storage.
+#[derive(Debug, Clone)]
+pub(crate) struct Control {
+    /// Fraction of intersections with signals.
+    pub signal_fraction: f64,
+    pub cycle: f64,
+    pub salt: u64,
+    /// Intersections with a fixed control (the ego's first one).
+    pub overrides: Vec<(Node, NodeControl)>,
+}
+
+impl Control {
+    /// The control at `n`.
+    pub fn at(&self, n: Node) -> NodeControl {
+        if let Some(&(_, c)) = self.overrides.iter().find(|(m, _)| *m == n) {
+            return c;
         }
-        noise::hash_unit(n.i as i64, n.j as i64, self.salt) * self.cycle
+        let (i, j) = (n.i as i64, n.j as i64);
+        if noise::hash_unit(i, j, self.salt) < self.signal_fraction {
+            NodeControl::Signal {
+                offset: noise::hash_unit(i, j, self.salt ^ 0x0FF5) * self.cycle,
+            }
+        } else {
+            NodeControl::Priority {
+                major: (noise::hash_unit(i, j, self.salt ^ 0x3A) < 0.5) as usize,
+            }
+        }
     }
 
-    /// Whether traffic of road axis `axis` has green at `node` at simulation time `t`.
+    /// Whether traffic of road axis `axis` has green at `node` at simulation time `t` (always
+    /// true without a signal).
     pub fn green(&self, node: Node, axis: usize, t: f64) -> bool {
-        if !self.enabled {
-            return true;
+        match self.at(node) {
+            NodeControl::Signal { offset } => {
+                let phase = (t + offset).rem_euclid(self.cycle);
+                let start = if axis == 0 { 0.0 } else { self.cycle / 2.0 };
+                (0.0..self.cycle / 2.0 - CLEARANCE_S).contains(&(phase - start))
+            }
+            NodeControl::Priority { .. } => true,
         }
-        let phase = (t + self.offset(node)).rem_euclid(self.cycle);
-        let start = if axis == 0 { 0.0 } else { self.cycle / 2.0 };
-        let p = phase - start;
-        (0.0..self.cycle / 2.0 - CLEARANCE_S).contains(&p)
     }
 
-    /// Offset that makes `axis` turn green at `t = -lead_s`.
-    pub fn offset_for_green(&self, axis: usize, lead_s: f64) -> f64 {
+    /// A signal on which `axis` turned green `lead_s` seconds before `t = 0`.
+    pub fn green_signal(&self, axis: usize, lead_s: f64) -> NodeControl {
         let start = if axis == 0 { 0.0 } else { self.cycle / 2.0 };
-        (start + lead_s).rem_euclid(self.cycle)
+        NodeControl::Signal {
+            offset: (lead_s - start).rem_euclid(self.cycle),
+        }
     }
 }
 
 /// Everything the simulation needs besides the movers.
-pub(crate) struct SimContext<'a> {
-    pub grid: &'a Grid,
-    pub signals: Signals,
+pub(crate) struct SimContext {
+    pub control: Control,
     pub lateral_accel: f64,
 }
 
@@ -203,7 +235,11 @@ fn dist_to_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     let (abx, aby) = (b[0] - a[0], b[1] - a[1]);
     let (apx, apy) = (p[0] - a[0], p[1] - a[1]);
     let l2 = abx * abx + aby * aby;
-    let t = if l2 > 0.0 { ((apx * abx + apy * aby) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if l2 > 0.0 {
+        ((apx * abx + apy * aby) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     (apx - t * abx).hypot(apy - t * aby)
 }
 
@@ -213,13 +249,25 @@ fn snapshot(movers: &[Mover]) -> Vec<Snap> {
         .iter()
         .map(|m| {
             let (x, y, yaw) = m.path.at(m.s, m.cursor);
-            let c = [x + m.center_ahead * yaw.cos(), y + m.center_ahead * yaw.sin()];
+            let c = [
+                x + m.center_ahead * yaw.cos(),
+                y + m.center_ahead * yaw.sin(),
+            ];
             let junction = if m.role.is_vehicle() && !m.constant_velocity {
-                m.current_or_upcoming_junction().map(|(j, inside)| (j.node, j.approach, j.turn, j.stop_s - m.front(), inside))
+                m.current_or_upcoming_junction()
+                    .map(|(j, inside)| (j.node, j.approach, j.turn, j.stop_s - m.front(), inside))
             } else {
                 None
             };
-            Snap { c, yaw, v: m.v, length: m.length, width: m.width, role: m.role, junction }
+            Snap {
+                c,
+                yaw,
+                v: m.v,
+                length: m.length,
+                width: m.width,
+                role: m.role,
+                junction,
+            }
         })
         .collect()
 }
@@ -257,7 +305,9 @@ fn find_leader(i: usize, movers: &[Mover], snaps: &[Snap]) -> Option<Leader> {
         while k < me.path.pieces.len() && me.path.pieces[k].s0 < s_c + look {
             let piece = &me.path.pieces[k];
             k += 1;
-            let Some(p) = piece.project(o.c, max_lat, 0.3) else { continue };
+            let Some(p) = piece.project(o.c, max_lat, 0.3) else {
+                continue;
+            };
             if p.s <= s_c {
                 continue;
             }
@@ -274,7 +324,11 @@ fn find_leader(i: usize, movers: &[Mover], snaps: &[Snap]) -> Option<Leader> {
             }
             let v_along = (o.v * rel.cos()).max(0.0);
             if best.is_none_or(|b| gap < b.gap) {
-                best = Some(Leader { index: j, gap, v: v_along });
+                best = Some(Leader {
+                    index: j,
+                    gap,
+                    v: v_along,
+                });
             }
             break;
         }
@@ -309,7 +363,22 @@ fn oncoming_conflict(i: usize, node: Node, approach: super::roads::Dir, snaps: &
                 n == node
                     && d == opposite
                     && turn != Turn::Left
-                    && (inside || (o.v > 1.0 && gap < 6.0 * o.v && gap < 70.0) || (o.v > 0.3 && gap < 4.0))
+                    && (inside
+                        || (o.v > 1.0 && gap < 6.0 * o.v && gap < 70.0)
+                        || (o.v > 0.3 && gap < 4.0))
+            })
+    })
+}
+
+/// Whether a vehicle is in the junction or approaching it on the major road, so that a
+/// minor-road vehicle must wait.
+fn priority_conflict(i: usize, node: Node, major: usize, snaps: &[Snap]) -> bool {
+    snaps.iter().enumerate().any(|(j, o)| {
+        j != i
+            && o.junction.is_some_and(|(n, d, _, gap, inside)| {
+                n == node
+                    && (inside
+                        || (d.axis() == major && o.v > 1.0 && gap < 5.0 * o.v + 5.0 && gap < 80.0))
             })
     })
 }
@@ -355,20 +424,28 @@ pub(crate) fn simulate(movers: &mut [Mover], ctx: &SimContext, steps: usize) {
         let t = step as f64 * DT;
         let snaps = snapshot(movers);
         let mut leaders: Vec<Option<Leader>> = (0..movers.len())
-            .map(|i| if movers[i].constant_velocity { None } else { find_leader(i, movers, &snaps) })
+            .map(|i| {
+                if movers[i].constant_velocity {
+                    None
+                } else {
+                    find_leader(i, movers, &snaps)
+                }
+            })
             .collect();
         // Two agents each in the other's corridor are already touching: the one deeper in
         // (smaller gap) drives on so they cannot deadlock.
         for i in 0..leaders.len() {
-            if let Some(li) = leaders[i] {
-                if let Some(lj) = leaders[li.index] {
-                    if lj.index == i && li.gap <= lj.gap {
-                        leaders[i] = None;
-                    }
-                }
+            if let Some(li) = leaders[i]
+                && let Some(lj) = leaders[li.index]
+                && lj.index == i
+                && li.gap <= lj.gap
+            {
+                leaders[i] = None;
             }
         }
-        let accels: Vec<f64> = (0..movers.len()).map(|i| accel(i, movers, &snaps, leaders[i], ctx, t)).collect();
+        let accels: Vec<f64> = (0..movers.len())
+            .map(|i| accel(i, movers, &snaps, leaders[i], ctx, t))
+            .collect();
         for (m, a) in movers.iter_mut().zip(accels) {
             advance(m, a);
         }
@@ -377,7 +454,12 @@ pub(crate) fn simulate(movers: &mut [Mover], ctx: &SimContext, steps: usize) {
 
 fn record(m: &mut Mover) {
     let (x, y, yaw) = m.path.at(m.s, m.cursor);
-    m.states.push(State { x, y, yaw, speed: m.v });
+    m.states.push(State {
+        x,
+        y,
+        yaw,
+        speed: m.v,
+    });
 }
 
 fn advance(m: &mut Mover, a: f64) {
@@ -389,11 +471,14 @@ fn advance(m: &mut Mover, a: f64) {
         m.v = v_new;
         // Never run off the end of the path.
         m.s = m.s.min(m.path.len());
-        if let Some(stop) = &mut m.stop {
-            if !stop.done && m.v < 0.3 && stop.s - (m.s + m.center_ahead + m.length / 2.0) < 2.5 {
-                stop.waited += DT;
-                stop.done = stop.waited >= stop.duration;
-            }
+        let front = m.s + m.center_ahead + m.length / 2.0;
+        if let Some(stop) = &mut m.stop
+            && !stop.done
+            && m.v < 0.3
+            && stop.s - front < 2.5
+        {
+            stop.waited += DT;
+            stop.done = stop.waited >= stop.duration;
         }
     }
     m.cursor = m.path.locate(m.s, m.cursor);
@@ -401,7 +486,14 @@ fn advance(m: &mut Mover, a: f64) {
 }
 
 /// The acceleration of mover `i` for the next step.
-fn accel(i: usize, movers: &mut [Mover], snaps: &[Snap], leader: Option<Leader>, ctx: &SimContext, t: f64) -> f64 {
+fn accel(
+    i: usize,
+    movers: &mut [Mover],
+    snaps: &[Snap],
+    leader: Option<Leader>,
+    ctx: &SimContext,
+    t: f64,
+) -> f64 {
     if movers[i].constant_velocity {
         return 0.0;
     }
@@ -416,10 +508,11 @@ fn accel(i: usize, movers: &mut [Mover], snaps: &[Snap], leader: Option<Leader>,
         a = a.min(idm_accel(&idm, v, v_des, Some((s_obs - front, 0.0, s0))));
     };
     obstacle(m.path.len() - 0.5, 1.0);
-    if let Some(stop) = m.stop {
-        if !stop.done && stop.s - front > -1.0 {
-            obstacle(stop.s, 0.3);
-        }
+    if let Some(stop) = m.stop
+        && !stop.done
+        && stop.s - front > -1.0
+    {
+        obstacle(stop.s, 0.3);
     }
     let Some((k, j)) = m.upcoming_junction() else {
         return a.clamp(-MAX_BRAKE, idm.a);
@@ -441,14 +534,28 @@ fn accel(i: usize, movers: &mut [Mover], snaps: &[Snap], leader: Option<Leader>,
     let gap = j.stop_s - front;
     let past_stop = gap < 0.0;
     let mut committed = movers[i].committed == Some(k) || past_stop;
-    let green = ctx.signals.green(j.node, j.approach.axis(), t);
     let mut must_stop = false;
-    if !green && !committed {
-        let b_stop = idm.b.max(3.5);
-        if gap >= v * v / (2.0 * b_stop) - 0.5 {
-            must_stop = true;
-        } else {
-            committed = true;
+    match ctx.control.at(j.node) {
+        NodeControl::Signal { .. } => {
+            let green = ctx.control.green(j.node, j.approach.axis(), t);
+            if !green && !committed {
+                let b_stop = idm.b.max(3.5);
+                if gap >= v * v / (2.0 * b_stop) - 0.5 {
+                    must_stop = true;
+                } else {
+                    committed = true;
+                }
+            }
+        }
+        NodeControl::Priority { major } => {
+            if j.approach.axis() != major && !committed {
+                // Minor road: a full stop at the line, then go when the major road is clear.
+                if movers[i].halted != Some(k) && v < 0.3 && gap < 1.5 {
+                    movers[i].halted = Some(k);
+                }
+                must_stop =
+                    movers[i].halted != Some(k) || priority_conflict(i, j.node, major, snaps);
+            }
         }
     }
     if committed {
@@ -458,7 +565,11 @@ fn accel(i: usize, movers: &mut [Mover], snaps: &[Snap], leader: Option<Leader>,
     if must_stop && gap < 150.0 {
         obstacle(j.stop_s, 0.8);
     }
-    if !must_stop && j.turn == Turn::Left && j.yield_s - m.front() > -0.3 && oncoming_conflict(i, j.node, j.approach, snaps) {
+    if !must_stop
+        && j.turn == Turn::Left
+        && j.yield_s - m.front() > -0.3
+        && oncoming_conflict(i, j.node, j.approach, snaps)
+    {
         obstacle(j.yield_s, 0.3);
     }
     a.clamp(-MAX_BRAKE, idm.a)
@@ -481,12 +592,13 @@ pub(crate) fn settle_initial_speeds(movers: &mut [Mover], ctx: &SimContext) {
         if let Some(l) = leader {
             v = v.min(((l.gap - m.idm.s0) / m.idm.t).max(0.0));
         }
-        if let Some((_, j)) = m.upcoming_junction() {
-            if m.role.is_vehicle() && !ctx.signals.green(j.node, j.approach.axis(), 0.0) {
-                let gap = j.stop_s - m.front();
-                if gap > 0.0 {
-                    v = v.min((2.0 * m.idm.b * (gap - 1.0).max(0.0)).sqrt());
-                }
+        if let Some((_, j)) = m.upcoming_junction()
+            && m.role.is_vehicle()
+            && !ctx.control.green(j.node, j.approach.axis(), 0.0)
+        {
+            let gap = j.stop_s - m.front();
+            if gap > 0.0 {
+                v = v.min((2.0 * m.idm.b * (gap - 1.0).max(0.0)).sqrt());
             }
         }
         movers[i].v = v.max(0.0);
