@@ -90,7 +90,8 @@ pub struct WorldConfig {
     /// Fraction of walking pedestrians that cross a road (at the next intersection) during the
     /// segment.
     pub pedestrian_crossing_fraction: f64,
-    /// Probability that a car or cyclist turns at an intersection (when its lane allows).
+    /// Probability that a car or cyclist turns at an intersection (cars change lanes to turn;
+    /// cyclists keep to the kerb and only turn right).
     pub turn_probability: f64,
     /// Probability that a car or cyclist makes one unscheduled stop (1-6 s) in the segment.
     pub stop_probability: f64,
@@ -104,10 +105,12 @@ pub struct WorldConfig {
     pub ego_max_accel_mps2: f64,
     /// The ego's comfortable deceleration (harder only to avoid a collision).
     pub ego_comfort_decel_mps2: f64,
-    /// Probability that the ego turns at an intersection after its first one.
+    /// Probability that the ego turns (left or right, changing lanes first if needed) at an
+    /// intersection after its first one.
     pub ego_turn_probability: f64,
-    /// The ego turns at its first intersection (reached within a few seconds, on green), so
-    /// every segment has a turn with a real yaw rate.
+    /// The ego starts in the kerb-side lane 15-45 m before an intersection where its road has
+    /// priority, and turns right there, so every segment has a turn with a real yaw rate in
+    /// its first seconds.
     pub ego_first_turn: bool,
     /// Probability that the ego makes one unscheduled stop (1.5-5 s) after its first turn.
     pub ego_stop_probability: f64,
@@ -167,8 +170,9 @@ impl Default for WorldConfig {
     }
 }
 
-/// Largest number of agents of one kind (keeps generation time and memory bounded).
-const MAX_COUNT: u32 = 2000;
+/// Largest number of agents of one kind: the traffic simulation compares every pair of agents
+/// at every 10 ms step, so its cost grows with the square of the count.
+const MAX_COUNT: u32 = 300;
 /// Longest segment the generator simulates, seconds (trajectories are kept in memory at 100 Hz).
 pub(crate) const MAX_DURATION_S: f64 = 600.0;
 

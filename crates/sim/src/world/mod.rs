@@ -6,13 +6,13 @@
 //! How it is built:
 //! 1. A road grid with random block sizes ([`CityGround`] is its ground surface).
 //! 2. The ego starts near the origin, 15-45 m before an intersection where (by default) it
-//!    turns on a green light; later it turns at random, stops for signals, leaders, crossing
-//!    pedestrians and once at random.
+//!    turns right, with priority over the crossing road; later it changes lanes and turns at
+//!    random, and stops for signals, leaders, crossing pedestrians and once at random.
 //! 3. Cars, cyclists and walking pedestrians spawn on lanes and sidewalks within
 //!    `spawn_radius_m` of the ego's planned route, in both directions; standing pedestrians
 //!    on the sidewalks.
 //! 4. Everyone moves together in a 10 ms step traffic simulation (IDM car following,
-//!    signals, yielding). An agent whose box would ever overlap another's or the ego's is
+//!    signals or priority intersections, yielding; see `traffic.rs`). An agent whose box would ever overlap another's or the ego's is
 //!    dropped, so the truth never shows a collision.
 //! 5. Buildings, poles, trees, signals and parked cars are placed within `clutter_radius_m` of
 //!    where the ego actually drove.
@@ -153,16 +153,11 @@ pub fn generate(
         });
     }
     let steps = (duration_s / DT - 1e-9).ceil().max(1.0) as usize;
-    let fastest = config
-        .ego_max_speed_mps
-        .max(config.car_speed_max_mps)
-        .max(config.cyclist_speed_max_mps);
-    let extent = fastest * duration_s
-        + config.spawn_radius_m
-        + config.clutter_radius_m
-        + 2.0 * config.block_size_max_m
-        + 300.0;
-    let grid = Grid::generate(config, extent, &mut rng_for(seed, stream::LAYOUT));
+    let grid = Grid::generate(
+        config,
+        grid_extent(config, duration_s),
+        &mut rng_for(seed, stream::LAYOUT),
+    );
 
     let mut control = Control {
         signal_fraction: config.signal_fraction,
@@ -180,16 +175,18 @@ pub fn generate(
     let ahead = 0.45 * config.ego_max_speed_mps * duration_s + 30.0;
     let route = spawn::route_samples(&ego, ahead);
     let ego_rect = {
+        // Keep spawns well clear behind the ego and ahead of it up to its first intersection,
+        // so no leader can hold it up before its first turn.
+        let behind = ego.s + ego.center_ahead - ego.length / 2.0 - 12.0;
+        let first_junction = ego.path.pieces.get(1).map_or(0.0, |p| p.s0 + 8.0);
+        let ahead = (ego.s + ego.center_ahead + ego.length / 2.0 + 12.0).max(first_junction);
+        // The ego starts on a straight road: extrapolate along its heading.
         let (x, y, yaw) = ego.path.at(ego.s, 0);
-        let c = [
-            x + ego.center_ahead * yaw.cos(),
-            y + ego.center_ahead * yaw.sin(),
-        ];
-        // Keep spawns well clear ahead of and behind the ego.
+        let mid = (behind + ahead) / 2.0 - ego.s;
         Rect {
-            c,
+            c: [x + mid * yaw.cos(), y + mid * yaw.sin()],
             yaw,
-            hl: ego.length / 2.0 + 12.0,
+            hl: (ahead - behind) / 2.0,
             hw: ego.width / 2.0 + 0.3,
         }
     };
@@ -320,6 +317,20 @@ pub fn generate(
         objects,
         ego: ego_traj,
     })
+}
+
+/// Half the side of the square the road grid covers: as far as anyone can drive in the segment,
+/// plus the spawn and clutter radii and a margin, so no route runs off the grid.
+fn grid_extent(config: &WorldConfig, duration_s: f64) -> f64 {
+    let fastest = config
+        .ego_max_speed_mps
+        .max(config.car_speed_max_mps)
+        .max(config.cyclist_speed_max_mps);
+    fastest * duration_s
+        + config.spawn_radius_m
+        + config.clutter_radius_m
+        + 2.0 * config.block_size_max_m
+        + 300.0
 }
 
 fn agent_object(body: bodies::Body, class: Class, motion: Motion, track_id: Option<u64>) -> Object {

@@ -13,24 +13,81 @@ pub(crate) fn mix(mut x: u64) -> u64 {
 /// A hash of an integer cell and a salt as a float in `[0, 1)`.
 #[inline]
 pub(crate) fn hash_unit(i: i64, j: i64, salt: u64) -> f64 {
-    let h = mix((i as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7) ^ mix((j as u64) ^ salt));
+    // One finaliser round over a linear combination: plenty for texture noise, and cheap
+    // enough to call several times per pixel.
+    let h = mix((i as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7)
+        ^ (j as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
+        ^ salt);
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
-/// Smooth value noise in `[0, 1)`: hashed values on a `scale`-metre lattice, blended with a
-/// smoothstep so there are no visible cell edges.
+/// `x` modulo `p` in `[0, p)` (`p > 0`), without the slow `fmod` behind `f64::rem_euclid`.
 #[inline]
-pub(crate) fn value(x: f64, y: f64, scale: f64, salt: u64) -> f64 {
-    let (fx, fy) = (x / scale, y / scale);
-    let (ix, iy) = (fx.floor(), fy.floor());
-    let (tx, ty) = (fx - ix, fy - iy);
-    let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
-    let (i, j) = (ix as i64, iy as i64);
-    let a = hash_unit(i, j, salt);
-    let b = hash_unit(i + 1, j, salt);
-    let c = hash_unit(i, j + 1, salt);
-    let d = hash_unit(i + 1, j + 1, salt);
-    let top = a + (b - a) * sx;
-    let bottom = c + (d - c) * sx;
-    top + (bottom - top) * sy
+pub(crate) fn wrap_mod(x: f64, p: f64) -> f64 {
+    x - ffloor(x / p) as f64 * p
+}
+
+/// `floor` as an integer, by truncation: a single instruction on every x86-64, where
+/// `f64::floor` may be a library call (it needs SSE4.1). Saturates far outside the i64 range.
+#[inline]
+pub(crate) fn ffloor(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
+}
+
+/// Side of the tiling noise table (a power of two).
+const TEX: usize = 256;
+
+/// A tiling table of random bytes, for fast lattice noise: the lookups the ground shader makes
+/// per pixel cost a few loads instead of several hash rounds. Distinct `layer`s read the table
+/// at distinct shifts, so they are uncorrelated over the tile (256 cells, e.g. 1.3 km at 5 m).
+#[derive(Clone)]
+pub(crate) struct Texture {
+    /// A fixed-size array, so the masked indices need no bounds checks.
+    table: Box<[u8; TEX * TEX]>,
+}
+
+impl Texture {
+    pub(crate) fn new(salt: u64) -> Self {
+        let mut table = Box::new([0u8; TEX * TEX]);
+        for (k, v) in table.iter_mut().enumerate() {
+            *v = (mix(salt ^ (k as u64).wrapping_mul(0x9E37_79B9)) >> 56) as u8;
+        }
+        Self { table }
+    }
+
+    #[inline]
+    fn at(&self, i: i64, j: i64, layer: i64) -> f32 {
+        let m = TEX - 1;
+        let (i, j) = ((i + layer * 97) as usize & m, (j + layer * 61) as usize & m);
+        self.table[j * TEX + i] as f32 * (1.0 / 255.0)
+    }
+
+    /// Value of lattice cell `(floor(x * inv_scale), floor(y * inv_scale))`, in `[0, 1]`.
+    #[inline]
+    pub(crate) fn cell(&self, x: f64, y: f64, inv_scale: f64, layer: i64) -> f32 {
+        self.at(ffloor(x * inv_scale), ffloor(y * inv_scale), layer)
+    }
+
+    /// Smooth value noise in `[0, 1]` on a `1 / inv_scale`-metre lattice.
+    #[inline]
+    pub(crate) fn value(&self, x: f64, y: f64, inv_scale: f64, layer: i64) -> f32 {
+        let (fx, fy) = (x * inv_scale, y * inv_scale);
+        let (i, j) = (ffloor(fx), ffloor(fy));
+        let (tx, ty) = ((fx - i as f64) as f32, (fy - j as f64) as f32);
+        let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
+        let a = self.at(i, j, layer);
+        let b = self.at(i + 1, j, layer);
+        let c = self.at(i, j + 1, layer);
+        let d = self.at(i + 1, j + 1, layer);
+        let top = a + (b - a) * sx;
+        let bottom = c + (d - c) * sx;
+        top + (bottom - top) * sy
+    }
+}
+
+impl std::fmt::Debug for Texture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Texture({TEX}x{TEX})")
+    }
 }

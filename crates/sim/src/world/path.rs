@@ -231,6 +231,8 @@ pub(crate) struct RouteStart {
     pub lane: Option<usize>,
     /// A sidewalk path: its wait point at crossings is at the kerb, not a stop line.
     pub walker: bool,
+    /// May change lanes on the way to turn where its lane does not allow it.
+    pub lane_changes: bool,
 }
 
 /// A route along the grid from `start`, going on through intersections chosen by
@@ -245,35 +247,53 @@ pub(crate) fn build_route(
     let RouteStart {
         node: start,
         dir,
-        offset: o,
-        lane,
+        offset: mut o,
+        mut lane,
         walker,
+        lane_changes,
     } = start;
     let mut path = Path { pieces: Vec::new() };
     let (mut node, mut d) = (start, dir);
     let reach = grid.reach();
+    let mut first_edge = true;
     while let (Some(len), Some(next)) = (grid.edge_len(node, d), grid.neighbour(node, d)) {
-        path.push(
-            Geom::Line {
-                start: grid.edge_point(node, d, 0.0, o),
-                dir: d.vec(),
-            },
-            len,
-            None,
-        );
+        // Decide the turn at the end of this road first: a lane change on the way may be
+        // needed (never on the first road, where the agent was placed on its lane).
+        let can_change =
+            lane_changes && !first_edge && lane.is_some() && len >= LANE_CHANGE_MIN + 15.0;
+        let options = allowed_turns(grid, next, d, if can_change { None } else { lane });
+        let turn = if options.is_empty() {
+            None
+        } else {
+            let t = choose(next, d, &options);
+            Some(if options.contains(&t) { t } else { options[0] })
+        };
+        let target = match (lane, turn) {
+            (Some(_), Some(Turn::Left)) if can_change => Some(0),
+            (Some(_), Some(Turn::Right)) if can_change => Some(grid.lanes - 1),
+            _ => lane,
+        };
+        match (lane, target) {
+            (Some(from), Some(to)) if from != to => {
+                let o_to = grid.lane_offset(to);
+                push_lane_change(&mut path, grid, node, d, o, o_to, len);
+                o = o_to;
+            }
+            _ => path.push(
+                Geom::Line {
+                    start: grid.edge_point(node, d, 0.0, o),
+                    dir: d.vec(),
+                },
+                len,
+                None,
+            ),
+        }
+        lane = target;
+        first_edge = false;
+        let Some(turn) = turn else { break };
         if path.len() >= min_len {
             break;
         }
-        let options = allowed_turns(grid, next, d, lane);
-        if options.is_empty() {
-            break;
-        }
-        let turn = choose(next, d, &options);
-        let turn = if options.contains(&turn) {
-            turn
-        } else {
-            options[0]
-        };
         let c = grid.node_pos(next);
         let (v, r) = (d.vec(), d.right());
         let entry = [
@@ -343,6 +363,74 @@ pub(crate) fn build_route(
     path
 }
 
+/// Shortest straight length over which a lane change is made.
+const LANE_CHANGE_MIN: f64 = 20.0;
+/// Straight run after leaving an intersection before a lane change begins.
+const LANE_CHANGE_LEAD: f64 = 4.0;
+
+/// An arc of `radius` turning by `angle` (`sign` +1 left, -1 right) from `p` at `heading`:
+/// the geometry, its end point.
+fn arc_from(p: [f64; 2], heading: f64, radius: f64, sign: f64, angle: f64) -> (Geom, [f64; 2]) {
+    let (sh, ch) = heading.sin_cos();
+    let center = [p[0] - sign * radius * sh, p[1] + sign * radius * ch];
+    let angle0 = heading - sign * FRAC_PI_2;
+    let a1 = angle0 + sign * angle;
+    let end = [center[0] + radius * a1.cos(), center[1] + radius * a1.sin()];
+    (
+        Geom::Arc {
+            center,
+            radius,
+            angle0,
+            sign,
+        },
+        end,
+    )
+}
+
+/// The straight road leaving `node` in `d` (length `len`), changing from lateral offset
+/// `o_from` to `o_to` on the way: a short straight, an S-curve of two equal arcs (exact arc
+/// length, gentle yaw rate), and the rest straight on the new lane.
+fn push_lane_change(
+    path: &mut Path,
+    grid: &Grid,
+    node: Node,
+    d: Dir,
+    o_from: f64,
+    o_to: f64,
+    len: f64,
+) {
+    let change = (len - LANE_CHANGE_LEAD - 12.0).clamp(LANE_CHANGE_MIN, 40.0);
+    let shift = o_to - o_from;
+    // Two arcs turning by theta and back: lateral 2R(1 - cos theta), along 2R sin theta.
+    let theta = 2.0 * (shift.abs() / change).atan();
+    let radius = change / (2.0 * theta.sin());
+    let arc_len = radius * theta;
+    let sign = if shift > 0.0 { -1.0 } else { 1.0 }; // positive offsets are to the right
+    path.push(
+        Geom::Line {
+            start: grid.edge_point(node, d, 0.0, o_from),
+            dir: d.vec(),
+        },
+        LANE_CHANGE_LEAD,
+        None,
+    );
+    let heading = d.yaw();
+    let p0 = grid.edge_point(node, d, LANE_CHANGE_LEAD, o_from);
+    let (g1, p1) = arc_from(p0, heading, radius, sign, theta);
+    path.push(g1, arc_len, None);
+    let (g2, _) = arc_from(p1, heading + sign * theta, radius, -sign, theta);
+    path.push(g2, arc_len, None);
+    let done = LANE_CHANGE_LEAD + change;
+    path.push(
+        Geom::Line {
+            start: grid.edge_point(node, d, done, o_to),
+            dir: d.vec(),
+        },
+        len - done,
+        None,
+    );
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -377,6 +465,7 @@ mod tests {
                     offset: o,
                     lane: None,
                     walker: false,
+                    lane_changes: false,
                 },
                 400.0,
                 |_, _, _| {
@@ -403,6 +492,59 @@ mod tests {
                         && pr.lateral < 1e-9
                         && wrap(pr.heading - h).abs() < 1e-9
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn lane_changes_are_smooth_and_end_on_the_new_lane() {
+        let g = grid();
+        let start = Node { i: 3, j: 3 };
+        let turns = [
+            Turn::Right,
+            Turn::Left,
+            Turn::Left,
+            Turn::Right,
+            Turn::Straight,
+        ];
+        let mut n = 0;
+        let start = RouteStart {
+            node: start,
+            dir: Dir::E,
+            offset: g.lane_offset(1),
+            lane: Some(1),
+            walker: false,
+            lane_changes: true,
+        };
+        let path = build_route(&g, start, 600.0, |_, _, _| {
+            n += 1;
+            turns[(n - 1) % turns.len()]
+        });
+        let mut changes = 0;
+        for w in path.pieces.windows(2) {
+            let (a, b) = (&w[0], &w[1]);
+            let e = a.at(a.s0 + a.len);
+            let s = b.at(b.s0);
+            assert!((e.0 - s.0).hypot(e.1 - s.1) < 1e-9, "gap {e:?} {s:?}");
+            assert!(wrap(e.2 - s.2).abs() < 1e-9, "kink {e:?} {s:?}");
+            changes += (a.junction.is_none() && a.radius().is_finite()) as usize;
+        }
+        // Right from lane 1, then a left needs lane 0: one change (two arcs); the next left
+        // stays; the right after needs lane 1 again.
+        assert!(changes >= 4, "lane-change arcs: {changes}");
+        // Every turn is taken from the lane that allows it.
+        for p in &path.pieces {
+            if let Some(j) = p.junction {
+                let (x, y, _) = p.at(p.s0);
+                let c = g.node_pos(j.node);
+                let (v, r) = (j.approach.vec(), j.approach.right());
+                let lateral = (x - c[0]) * r[0] + (y - c[1]) * r[1];
+                let _ = v;
+                match j.turn {
+                    Turn::Left => assert!((lateral - g.lane_offset(0)).abs() < 1e-9),
+                    Turn::Right => assert!((lateral - g.lane_offset(1)).abs() < 1e-9),
+                    Turn::Straight => {}
+                }
             }
         }
     }

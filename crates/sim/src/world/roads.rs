@@ -239,8 +239,9 @@ impl Grid {
         self.half_road + b
     }
 
-    /// Index of the line nearest to `v` in a sorted list, and the signed offset from it.
-    #[inline]
+    /// Signed offset of `v` from the nearest line of a sorted list (binary search; the
+    /// reference for [`CityGround`]'s constant-time index).
+    #[cfg(test)]
     fn nearest(lines: &[f64], v: f64) -> f64 {
         let k = lines.partition_point(|&l| l < v);
         let hi = if k < lines.len() {
@@ -257,7 +258,7 @@ impl Grid {
     }
 
     /// Signed offsets of `(x, y)` from the nearest road of each axis: `(x - X_near, y - Y_near)`.
-    #[inline]
+    #[cfg(test)]
     pub fn offsets(&self, x: f64, y: f64) -> (f64, f64) {
         (Grid::nearest(&self.xs, x), Grid::nearest(&self.ys, y))
     }
@@ -296,7 +297,7 @@ impl Grid {
         let (a, b) = (du - h, dv - h);
         let rc = self.corner_r;
         let kerb = if a < rc && b < rc {
-            rc - (rc - a).hypot(rc - b)
+            rc - ((rc - a) * (rc - a) + (rc - b) * (rc - b)).sqrt()
         } else {
             a.min(b)
         };
@@ -353,7 +354,58 @@ impl Zone {
 #[derive(Debug, Clone)]
 pub struct CityGround {
     grid: Grid,
-    salt: u64,
+    texture: noise::Texture,
+    xs: LineIndex,
+    ys: LineIndex,
+}
+
+/// Constant-time nearest-line lookup: the sorted line positions bucketed finer than their
+/// spacing, each bucket remembering the first line at or after its start.
+#[derive(Debug, Clone)]
+struct LineIndex {
+    lines: Vec<f64>,
+    origin: f64,
+    inv_bucket: f64,
+    first: Vec<u32>,
+}
+
+impl LineIndex {
+    fn new(lines: &[f64]) -> Self {
+        let lines = lines.to_vec();
+        let (lo, hi) = (lines[0], lines[lines.len() - 1]);
+        let min_gap = lines
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .fold(f64::INFINITY, f64::min);
+        // Buckets no wider than half the closest spacing hold at most one line each.
+        let bucket = (min_gap / 2.0).clamp(1.0, 100.0);
+        let n = (((hi - lo) / bucket).ceil() as usize + 1).min(1 << 20);
+        let first = (0..n)
+            .map(|b| lines.partition_point(|&l| l < lo + b as f64 * bucket) as u32)
+            .collect();
+        LineIndex {
+            lines,
+            origin: lo,
+            inv_bucket: 1.0 / bucket,
+            first,
+        }
+    }
+
+    /// Signed offset of `v` from the nearest line.
+    #[inline]
+    fn offset(&self, v: f64) -> f64 {
+        let b = ((v - self.origin) * self.inv_bucket).max(0.0) as usize;
+        let k = self.first[b.min(self.first.len() - 1)] as usize;
+        let n = self.lines.len();
+        let mut best = f64::INFINITY;
+        for idx in k.saturating_sub(1)..(k + 2).min(n) {
+            let d = v - self.lines[idx];
+            if d.abs() < best.abs() {
+                best = d;
+            }
+        }
+        best
+    }
 }
 
 /// Dash pattern of centre and lane lines: 3 m painted every 9 m.
@@ -363,8 +415,20 @@ const LINE_HALF: f64 = 0.075;
 const STOP_LINE_WIDTH: f64 = 0.4;
 
 impl CityGround {
+    /// Signed offsets from the nearest road of each axis (constant time).
+    #[inline]
+    pub(crate) fn offsets(&self, x: f64, y: f64) -> (f64, f64) {
+        (self.xs.offset(x), self.ys.offset(y))
+    }
+
     pub(crate) fn new(grid: Grid, salt: u64) -> Self {
-        Self { grid, salt }
+        let (xs, ys) = (LineIndex::new(&grid.xs), LineIndex::new(&grid.ys));
+        Self {
+            grid,
+            texture: noise::Texture::new(salt),
+            xs,
+            ys,
+        }
     }
 
     /// Whether a point on the road at (`lateral`, `from_node`, `along`) is painted.
@@ -390,7 +454,7 @@ impl CityGround {
             return from_node > cw_lo + 0.25
                 && from_node < cw_hi - 0.25
                 && dl < h - 0.3
-                && ((lateral + h) * 2.0).floor().rem_euclid(2.0) < 1.0;
+                && noise::ffloor((lateral + h) * 2.0) & 1 == 0;
         }
         let travel = g.lanes as f64 * g.lane_w;
         let stop_far = g.stop_line_dist();
@@ -405,7 +469,7 @@ impl CityGround {
             };
             return from_node >= stop_far - STOP_LINE_WIDTH && approaching && dl <= travel;
         }
-        let dashed = along.rem_euclid(DASH_PERIOD) < DASH_LEN;
+        let dashed = noise::wrap_mod(along, DASH_PERIOD) < DASH_LEN;
         if dl < LINE_HALF {
             return dashed;
         }
@@ -436,9 +500,9 @@ fn shade(base: [f32; 3], delta: f32) -> [u8; 3] {
 impl GroundMap for CityGround {
     fn surface(&self, x: f64, y: f64) -> (Material, [u8; 3]) {
         let g = &self.grid;
-        let (u, v) = g.offsets(x, y);
+        let (u, v) = self.offsets(x, y);
         let zone = g.zone_from_offsets(u, v);
-        let salt = self.salt;
+        let tex = &self.texture;
         match zone {
             Zone::Junction | Zone::CornerRoad | Zone::Road { .. } => {
                 if let Zone::Road {
@@ -451,7 +515,7 @@ impl GroundMap for CityGround {
                     let along = if axis == 1 { y } else { x };
                     if self.marking(lateral, from_node, along_sign, axis, along) {
                         // Worn paint: a little of the asphalt shows through in places.
-                        let wear = noise::value(x, y, 0.7, salt ^ 0x11) as f32;
+                        let wear = tex.value(x, y, 1.0 / 0.7, 1);
                         return (
                             Material::LaneMarking,
                             shade([226.0, 226.0, 218.0], -28.0 * wear * wear),
@@ -459,9 +523,8 @@ impl GroundMap for CityGround {
                     }
                 }
                 // Large-scale tone, repair patches on a 6 m cell grid, fine grain.
-                let tone = noise::value(x, y, 5.0, salt) as f32 - 0.5;
-                let (cx, cy) = ((x / 6.0).floor() as i64, (y / 6.0).floor() as i64);
-                let patch = noise::hash_unit(cx, cy, salt ^ 0x22);
+                let tone = tex.value(x, y, 1.0 / 5.0, 2) - 0.5;
+                let patch = tex.cell(x, y, 1.0 / 6.0, 3);
                 let patch_delta = if patch < 0.06 {
                     -9.0
                 } else if patch > 0.97 {
@@ -469,11 +532,7 @@ impl GroundMap for CityGround {
                 } else {
                     0.0
                 };
-                let grain = noise::hash_unit(
-                    (x * 4.0).floor() as i64,
-                    (y * 4.0).floor() as i64,
-                    salt ^ 0x33,
-                ) as f32;
+                let grain = tex.cell(x, y, 4.0, 4);
                 let d = 14.0 * tone + patch_delta + 5.0 * (grain - 0.5);
                 (Material::Asphalt, shade([66.0, 66.0, 69.0], d))
             }
@@ -483,19 +542,15 @@ impl GroundMap for CityGround {
                 }
                 // Slab joints every 1.5 m in both directions.
                 let (a, b) = (u.abs(), v.abs());
-                let joint = (a.rem_euclid(1.5) < 0.04) || (b.rem_euclid(1.5) < 0.04);
-                let tone = noise::value(x, y, 3.0, salt ^ 0x44) as f32 - 0.5;
+                let joint = (noise::wrap_mod(a, 1.5) < 0.04) || (noise::wrap_mod(b, 1.5) < 0.04);
+                let tone = tex.value(x, y, 1.0 / 3.0, 5) - 0.5;
                 let d = 12.0 * tone - if joint { 22.0 } else { 0.0 };
                 (Material::Concrete, shade([168.0, 166.0, 158.0], d))
             }
             Zone::Lot => {
-                let tone = noise::value(x, y, 4.0, salt ^ 0x55) as f32 - 0.5;
-                let dry = noise::value(x, y, 13.0, salt ^ 0x66) as f32;
-                let grain = noise::hash_unit(
-                    (x * 3.0).floor() as i64,
-                    (y * 3.0).floor() as i64,
-                    salt ^ 0x77,
-                ) as f32;
+                let tone = tex.value(x, y, 1.0 / 4.0, 6) - 0.5;
+                let dry = tex.value(x, y, 1.0 / 13.0, 7);
+                let grain = tex.cell(x, y, 3.0, 8);
                 let g0 = 100.0 + 30.0 * tone + 6.0 * (grain - 0.5);
                 let r0 = 58.0 + 40.0 * dry * dry + 5.0 * tone;
                 let c = [
@@ -505,6 +560,27 @@ impl GroundMap for CityGround {
                 ];
                 (Material::Grass, c)
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn line_index_matches_binary_search() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let grid = Grid::generate(&WorldConfig::default(), 700.0, &mut rng);
+        let index = LineIndex::new(&grid.xs);
+        for k in 0..100_000 {
+            let x = -1500.0 + k as f64 * 0.0317;
+            assert_eq!(
+                index.offset(x).abs(),
+                Grid::nearest(&grid.xs, x).abs(),
+                "x = {x}"
+            );
         }
     }
 }

@@ -3,7 +3,7 @@
 //! directions, ahead and behind), never overlapping each other or the ego.
 
 use super::bodies::{self, Body};
-use super::path::{Path, Piece, RouteStart, build_route};
+use super::path::{Geom, Path, Piece, RouteStart, build_route};
 use super::roads::{Dir, Grid, Node, Turn};
 use super::traffic::{Control, Idm, Mover, NodeControl, Role, StopEvent};
 use super::{Kinematics, Rect, WorldConfig};
@@ -74,7 +74,12 @@ fn random_stop(
         .pieces
         .iter()
         .filter(|pc| {
-            pc.junction.is_none() && pc.s0 + pc.len > after.max(s + 8.0) && pc.s0 < s + reach
+            // Straight road only: not in an intersection, not in a lane change.
+            matches!(pc.geom, Geom::Line { .. })
+                && pc.junction.is_none()
+                && pc.len >= 8.0
+                && pc.s0 + pc.len > after.max(s + 8.0)
+                && pc.s0 < s + reach
         })
         .collect();
     if pieces.is_empty() {
@@ -92,7 +97,8 @@ fn random_stop(
 }
 
 /// The ego: on the road leading into the intersection nearest the origin, 15-45 m before its
-/// stop line, turning there (if `ego_first_turn`) on a green light that starts at t0.
+/// stop line, turning right there (if `ego_first_turn`, from the kerb-side lane, with priority
+/// over the crossing road).
 pub(crate) fn ego(
     config: &WorldConfig,
     grid: &Grid,
@@ -110,22 +116,14 @@ pub(crate) fn ego(
     }
     let a = grid.neighbour(b, d.opposite()).unwrap_or(b);
     let n = grid.lanes;
-    let lane = if config.ego_first_turn && n > 1 {
-        if rng.random_bool(0.5) { 0 } else { n - 1 }
+    // A first right turn from the kerb-side lane: it needs no gap in oncoming traffic, so it
+    // reliably happens within the first seconds.
+    let lane = if config.ego_first_turn {
+        n - 1
     } else {
         rng.random_range(0..n)
     };
-    let first = if n == 1 {
-        if rng.random_bool(0.5) {
-            Turn::Left
-        } else {
-            Turn::Right
-        }
-    } else if lane == 0 {
-        Turn::Left
-    } else {
-        Turn::Right
-    };
+    let first = Turn::Right;
     let length = config.ego_length_m;
     let center_ahead = length / 2.0 - config.ego_rear_overhang_m;
     let edge_len = grid.edge_len(a, d).unwrap_or(50.0);
@@ -142,6 +140,7 @@ pub(crate) fn ego(
         offset: grid.lane_offset(lane),
         lane: Some(lane),
         walker: false,
+        lane_changes: true,
     };
     let path = build_route(
         grid,
@@ -157,13 +156,11 @@ pub(crate) fn ego(
         },
     );
     if forced {
-        // Green from the start, or priority for the ego's road where there are no signals.
-        let c = if config.signal_fraction > 0.0 {
-            control.green_signal(d.axis(), 1.0)
-        } else {
-            NodeControl::Priority { major: d.axis() }
-        };
-        control.overrides.push((b, c));
+        // No signal there: the ego's road has priority, so nothing but a crossing pedestrian
+        // can hold the turn up.
+        control
+            .overrides
+            .push((b, NodeControl::Priority { major: d.axis() }));
     }
     // The unscheduled stop comes after the first intersection, so it cannot delay the turn.
     let after_first = path
@@ -171,11 +168,13 @@ pub(crate) fn ego(
         .iter()
         .find(|p| p.junction.is_some())
         .map_or(0.0, |p| p.s0 + p.len + 5.0);
+    // Within the distance the ego typically covers in the segment.
+    let reach = (0.35 * v_max * duration).max(after_first - s + 40.0);
     let stop = random_stop(
         rng,
         &path,
         s,
-        v_max * duration * 0.7,
+        reach,
         after_first,
         config.ego_stop_probability,
         (1.5, 5.0),
@@ -362,7 +361,7 @@ impl<'a> Spawner<'a> {
         let (l, w) = (body.size.x, body.size.y);
         for _ in 0..60 {
             let (n, d, len) = self.pick_edge(rng)?;
-            if len < l + 6.0 {
+            if len < l + 6.5 {
                 continue;
             }
             let s = rng.random_range(l / 2.0 + 3.0..len - l / 2.0 - 3.0);
@@ -397,6 +396,7 @@ impl<'a> Spawner<'a> {
                             offset: o,
                             lane: Some(lane),
                             walker: false,
+                            lane_changes: role == Role::Car,
                         },
                         min_len,
                         |node, approach, opts| {
@@ -423,7 +423,7 @@ impl<'a> Spawner<'a> {
                     rng,
                     &path,
                     s_path,
-                    v0 * self.duration * 0.7,
+                    v0 * self.duration * 0.4,
                     0.0,
                     cfg.stop_probability,
                     (1.0, 6.0),
@@ -517,6 +517,7 @@ impl<'a> Spawner<'a> {
                         offset: o,
                         lane: None,
                         walker: true,
+                        lane_changes: false,
                     },
                     s + v0 * self.duration + 60.0,
                     |_, _, opts| {

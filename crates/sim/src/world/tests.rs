@@ -1,7 +1,7 @@
 //! Tests of the world generator against known answers: determinism, speed limits, kinematic
 //! consistency, where agents drive and walk, no overlaps, constant-velocity mode, config errors.
 
-use super::roads::Grid;
+use super::roads::{Grid, Zone};
 use super::*;
 use crate::scene::{Material, Motion, State};
 use stalefusion_geom::{Class, Nanos};
@@ -259,10 +259,8 @@ fn ego_turns_stops_and_stays_on_the_road() {
 #[test]
 fn agents_stay_on_their_surfaces() {
     let w = default_world();
-    let cfg = WorldConfig::default();
     let grid = test_grid(w);
     for (o, class, traj) in moving(w) {
-        let mut crossed = false;
         for (k, s) in traj.states.iter().enumerate().step_by(5) {
             match class {
                 Class::Car | Class::Cyc => {
@@ -280,19 +278,21 @@ fn agents_stay_on_their_surfaces() {
                 Class::Ped => {
                     let (m, _) = w.ground.surface(s.x, s.y);
                     if m != Material::Concrete {
-                        // Crossing the road: allowed once it is on the road; it must be back
-                        // on a sidewalk by the end or still crossing.
-                        crossed = true;
-                        assert!(
-                            grid.zone(s.x, s.y).is_road(),
-                            "ped {:?} step {k} on {m:?}",
-                            o.track_id
-                        );
+                        // Off the sidewalk only to cross a road, on its crosswalk (next to
+                        // the intersection, where the kerb is rounded).
+                        let z = grid.zone(s.x, s.y);
+                        let on_crosswalk = match z {
+                            Zone::CornerRoad => true,
+                            Zone::Road { from_node, .. } => (grid.half_road
+                                ..=grid.half_road + grid.sidewalk_w)
+                                .contains(&from_node),
+                            _ => false,
+                        };
+                        assert!(on_crosswalk, "ped {:?} step {k} on {m:?} {z:?}", o.track_id);
                     }
                 }
             }
         }
-        let _ = crossed;
     }
     // Some pedestrians do cross.
     let crossing = moving(w)
@@ -301,23 +301,17 @@ fn agents_stay_on_their_surfaces() {
         })
         .count();
     assert!(crossing >= 1, "no pedestrian crossed a road");
-    let _ = cfg;
 }
 
 /// The grid behind a generated world's ground (re-generated from the same stream).
 fn test_grid(_w: &World) -> Grid {
     // The default world uses seed 7 and the default config.
     let cfg = WorldConfig::default();
-    let fastest = cfg
-        .ego_max_speed_mps
-        .max(cfg.car_speed_max_mps)
-        .max(cfg.cyclist_speed_max_mps);
-    let extent = fastest * DURATION
-        + cfg.spawn_radius_m
-        + cfg.clutter_radius_m
-        + 2.0 * cfg.block_size_max_m
-        + 300.0;
-    Grid::generate(&cfg, extent, &mut rng_for(7, stream::LAYOUT))
+    Grid::generate(
+        &cfg,
+        grid_extent(&cfg, DURATION),
+        &mut rng_for(7, stream::LAYOUT),
+    )
 }
 
 #[test]
@@ -411,6 +405,26 @@ fn traffic_has_stops_and_turns() {
         .count();
     assert!(stopped >= 2, "stopped cars {stopped} of {}", cars.len());
     assert!(turned >= 2, "turning cars {turned} of {}", cars.len());
+}
+
+#[test]
+fn no_vehicle_is_stuck() {
+    // Stops are for signals (at most ~19 s of red), queues, priority and random stops: nobody
+    // waits the whole segment (a deadlock would).
+    let w = default_world();
+    for (o, c, t) in moving(w).filter(|(_, c, _)| *c != Class::Ped) {
+        let (mut run, mut longest) = (0usize, 0usize);
+        for s in &t.states {
+            run = if s.speed < 0.1 { run + 1 } else { 0 };
+            longest = longest.max(run);
+        }
+        assert!(
+            longest < 2000,
+            "{c} {:?} stopped for {} s",
+            o.track_id,
+            longest as f64 * 0.01
+        );
+    }
 }
 
 #[test]
@@ -592,26 +606,35 @@ fn ground_has_the_road_cross_section() {
 }
 
 #[test]
-fn ground_lookup_is_fast_enough() {
-    // Not a timed assertion: a sanity bound generous enough for slow debug machines.
+fn ground_lookup_covers_every_surface_and_is_cheap() {
+    // Not a timed assertion (machines differ): the time per lookup is printed; a lookup is two
+    // bucket reads, a few compares and table reads, no allocation (~40 ns in release on a
+    // 2020s x86 core).
     let w = default_world();
     let start = std::time::Instant::now();
-    let mut acc = 0u64;
-    let n = 200_000;
-    for k in 0..n {
-        let (x, y) = (
-            (k % 997) as f64 * 0.31 - 150.0,
-            (k / 997) as f64 * 0.29 - 30.0,
-        );
-        acc += w.ground.surface(x, y).1[1] as u64;
+    let mut seen = [0usize; 4];
+    let n = 600;
+    for i in 0..n {
+        for j in 0..n {
+            let (x, y) = (i as f64 * 0.5 - 150.0, j as f64 * 0.5 - 150.0);
+            let k = match w.ground.surface(x, y).0 {
+                Material::Asphalt => 0,
+                Material::LaneMarking => 1,
+                Material::Concrete => 2,
+                Material::Grass => 3,
+                other => panic!("unexpected ground material {other:?}"),
+            };
+            seen[k] += 1;
+        }
     }
-    let per_call = start.elapsed().as_secs_f64() / n as f64;
-    assert!(acc > 0);
-    assert!(
-        per_call < 2e-6,
-        "{:.0} ns per ground lookup",
-        per_call * 1e9
-    );
+    let per_call = start.elapsed().as_secs_f64() / (n * n) as f64;
+    println!("{:.1} ns per ground lookup", per_call * 1e9);
+    assert!(seen.iter().all(|&c| c > 100), "{seen:?}");
+    // Roads take a fair share of a city grid, markings a small part of the road.
+    let total = (n * n) as f64;
+    let road = (seen[0] + seen[1]) as f64 / total;
+    assert!((0.15..0.6).contains(&road), "road fraction {road}");
+    assert!((seen[1] as f64) < 0.2 * (seen[0] + seen[1]) as f64);
 }
 
 /// Prints one world's agents (`... world::tests::detail -- --ignored --nocapture`).
@@ -630,7 +653,16 @@ fn detail() {
             .join(" ")
     };
     let (a, b) = (w.ego.states[0], *w.ego.states.last().unwrap());
-    println!("ego ({:6.1},{:6.1},{:4.2})->({:6.1},{:6.1},{:4.2}) {}", a.x, a.y, a.yaw, b.x, b.y, b.yaw, line(&w.ego));
+    println!(
+        "ego ({:6.1},{:6.1},{:4.2})->({:6.1},{:6.1},{:4.2}) {}",
+        a.x,
+        a.y,
+        a.yaw,
+        b.x,
+        b.y,
+        b.yaw,
+        line(&w.ego)
+    );
     for (o, c, t) in moving(&w) {
         let s = t.states[0];
         let e = t.states.last().unwrap();
@@ -651,7 +683,7 @@ fn detail() {
 #[ignore]
 fn stats() {
     let cfg = WorldConfig::default();
-    for seed in 0..12 {
+    for seed in 0..24 {
         let start = std::time::Instant::now();
         let w = generate(&cfg, seed, 0, 22.0).unwrap();
         let el = start.elapsed();
@@ -660,8 +692,12 @@ fn stats() {
         let vmax = ego.states.iter().map(|s| s.speed).fold(0.0, f64::max);
         let stopped = ego.states.iter().filter(|s| s.speed < 0.1).count() as f64 * 0.01;
         let rate = (1..ego.states.len() - 1)
-            .map(|k| ego.yaw_rate_at(time_of(ego, k)).abs())
+            .map(|k| ego.yaw_rate_at(time_of(ego, k)))
             .fold(0.0, f64::max);
+        let right = (1..ego.states.len() - 1)
+            .map(|k| -ego.yaw_rate_at(time_of(ego, k)))
+            .fold(0.0, f64::max);
+        let rate = format!("+{rate:.2}/-{right:.2}");
         let first_turn = (1..ego.states.len() - 1)
             .find(|&k| ego.yaw_rate_at(time_of(ego, k)).abs() > 0.1)
             .map(|k| k as f64 * 0.01);
@@ -681,7 +717,7 @@ fn stats() {
             v.iter().sum::<f64>() / v.len().max(1) as f64
         };
         println!(
-            "seed {seed}: {:.0} ms, objects {}, cars {} cyc {} ped {} | ego vmax {vmax:.1} stopped {stopped:.1}s yaw rate {rate:.2} first turn {first_turn:?} dist {dist:.0} end ({:.0},{:.0}) | car mean speed {car_mean:.1}",
+            "seed {seed}: {:.0} ms, objects {}, cars {} cyc {} ped {} | ego vmax {vmax:.1} stopped {stopped:.1}s yaw rate {rate} first turn {first_turn:?} dist {dist:.0} end ({:.0},{:.0}) | car mean speed {car_mean:.1}",
             el.as_secs_f64() * 1e3,
             w.objects.len(),
             count(Class::Car),
@@ -690,49 +726,6 @@ fn stats() {
             last.x,
             last.y,
         );
-    }
-}
-
-#[test]
-#[ignore]
-fn debug_node() {
-    let cfg = WorldConfig::default();
-    let seed = 1;
-    let fastest = cfg
-        .ego_max_speed_mps
-        .max(cfg.car_speed_max_mps)
-        .max(cfg.cyclist_speed_max_mps);
-    let extent = fastest * DURATION
-        + cfg.spawn_radius_m
-        + cfg.clutter_radius_m
-        + 2.0 * cfg.block_size_max_m
-        + 300.0;
-    let g = Grid::generate(&cfg, extent, &mut rng_for(seed, stream::LAYOUT));
-    println!(
-        "xs {:?}",
-        g.xs.iter().map(|x| x.round()).collect::<Vec<_>>()
-    );
-    println!(
-        "ys {:?}",
-        g.ys.iter().map(|x| x.round()).collect::<Vec<_>>()
-    );
-    let c = Control {
-        signal_fraction: 0.5,
-        cycle: 40.0,
-        salt: noise::mix(seed ^ stream::SIGNALS),
-        overrides: vec![],
-    };
-    for i in 0..g.xs.len() {
-        for j in 0..g.ys.len() {
-            let n = roads::Node { i, j };
-            let p = g.node_pos(n);
-            if p[0].abs() < 100.0 && p[1].abs() < 250.0 {
-                let greens: String = (0..22)
-                    .map(|t| if c.green(n, 1, t as f64) { 'G' } else { '.' })
-                    .collect();
-                println!("node ({:.0},{:.0}) {:?} NS:{greens}", p[0], p[1], c.at(n));
-            }
-        }
     }
 }
 
@@ -841,7 +834,11 @@ fn stress() {
         if k % 2 == 1 {
             cfg.lanes_per_direction = rng.random_range(1..=4);
             cfg.lane_width_m = rng.random_range(2.8..4.0);
-            cfg.parking_lane_width_m = if rng.random_bool(0.3) { 0.0 } else { rng.random_range(2.0..3.0) };
+            cfg.parking_lane_width_m = if rng.random_bool(0.3) {
+                0.0
+            } else {
+                rng.random_range(2.0..3.0)
+            };
             cfg.sidewalk_width_m = rng.random_range(1.5..5.0);
             cfg.corner_radius_m = cfg.sidewalk_width_m / 2.0 + rng.random_range(1.0..8.0);
             let min_block = 2.0 * (cfg.half_road() + cfg.corner_radius_m) + 20.0;
@@ -864,10 +861,15 @@ fn stress() {
         let w = generate(&cfg, k, 0, dur).unwrap_or_else(|e| panic!("{k}: {e}"));
         let ms = start.elapsed().as_secs_f64() * 1e3;
         let moving_n = moving(&w).count();
-        let asked = cfg.moving_cars + cfg.cyclists + (cfg.pedestrians as f64 * (1.0 - cfg.pedestrian_standing_fraction)).round() as u32;
+        let asked = cfg.moving_cars
+            + cfg.cyclists
+            + (cfg.pedestrians as f64 * (1.0 - cfg.pedestrian_standing_fraction)).round() as u32;
         for (i, s) in w.ego.states.iter().enumerate() {
             let (m, _) = w.ground.surface(s.x, s.y);
-            assert!(matches!(m, Material::Asphalt | Material::LaneMarking), "{k}: ego off road at {i}: {m:?}");
+            assert!(
+                matches!(m, Material::Asphalt | Material::LaneMarking),
+                "{k}: ego off road at {i}: {m:?}"
+            );
             assert!(s.speed <= cfg.ego_max_speed_mps + 1e-9);
         }
         let ego = ego_rect(&cfg, &w, 0);
@@ -875,16 +877,84 @@ fn stress() {
         let rects: Vec<Rect> = agents.iter().map(|o| footprint(o, 0)).collect();
         for (i, r) in rects.iter().enumerate() {
             assert!(!r.overlaps(&ego), "{k}: agent overlaps ego");
-            assert!(!(0..i).any(|j| r.overlaps(&rects[j])), "{k}: agents overlap");
+            assert!(
+                !(0..i).any(|j| r.overlaps(&rects[j])),
+                "{k}: agents overlap"
+            );
         }
         let n20 = 2001.min(w.ego.states.len());
-        let rate = (1..n20 - 1).map(|i| w.ego.yaw_rate_at(time_of(&w.ego, i)).abs()).fold(0.0, f64::max);
+        let rate = (1..n20 - 1)
+            .map(|i| w.ego.yaw_rate_at(time_of(&w.ego, i)).abs())
+            .fold(0.0, f64::max);
         if k % 2 == 0 {
             worst_turn = worst_turn.min(rate);
         }
-        let dist: f64 = w.ego.states.windows(2).map(|p| (p[1].x - p[0].x).hypot(p[1].y - p[0].y)).sum();
-        println!("{k:3}: {ms:5.0} ms, {moving_n:3}/{asked:3} moving, {} objects, ego {dist:4.0} m, max yaw rate {rate:.2}", w.objects.len());
+        let dist: f64 = w
+            .ego
+            .states
+            .windows(2)
+            .map(|p| (p[1].x - p[0].x).hypot(p[1].y - p[0].y))
+            .sum();
+        println!(
+            "{k:3}: {ms:5.0} ms, {moving_n:3}/{asked:3} moving, {} objects, ego {dist:4.0} m, max yaw rate {rate:.2}",
+            w.objects.len()
+        );
     }
     println!("worst default max yaw rate {worst_turn:.2}");
     assert!(worst_turn > 0.2);
+}
+
+#[test]
+#[ignore]
+fn ground_profile() {
+    let w = default_world();
+    let g = test_grid(w);
+    let ground = CityGround::new(g.clone(), 5);
+    let n = 2_000_000;
+    let pts: Vec<(f64, f64)> = (0..n)
+        .map(|k| {
+            (
+                (k % 997) as f64 * 0.31 - 150.0,
+                (k / 997) as f64 * 0.0029 - 30.0,
+            )
+        })
+        .collect();
+    let t = std::time::Instant::now();
+    let mut acc = 0.0;
+    for &(x, y) in &pts {
+        let (u, v) = g.offsets(x, y);
+        acc += u + v;
+    }
+    println!(
+        "offsets {:.1} ns {acc}",
+        t.elapsed().as_secs_f64() / n as f64 * 1e9
+    );
+    let t = std::time::Instant::now();
+    let mut acc = 0.0;
+    for &(x, y) in &pts {
+        let (u, v) = ground.offsets(x, y);
+        acc += u + v;
+    }
+    println!(
+        "indexed offsets {:.1} ns {acc}",
+        t.elapsed().as_secs_f64() / n as f64 * 1e9
+    );
+    let t = std::time::Instant::now();
+    let mut acc = 0usize;
+    for &(x, y) in &pts {
+        acc += g.zone(x, y).is_road() as usize;
+    }
+    println!(
+        "zone {:.1} ns {acc}",
+        t.elapsed().as_secs_f64() / n as f64 * 1e9
+    );
+    let t = std::time::Instant::now();
+    let mut acc = 0u64;
+    for &(x, y) in &pts {
+        acc += crate::scene::GroundMap::surface(&ground, x, y).1[1] as u64;
+    }
+    println!(
+        "surface {:.1} ns {acc}",
+        t.elapsed().as_secs_f64() / n as f64 * 1e9
+    );
 }

@@ -193,14 +193,6 @@ impl Control {
             NodeControl::Priority { .. } => true,
         }
     }
-
-    /// A signal on which `axis` turned green `lead_s` seconds before `t = 0`.
-    pub fn green_signal(&self, axis: usize, lead_s: f64) -> NodeControl {
-        let start = if axis == 0 { 0.0 } else { self.cycle / 2.0 };
-        NodeControl::Signal {
-            offset: (lead_s - start).rem_euclid(self.cycle),
-        }
-    }
 }
 
 /// Everything the simulation needs besides the movers.
