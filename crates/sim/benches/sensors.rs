@@ -5,6 +5,8 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use stalefusion_geom::Nanos;
+use stalefusion_sim::scene::World;
 use stalefusion_sim::sensors::demo::{demo_time, demo_world};
 use stalefusion_sim::sensors::{
     default_rig, encode_jpeg, render_frame, render_image, simulate_scan, simulate_sweep,
@@ -82,42 +84,40 @@ fn sensors(c: &mut Criterion) {
         .measurement_time(Duration::from_secs(8))
         .warm_up_time(Duration::from_millis(500));
     g.bench_function("one_simulated_second", |b| {
-        b.iter(|| {
-            let t0 = t - 500_000_000;
-            let mut bytes = 0usize;
-            for l in &lidars {
-                let period = l.period_ns();
-                for k in 1..=l.rate_hz.round() as u64 {
-                    bytes += simulate_sweep(&world, l, &l.mount.pose(), t0 + k * period, &mut rng)
-                        .points
-                        .len();
-                }
-            }
-            for c in &cameras {
-                for k in 1..=10u64 {
-                    let f = render_frame(
-                        &world,
-                        c,
-                        &c.mount.camera_pose(),
-                        t0 + k * 100_000_000,
-                        &mut rng,
-                    );
-                    bytes += f.frame.jpeg.len();
-                }
-            }
-            for r in &radars {
-                let period = (1e9 / r.rate_hz) as u64;
-                let n = r.rate_hz.floor() as u64;
-                for k in 0..n {
-                    bytes += simulate_scan(&world, r, &r.mount.pose(), t0 + k * period, &mut rng)
-                        .points
-                        .len();
-                }
-            }
-            bytes
-        })
+        b.iter(|| one_second(&world, t, &mut rng))
     });
     g.finish();
+}
+
+/// Every sweep, frame (JPEG included) and scan the default rig produces in the second
+/// `[t - 0.5 s, t + 0.5 s]`, on this thread. Returns a checksum so nothing is optimized away.
+fn one_second(world: &World, t: Nanos, rng: &mut ChaCha8Rng) -> usize {
+    let (lidars, cameras, radars) = default_rig();
+    let t0 = t - 500_000_000;
+    let mut n = 0usize;
+    for l in &lidars {
+        let period = l.period_ns();
+        for k in 1..=l.rate_hz.round() as u64 {
+            n += simulate_sweep(world, l, &l.mount.pose(), t0 + k * period, rng)
+                .points
+                .len();
+        }
+    }
+    for c in &cameras {
+        for k in 1..=10u64 {
+            let f = render_frame(world, c, &c.mount.camera_pose(), t0 + k * 100_000_000, rng);
+            n += f.frame.jpeg.len();
+        }
+    }
+    for r in &radars {
+        let period = (1e9 / r.rate_hz) as u64;
+        for k in 0..r.rate_hz.floor() as u64 {
+            n += simulate_scan(world, r, &r.mount.pose(), t0 + k * period, rng)
+                .points
+                .len();
+        }
+    }
+    n
 }
 
 /// The same one-second rig workload on the procedural world generator's default world (the
@@ -169,6 +169,9 @@ fn generated_world(c: &mut Criterion) {
     });
     g.bench_function("radar_scan_front", |b| {
         b.iter(|| simulate_scan(&world, radar, &radar.mount.pose(), black_box(t), &mut rng))
+    });
+    g.bench_function("one_simulated_second", |b| {
+        b.iter(|| one_second(&world, t, &mut rng))
     });
     g.finish();
 }

@@ -95,6 +95,9 @@ impl SimConfig {
                 return Err(format!("rig.{kind}: sensor name {name:?} is used twice"));
             }
         }
+        crate::sensors::validate_rig(&self.rig.lidars, &self.rig.cameras, &self.rig.radars)
+            .map_err(|e| format!("rig: {e}"))?;
+        self.world.validate().map_err(|e| e.to_string())?;
         self.latency.validate()?;
         Ok(())
     }

@@ -2,7 +2,9 @@
 //! LiDARs, rolling-shutter cameras, radars) with a latency model, writing one stalefusion log
 //! (`.mcap`) per segment. Depends on `geom` and `logs` only.
 
+pub mod config;
 pub mod latency;
 pub mod scene;
+pub mod segment;
 pub mod sensors;
 pub mod world;

@@ -443,7 +443,7 @@ impl World {
                 });
             }
         }
-        let mut test = |i: usize, best: &mut Option<Hit>| {
+        let test = |i: usize, best: &mut Option<Hit>| {
             let limit = best.map_or(max_distance, |h| h.distance);
             if let Some(mut h) = self.objects[i].raycast(origin, dir, t, limit) {
                 h.object = Some(i);

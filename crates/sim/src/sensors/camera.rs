@@ -52,7 +52,7 @@ pub struct CameraConfig {
     pub band_rows: u32,
     /// Farthest surface drawn; beyond, the horizon haze, metres.
     pub max_distance_m: f64,
-    /// Distance at which fog covers 63 % of a surface's colour, metres.
+    /// Distance at which fog covers half of a surface's colour, metres.
     pub fog_distance_m: f64,
 }
 
@@ -451,7 +451,8 @@ fn shade(
     // Fog, sensor noise and quantization of one pixel.
     let finish = |rgb: &mut [u8], i: usize, mut color: [f32; 3], dist: f64| {
         if dist > 0.0 {
-            let f = 1.0 - (-(dist / fog_dist) as f32).exp();
+            // Fog fraction d / (d + fog distance): half at the fog distance, one division.
+            let f = (dist / (dist + fog_dist)) as f32;
             for c in 0..3 {
                 color[c] += (HORIZON[c] - color[c]) * f;
             }
@@ -464,8 +465,8 @@ fn shade(
             let u1 = ((hsh >> (c * 20)) & 0x3FF) as f32 / 1024.0;
             let u2 = ((hsh >> (c * 20 + 10)) & 0x3FF) as f32 / 1024.0;
             let n = (u1 + u2 - 1.0) * 2.449 * sigma;
-            // Rounds (the cast truncates and saturates).
-            out[c] = (v + n + 0.5).clamp(0.0, 255.0) as u8;
+            // Rounds: the cast truncates, saturates to 0..=255 and maps NaN to 0.
+            out[c] = (v + n + 0.5) as u8;
         }
     };
 
@@ -864,6 +865,61 @@ mod tests {
     }
 
     use stalefusion_geom::{planar_pose, secs};
+
+    /// The flat test ground, counting its queries.
+    struct Counting(std::sync::Arc<std::sync::atomic::AtomicUsize>);
+    impl crate::scene::GroundMap for Counting {
+        fn surface(&self, x: f64, y: f64) -> (Material, [u8; 3]) {
+            self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            crate::scene::GroundMap::surface(&Flat, x, y)
+        }
+    }
+
+    #[test]
+    fn ground_is_sampled_sparsely_but_keeps_material_edges() {
+        // The test ground is asphalt with a bright retro-reflective strip at x in [20, 22].
+        let counter = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let mut w = world(vec![], still());
+        w.ground = Box::new(Counting(counter.clone()));
+        let cfg = CameraConfig {
+            noise: 0.0,
+            ..CameraConfig::default()
+        };
+        let mount = cfg.mount.camera_pose();
+        let img = render_image(&w, &cfg, &mount, 100_000_000, &mut rng());
+        let model = cfg.model();
+        let (mut ground, mut checked) = (0, 0);
+        for row in 0..192u32 {
+            for col in 0..384u32 {
+                let d = mount.rotation * model.ray(col as f64 + 0.5, row as f64 + 0.5);
+                if d.z >= -1e-6 {
+                    continue;
+                }
+                ground += 1;
+                let x = (mount.translation.vector + d * (-mount.translation.z / d.z)).x;
+                let lum = img
+                    .rgb
+                    .get_pixel(col, row)
+                    .0
+                    .iter()
+                    .map(|&c| c as u32)
+                    .sum::<u32>()
+                    / 3;
+                if (20.2..21.8).contains(&x) {
+                    assert!(lum > 180, "strip pixel ({col}, {row}) at x = {x}: {lum}");
+                    checked += 1;
+                } else if !(19.8..22.2).contains(&x) && x < 60.0 {
+                    assert!(lum < 130, "asphalt pixel ({col}, {row}) at x = {x}: {lum}");
+                }
+            }
+        }
+        assert!(checked > 300, "{checked}");
+        let calls = counter.load(std::sync::atomic::Ordering::Relaxed);
+        assert!(
+            calls * 10 < ground * 4,
+            "{calls} ground-map calls for {ground} ground pixels"
+        );
+    }
 
     #[test]
     fn texture_detail_halves_in_powers_of_two() {

@@ -334,13 +334,11 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
         }
     }
     // Track ids for the agents, in order.
-    let mut next_id = 1;
-    for obj in objects
+    let agents = objects
         .iter_mut()
-        .filter(|o| matches!(o.kind, ObjectKind::Agent(_)))
-    {
-        obj.track_id = Some(next_id);
-        next_id += 1;
+        .filter(|o| matches!(o.kind, ObjectKind::Agent(_)));
+    for (id, obj) in (1..).zip(agents) {
+        obj.track_id = Some(id);
     }
     World {
         ground: Box::new(DemoGround),

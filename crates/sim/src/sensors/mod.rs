@@ -9,6 +9,15 @@
 //! [`Mount`]. LiDAR and radar points are expressed in that body frame at their own capture
 //! instant (no motion compensation). Cameras use the OpenCV frame (x right, y down, z forward),
 //! [`Mount::camera_pose`].
+//!
+//! Entry points: [`simulate_sweep`], [`render_frame`] (or [`render_image`] + [`encode_jpeg`]),
+//! [`simulate_scan`]; the `*_with_truth` variants also return which object produced each
+//! point. [`default_rig`] is the paper-like rig, [`validate_rig`] checks a rig. [`demo`] is a
+//! fixed street scene for benchmarks and quick looks, independent of the world generator.
+//!
+//! Speed (one core, release, demo street of ~200 objects; `cargo bench -p stalefusion-sim
+//! --bench sensors`): a 32x1024 LiDAR sweep ~5 ms, a 384x192 camera frame ~5 ms to render plus
+//! ~2 ms JPEG, a radar scan 0.1-0.4 ms; one simulated second of the default rig ~0.5 s.
 
 pub mod camera;
 pub mod demo;
@@ -56,6 +65,10 @@ pub enum SensorConfigError {
 /// Where a sensor sits on the vehicle: the `ego <- sensor body` transform as a translation and
 /// roll/pitch/yaw (applied yaw, then pitch, then roll about the body axes, i.e.
 /// `R = Rz(yaw) * Ry(pitch) * Rx(roll)`).
+///
+/// In a config file, fields left out of a sensor's `[mount]` table take the values of
+/// `Mount::default()` (the roof LiDAR's spot: x 1.3, y 0, z 1.9, level), not those of that
+/// sensor type's default mount; leaving out the whole table keeps the sensor's default mount.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Mount {
@@ -862,6 +875,13 @@ mod tests {
                 .points
                 .is_empty()
         );
+        let bad = RadarConfig {
+            hfov_deg: f64::NAN,
+            vfov_deg: f64::INFINITY,
+            snr_offset_db: f64::NAN,
+            ..RadarConfig::default()
+        };
+        simulate_scan(&w, &bad, &bad.mount.pose(), 0, &mut rng);
         let bad = CameraConfig {
             width: 0,
             height: 0,

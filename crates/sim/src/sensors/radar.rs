@@ -227,8 +227,17 @@ pub fn simulate_scan_with_truth(
     if cfg.max_points == 0 || max_range.is_nan() || max_range <= min_range {
         return (scan, Vec::new());
     }
-    let half_h = (cfg.hfov_deg.to_radians() / 2.0).clamp(0.0, std::f64::consts::PI);
-    let half_v = (cfg.vfov_deg.to_radians() / 2.0).clamp(0.0, std::f64::consts::FRAC_PI_2);
+    // Half fields of view; a non-finite config value sees nothing rather than panicking.
+    let half = |deg: f64, max: f64| {
+        let h = deg.to_radians() / 2.0;
+        if h.is_finite() {
+            h.clamp(0.0, max)
+        } else {
+            0.0
+        }
+    };
+    let half_h = half(cfg.hfov_deg, std::f64::consts::PI);
+    let half_v = half(cfg.vfov_deg, std::f64::consts::FRAC_PI_2);
     let world_from_sensor = world.ego_pose(t_r) * ego_from_radar;
     let sensor_from_world = world_from_sensor.inverse();
     let origin = Point3::from(world_from_sensor.translation.vector);

@@ -1,0 +1,185 @@
+//! Training targets: ground-truth boxes moved to the camera time `T_C` with a constant-velocity
+//! model, expressed in the camera frame, projected to 2D boxes, and marked ignore by the
+//! documented rule ([`crate::IgnoreRule`], crate docs "Ignore rule").
+
+use nalgebra::{Matrix3, Vector3};
+use stalefusion_geom::{Box2, Box3, CameraModel, Class, secs_between};
+use stalefusion_logs::types::LabelSet;
+
+use crate::config::IgnoreRule;
+use crate::points::{CameraAtTc, PointSet};
+
+/// One ground-truth object of a sample, at `T_C` in the camera frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Target {
+    /// Class (its index is the class id).
+    pub class: Class,
+    /// Track id of the object in its log.
+    pub track_id: u64,
+    /// The projected 3D box's hull clipped to the image, pixels.
+    pub box2: Box2,
+    /// The 3D box in the camera frame at `T_C`; `velocity` is the object's world-frame
+    /// velocity (over ground) expressed in camera axes, m/s.
+    pub box3: Box3,
+    /// KITTI `rotation_y` of `box3`, radians.
+    pub rotation_y: f64,
+    /// LiDAR + radar points of the sample inside the box (see the ignore rule).
+    pub visible_points: usize,
+    /// Fraction of the unclipped 2D box area inside the image.
+    pub visible_fraction: f64,
+    /// Neither a positive nor a negative for the loss.
+    pub ignore: bool,
+}
+
+impl Target {
+    /// The class index (0 = Car, 1 = Cyc, 2 = Ped).
+    pub fn class_index(&self) -> usize {
+        self.class.index()
+    }
+
+    /// `[x1, y1, x2, y2]`, pixels.
+    pub fn box2_array(&self) -> [f32; 4] {
+        let b = &self.box2;
+        [b.x1 as f32, b.y1 as f32, b.x2 as f32, b.y2 as f32]
+    }
+
+    /// `[x, y, z, l, w, h, rotation_y, vx, vy, vz]` in the camera frame (m, rad, m/s).
+    pub fn box3_array(&self) -> [f32; 10] {
+        let b = &self.box3;
+        [
+            b.center.x as f32,
+            b.center.y as f32,
+            b.center.z as f32,
+            b.size.x as f32,
+            b.size.y as f32,
+            b.size.z as f32,
+            self.rotation_y as f32,
+            b.velocity.x as f32,
+            b.velocity.y as f32,
+            b.velocity.z as f32,
+        ]
+    }
+}
+
+/// The projected hull of a camera-frame box without clipping to the image, pixels.
+fn unclipped_hull(b: &Box3, model: &CameraModel) -> Option<Box2> {
+    // `project_to_image` clips to [0, W] x [0, H]; on a virtual image with a margin of PAD
+    // pixels on every side (same focal lengths, shifted principal point) the clip is a no-op
+    // for any hull within PAD of the real image, which is shifted back afterwards.
+    const PAD: f64 = 1e6;
+    let big = CameraModel {
+        width: model.width.saturating_add(2_000_000),
+        height: model.height.saturating_add(2_000_000),
+        cx: model.cx + PAD,
+        cy: model.cy + PAD,
+        ..*model
+    };
+    let h = b.project_to_image(&big)?;
+    Some(Box2::new(h.x1 - PAD, h.y1 - PAD, h.x2 - PAD, h.y2 - PAD))
+}
+
+/// A box prepared for point counting: points at `T_i` are tested against the box where the
+/// object was at `T_i`, `center - v dt`.
+struct Counter {
+    center: Vector3<f64>,
+    velocity: Vector3<f64>,
+    local_from_frame: Matrix3<f64>,
+    half: Vector3<f64>,
+    radius2: f64,
+}
+
+impl Counter {
+    fn new(b: &Box3, margin: f64) -> Self {
+        let half = b.size / 2.0 + Vector3::repeat(margin);
+        Self {
+            center: b.center.coords,
+            velocity: b.velocity,
+            local_from_frame: *b.rotation.inverse().to_rotation_matrix().matrix(),
+            half,
+            radius2: half.norm_squared(),
+        }
+    }
+
+    fn count(&self, set: &PointSet) -> usize {
+        let f = set.num_features();
+        let mut n = 0;
+        for (i, q) in set.features.chunks_exact(f.max(1)).enumerate() {
+            let dt = set.dt.get(i).copied().unwrap_or(0.0) as f64;
+            let c = self.center - self.velocity * dt;
+            let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - c;
+            if d.norm_squared() > self.radius2 {
+                continue;
+            }
+            let l = self.local_from_frame * d;
+            if l.x.abs() <= self.half.x && l.y.abs() <= self.half.y && l.z.abs() <= self.half.z {
+                n += 1;
+            }
+        }
+        n
+    }
+}
+
+/// The targets of a sample: every labelled object moved from the label time to `T_C`
+/// (constant velocity, world frame), into the camera frame, with its clipped 2D box; objects
+/// whose box misses the image are dropped, the others are marked ignore by `rule`, counting
+/// the evidence in `points` (LiDAR and radar of the sample).
+pub fn targets_at(
+    labels: &LabelSet,
+    cam: &CameraAtTc,
+    rule: &IgnoreRule,
+    points: &[&PointSet],
+) -> Vec<Target> {
+    let dt = secs_between(cam.t_c, labels.t);
+    let mut out = Vec::new();
+    for l in &labels.objects {
+        let box3 = l.box3.advanced(dt).transformed(&cam.camera_from_world);
+        let Some(box2) = box3.project_to_image(&cam.model) else {
+            continue;
+        };
+        let full = unclipped_hull(&box3, &cam.model).map_or(0.0, |h| h.area());
+        let visible_fraction = if full > 0.0 {
+            (box2.area() / full).min(1.0)
+        } else {
+            0.0
+        };
+        let counter = Counter::new(&box3, rule.box_margin_m);
+        let visible_points = points.iter().map(|s| counter.count(s)).sum();
+        let ignore = box2.width() < rule.min_box_px
+            || box2.height() < rule.min_box_px
+            || visible_points < rule.min_points
+            || visible_fraction < rule.min_visible_fraction;
+        out.push(Target {
+            class: l.class,
+            track_id: l.track_id,
+            box2,
+            rotation_y: box3.rotation_y(),
+            box3,
+            visible_points,
+            visible_fraction,
+            ignore,
+        });
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Point3, UnitQuaternion};
+
+    #[test]
+    fn unclipped_hull_extends_past_the_image() {
+        let model = CameraModel::from_fov(100, 50, std::f64::consts::FRAC_PI_2, 0.0, 0.0);
+        let b = Box3 {
+            center: Point3::new(10.0, 0.0, 10.0),
+            size: Vector3::new(2.0, 2.0, 2.0),
+            rotation: UnitQuaternion::identity(),
+            velocity: Vector3::zeros(),
+        };
+        let clipped = b.project_to_image(&model).unwrap();
+        let full = unclipped_hull(&b, &model).unwrap();
+        assert!(full.x2 > 100.0 && (clipped.x2 - 100.0).abs() < 1e-9);
+        assert!((full.x1 - clipped.x1).abs() < 1e-6);
+        assert!((full.y1 - clipped.y1).abs() < 1e-6);
+    }
+}
