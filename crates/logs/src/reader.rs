@@ -948,6 +948,22 @@ impl LogReader {
         t.entries.get(best as usize).copied()
     }
 
+    /// Like [`LogReader::latest_arrived`], among the messages captured no later than
+    /// `capture_bound`: the newest capture `<= capture_bound` that had arrived by `log_time`.
+    /// An on-vehicle assembler working cycle by cycle uses it to take cycle `k`'s data if it
+    /// has arrived and an older one (stale) if not, never the next cycle's.
+    pub fn latest_arrived_captured_by(
+        &self,
+        topic: &str,
+        log_time: Nanos,
+        capture_bound: Nanos,
+    ) -> Option<IndexEntry> {
+        let e = self.topic_index(topic);
+        let end = e.partition_point(|x| x.publish_time <= capture_bound);
+        // Entries are in capture order; the first arrived one walking back is the newest.
+        e[..end].iter().rev().find(|x| x.log_time <= log_time).copied()
+    }
+
     // -----------------------------------------------------------------------------------------
     // Payloads
 

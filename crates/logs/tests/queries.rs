@@ -169,6 +169,15 @@ fn latest_arrived_ignores_messages_not_yet_arrived() {
         .map(|e| (e.publish_time - T0) / MS)
         .collect();
     assert_eq!(caps, [100, 200, 300]);
+    // Cycle-bounded: at 400 ms, cycle 250 ms has only the 100 ms sweep (200 ms not arrived).
+    let bounded = |log_ms: u64, bound_ms: u64| {
+        r.latest_arrived_captured_by(&topic, T0 + log_ms * MS, T0 + bound_ms * MS)
+            .map(|e| (e.publish_time - T0) / MS)
+    };
+    assert_eq!(bounded(400, 250), Some(100));
+    assert_eq!(bounded(450, 250), Some(200));
+    assert_eq!(bounded(450, 300), Some(300));
+    assert_eq!(bounded(120, 300), None);
 }
 
 #[test]
