@@ -16,7 +16,10 @@ fn repo_root() -> PathBuf {
 }
 
 fn run(args: &[&str]) -> Output {
-    Command::new(BIN).args(args).output().expect("the stalefusion binary runs")
+    Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("the stalefusion binary runs")
 }
 
 fn ok(args: &[&str]) -> String {
@@ -71,7 +74,10 @@ fn same_config_and_seed_give_byte_identical_logs() {
     let a = std::fs::read(segment(&s.out_a)).expect("segment a");
     let b = std::fs::read(segment(&s.out_b)).expect("segment b");
     assert!(a.len() > 100_000, "segment is {} bytes", a.len());
-    assert!(a == b, "logs differ although config and seed are the same (different thread counts)");
+    assert!(
+        a == b,
+        "logs differ although config and seed are the same (different thread counts)"
+    );
     // The resolved config is saved with the dataset.
     let resolved = std::fs::read_to_string(s.out_a.join("dataset.toml")).expect("dataset.toml");
     assert!(resolved.contains("seed = 11"), "{resolved}");
@@ -89,17 +95,33 @@ fn simulated_log_has_the_documented_layout() {
     for l in &lidars {
         // The busy profile drops a few messages; nothing is duplicated.
         let n = reader.lidar_sweeps(l).len();
-        assert!(n <= sweeps_expected && n + 2 >= sweeps_expected, "{l}: {n} sweeps");
-        let sweep = reader.lidar_sweep(&reader.lidar_sweeps(l)[0]).expect("sweep decodes");
-        assert!(sweep.points.len() > 5_000, "{l}: {} points", sweep.points.len());
+        assert!(
+            n <= sweeps_expected && n + 2 >= sweeps_expected,
+            "{l}: {n} sweeps"
+        );
+        let sweep = reader
+            .lidar_sweep(&reader.lidar_sweeps(l)[0])
+            .expect("sweep decodes");
+        assert!(
+            sweep.points.len() > 5_000,
+            "{l}: {} points",
+            sweep.points.len()
+        );
         let t_max = sweep.points.iter().map(|p| p.t).fold(f32::MIN, f32::max);
         assert_eq!(t_max, 0.0, "sweep time is its last point's time");
         assert!(reader.extrinsic(&names::lidar_frame(l)).is_some());
     }
     for c in &cameras {
         let frames = reader.camera_frames(c);
-        assert!(frames.len() + 3 >= sweeps_expected && frames.len() <= sweeps_expected, "{c}: {}", frames.len());
-        let info = reader.camera_info(c).expect("calibration decodes").expect("calibration present");
+        assert!(
+            frames.len() + 3 >= sweeps_expected && frames.len() <= sweeps_expected,
+            "{c}: {}",
+            frames.len()
+        );
+        let info = reader
+            .camera_info(c)
+            .expect("calibration decodes")
+            .expect("calibration present");
         assert_eq!((info.model.width, info.model.height), (384, 192));
         assert!(info.model.row_time_s > 0.0 && info.model.exposure_s > 0.0);
         let frame = reader.camera_frame(&frames[0]).expect("frame decodes");
@@ -112,7 +134,10 @@ fn simulated_log_has_the_documented_layout() {
     // Ego poses at 100 Hz over the segment (plus the lead-in).
     let (t0, t1) = reader.ego_track().span().expect("poses");
     let n = reader.ego_track().len();
-    assert!(((t1 - t0) as f64 / 1e7 - (n - 1) as f64).abs() < 1.0, "poses not at 100 Hz");
+    assert!(
+        ((t1 - t0) as f64 / 1e7 - (n - 1) as f64).abs() < 1.0,
+        "poses not at 100 Hz"
+    );
     assert!(t1 - t0 >= (DURATION_S * 1e9) as u64);
     // Labels with all three classes possible, world frame, track ids unique per set.
     let labels = reader.labels();
@@ -123,14 +148,19 @@ fn simulated_log_has_the_documented_layout() {
     ids.sort_unstable();
     ids.dedup();
     assert_eq!(ids.len(), set.objects.len());
-    let meta = reader.metadata_named("stalefusion.segment").expect("segment metadata");
+    let meta = reader
+        .metadata_named("stalefusion.segment")
+        .expect("segment metadata");
     assert_eq!(meta.get("dataset_seed").map(String::as_str), Some("11"));
 }
 
 fn python() -> Option<&'static str> {
     let probe = "import mcap, foxglove_schemas_protobuf, google.protobuf, numpy, PIL";
     ["python3", "python"].into_iter().find(|py| {
-        Command::new(py).args(["-c", probe]).output().is_ok_and(|o| o.status.success())
+        Command::new(py)
+            .args(["-c", probe])
+            .output()
+            .is_ok_and(|o| o.status.success())
     })
 }
 
@@ -149,7 +179,10 @@ fn python_reader_decodes_a_simulated_log() {
     // the Python side decodes independently and must agree.
     let mut topics = Map::new();
     for t in reader.topics() {
-        topics.insert(t.topic.clone(), json!({"count": t.message_count, "schema": t.schema}));
+        topics.insert(
+            t.topic.clone(),
+            json!({"count": t.message_count, "schema": t.schema}),
+        );
     }
     let mut first = Map::new();
     for l in reader.lidars() {
@@ -159,36 +192,49 @@ fn python_reader_decodes_a_simulated_log() {
         let mut pts = Map::new();
         for i in [0, n / 3, n - 1] {
             let p = &sweep.points[i];
-            pts.insert(i.to_string(), json!({"x": p.xyz[0], "y": p.xyz[1], "z": p.xyz[2],
-                "intensity": p.intensity, "t": p.t, "ring": p.ring}));
+            pts.insert(
+                i.to_string(),
+                json!({"x": p.xyz[0], "y": p.xyz[1], "z": p.xyz[2],
+                "intensity": p.intensity, "t": p.t, "ring": p.ring}),
+            );
         }
-        first.insert(names::lidar_topic(&l), json!({"kind": "lidar", "frame_id": names::lidar_frame(&l),
+        first.insert(
+            names::lidar_topic(&l),
+            json!({"kind": "lidar", "frame_id": names::lidar_frame(&l),
             "num_points": n, "point_stride": stalefusion_logs::codec::LIDAR_STRIDE,
             "fields": fields(&stalefusion_logs::codec::LIDAR_FIELDS), "points": pts,
-            "publish_time": e.publish_time, "log_time": e.log_time}));
+            "publish_time": e.publish_time, "log_time": e.log_time}),
+        );
     }
     for c in reader.cameras() {
         let e = reader.camera_frames(&c)[0];
         let frame = reader.camera_frame(&e).expect("frame");
-        let img = image::load_from_memory(&frame.jpeg).expect("jpeg").to_rgb8();
+        let img = image::load_from_memory(&frame.jpeg)
+            .expect("jpeg")
+            .to_rgb8();
         let mut mean = [0.0f64; 3];
         for p in img.pixels() {
             for k in 0..3 {
                 mean[k] += p[k] as f64 / (img.width() * img.height()) as f64;
             }
         }
-        first.insert(names::camera_image_topic(&c), json!({"kind": "image",
+        first.insert(
+            names::camera_image_topic(&c),
+            json!({"kind": "image",
             "frame_id": names::camera_frame(&c), "width": img.width(), "height": img.height(),
             "crc32": crc32fast::hash(&frame.jpeg), "mean_rgb": mean, "mean_tolerance": 1.5,
-            "publish_time": e.publish_time, "log_time": e.log_time}));
+            "publish_time": e.publish_time, "log_time": e.log_time}),
+        );
     }
     let mut metadata = Map::new();
     for m in reader.metadata() {
         metadata.insert(m.name.clone(), json!(m.map));
     }
-    let expect = json!({"profile": "stalefusion", "topics": topics, "first": first, "metadata": metadata});
+    let expect =
+        json!({"profile": "stalefusion", "topics": topics, "first": first, "metadata": metadata});
     let expect_path = s.out_a.join("expect.json");
-    std::fs::write(&expect_path, serde_json::to_string(&expect).expect("json")).expect("write expect");
+    std::fs::write(&expect_path, serde_json::to_string(&expect).expect("json"))
+        .expect("write expect");
     let out = Command::new(py)
         .arg(repo_root().join("scripts/interop/read_log.py"))
         .arg(&log)
@@ -203,26 +249,49 @@ fn python_reader_decodes_a_simulated_log() {
     );
 }
 
-fn fields(spec: &[(&str, u32, foxglove::messages::packed_element_field::NumericType)]) -> Value {
-    spec.iter().map(|(n, o, t)| json!([n, o, t.as_str_name()])).collect()
+fn fields(
+    spec: &[(
+        &str,
+        u32,
+        foxglove::messages::packed_element_field::NumericType,
+    )],
+) -> Value {
+    spec.iter()
+        .map(|(n, o, t)| json!([n, o, t.as_str_name()]))
+        .collect()
 }
 
 #[test]
 fn config_errors_name_the_key_and_the_file() {
     let dir = tempfile::tempdir().expect("temp dir");
     let cases = [
-        ("seed = 1\n[world]\nblock_sise_m = 80.0\n", "world.block_sise_m"),
+        (
+            "seed = 1\n[world]\nblock_sise_m = 80.0\n",
+            "world.block_sise_m",
+        ),
         ("seed = \"one\"\n", "seed"),
-        ("seed = 1\n[[rig.cameras]]\nname = \"front\"\nwidth = \"wide\"\n", "rig.cameras[0].width"),
+        (
+            "seed = 1\n[[rig.cameras]]\nname = \"front\"\nwidth = \"wide\"\n",
+            "rig.cameras[0].width",
+        ),
         ("segments = 0\n", "segments"),
     ];
     for (i, (text, key)) in cases.iter().enumerate() {
         let cfg = dir.path().join(format!("bad{i}.toml"));
         std::fs::write(&cfg, text).expect("write");
-        let out = run(&["simulate", "--config", path(&cfg), "--out", path(&dir.path().join("o"))]);
+        let out = run(&[
+            "simulate",
+            "--config",
+            path(&cfg),
+            "--out",
+            path(&dir.path().join("o")),
+        ]);
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "config {i} was accepted");
-        assert!(err.contains(path(&cfg)), "error does not name the file: {err}");
+        assert!(
+            err.contains(path(&cfg)),
+            "error does not name the file: {err}"
+        );
         assert!(err.contains(key), "error does not name `{key}`: {err}");
     }
 }
@@ -234,19 +303,50 @@ fn show_and_profile_write_pictures() {
     let dir = tempfile::tempdir().expect("temp dir");
     let cameras = LogReader::open(&log).expect("log").cameras();
     let png = dir.path().join("show.png");
-    let stdout = ok(&["show", "--log", path(&log), "--time", "1.8", "--camera", &cameras[0], "--out", path(&png)]);
+    let stdout = ok(&[
+        "show",
+        "--log",
+        path(&log),
+        "--time",
+        "1.8",
+        "--camera",
+        &cameras[0],
+        "--out",
+        path(&png),
+    ]);
     assert!(stdout.contains("points"), "{stdout}");
     let img = image::open(&png).expect("show PNG");
     assert_eq!((img.width(), img.height()), (384, 192));
     let stale = dir.path().join("stale.png");
-    let stdout = ok(&["show", "--log", path(&log), "--time", "1.8", "--camera", &cameras[0],
-        "--camera-staleness", "0.1", "--out", path(&stale)]);
+    let stdout = ok(&[
+        "show",
+        "--log",
+        path(&log),
+        "--time",
+        "1.8",
+        "--camera",
+        &cameras[0],
+        "--camera-staleness",
+        "0.1",
+        "--out",
+        path(&stale),
+    ]);
     assert!(stdout.contains("staleness 100 ms"), "{stdout}");
     let prof = dir.path().join("profile.png");
     ok(&["profile", "--log", path(&log), "--out", path(&prof)]);
     assert!(image::open(&prof).expect("profile PNG").width() > 0);
     // A camera that does not exist is a clear error.
-    let out = run(&["show", "--log", path(&log), "--time", "1.0", "--camera", "nope", "--out", path(&png)]);
+    let out = run(&[
+        "show",
+        "--log",
+        path(&log),
+        "--time",
+        "1.0",
+        "--camera",
+        "nope",
+        "--out",
+        path(&png),
+    ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope"));
     let _ = &s.config;

@@ -79,12 +79,20 @@ fn invalid(path: &Path, text: &str, key: String, e: &toml::de::Error) -> ConfigE
     // serde_path_to_error reports "." for the root; an unknown key inside a table is named in
     // the message, so append it to the path for a complete key.
     let message = e.message().trim().to_string();
-    let mut key = if key.is_empty() || key == "." { String::new() } else { key };
+    let mut key = if key.is_empty() || key == "." {
+        String::new()
+    } else {
+        key
+    };
     if let Some(unknown) = message
         .strip_prefix("unknown field `")
         .and_then(|rest| rest.split('`').next())
     {
-        key = if key.is_empty() { unknown.to_string() } else { format!("{key}.{unknown}") };
+        key = if key.is_empty() {
+            unknown.to_string()
+        } else {
+            format!("{key}.{unknown}")
+        };
     }
     if key.is_empty() {
         key = "<root>".to_string();
@@ -119,13 +127,25 @@ mod tests {
     }
 
     fn err(text: &str) -> String {
-        from_str::<Rig>(text, Path::new("configs/sim/x.toml")).unwrap_err().to_string()
+        from_str::<Rig>(text, Path::new("configs/sim/x.toml"))
+            .unwrap_err()
+            .to_string()
     }
 
     #[test]
     fn parses_valid_config() {
-        let rig: Rig = from_str("seed = 3\n[[cameras]]\nname = \"front\"\nwidth = 10\n", Path::new("a.toml")).unwrap();
-        assert_eq!(rig.cameras[0], Camera { name: "front".into(), width: 10 });
+        let rig: Rig = from_str(
+            "seed = 3\n[[cameras]]\nname = \"front\"\nwidth = 10\n",
+            Path::new("a.toml"),
+        )
+        .unwrap();
+        assert_eq!(
+            rig.cameras[0],
+            Camera {
+                name: "front".into(),
+                width: 10
+            }
+        );
     }
 
     #[test]
@@ -139,7 +159,10 @@ mod tests {
     #[test]
     fn wrong_type_names_key_and_file() {
         let e = err("seed = \"three\"\n");
-        assert!(e.contains("configs/sim/x.toml") && e.contains("key `seed`"), "{e}");
+        assert!(
+            e.contains("configs/sim/x.toml") && e.contains("key `seed`"),
+            "{e}"
+        );
         let e = err("seed = 1\n[[cameras]]\nname = \"f\"\nwidth = -3\n");
         assert!(e.contains("cameras[0].width"), "{e}");
     }
@@ -147,12 +170,17 @@ mod tests {
     #[test]
     fn syntax_error_gives_line() {
         let e = err("seed = = 3\n");
-        assert!(e.contains("configs/sim/x.toml") && e.contains("line 1"), "{e}");
+        assert!(
+            e.contains("configs/sim/x.toml") && e.contains("line 1"),
+            "{e}"
+        );
     }
 
     #[test]
     fn missing_file_names_it() {
-        let e = load::<Rig>(Path::new("/nonexistent/rig.toml")).unwrap_err().to_string();
+        let e = load::<Rig>(Path::new("/nonexistent/rig.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("/nonexistent/rig.toml"), "{e}");
     }
 }

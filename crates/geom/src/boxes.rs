@@ -22,7 +22,12 @@ pub struct Box3 {
 
 impl Box3 {
     /// A box standing upright in a z-up frame with heading `yaw` about +z.
-    pub fn upright(center: Point3<f64>, size: Vector3<f64>, yaw: f64, velocity: Vector3<f64>) -> Self {
+    pub fn upright(
+        center: Point3<f64>,
+        size: Vector3<f64>,
+        yaw: f64,
+        velocity: Vector3<f64>,
+    ) -> Self {
         Self {
             center,
             size,
@@ -80,16 +85,27 @@ impl Box3 {
 
     /// The twelve edges as corner index pairs.
     pub const EDGES: [(usize, usize); 12] = [
-        (0, 1), (2, 3), (4, 5), (6, 7),
-        (0, 2), (1, 3), (4, 6), (5, 7),
-        (0, 4), (1, 5), (2, 6), (3, 7),
+        (0, 1),
+        (2, 3),
+        (4, 5),
+        (6, 7),
+        (0, 2),
+        (1, 3),
+        (4, 6),
+        (5, 7),
+        (0, 4),
+        (1, 5),
+        (2, 6),
+        (3, 7),
     ];
 
     /// Whether a point (same frame) lies inside the box, with `margin` metres of slack.
     pub fn contains(&self, p: &Point3<f64>, margin: f64) -> bool {
         let local = self.rotation.inverse() * (p - self.center);
         let h = self.size / 2.0;
-        local.x.abs() <= h.x + margin && local.y.abs() <= h.y + margin && local.z.abs() <= h.z + margin
+        local.x.abs() <= h.x + margin
+            && local.y.abs() <= h.y + margin
+            && local.z.abs() <= h.z + margin
     }
 
     /// The 2D box of this (camera-frame) box in the image: the hull of its projected corners,
@@ -162,7 +178,12 @@ impl Box2 {
 
     /// The box clipped to `[0, w] x [0, h]`; `None` if nothing is left.
     pub fn clipped(&self, w: f64, h: f64) -> Option<Box2> {
-        let b = Box2::new(self.x1.max(0.0), self.y1.max(0.0), self.x2.min(w), self.y2.min(h));
+        let b = Box2::new(
+            self.x1.max(0.0),
+            self.y1.max(0.0),
+            self.x2.min(w),
+            self.y2.min(h),
+        );
         (b.x2 > b.x1 && b.y2 > b.y1).then_some(b)
     }
 
@@ -227,7 +248,10 @@ mod tests {
         assert!((b2.x2 - (200.0 + 200.0 / 9.0)).abs() < 1e-9);
         assert!((b2.y1 - (100.0 - 200.0 / 9.0)).abs() < 1e-9);
         // Fully behind: nothing.
-        let behind = Box3 { center: Point3::new(0.0, 0.0, -10.0), ..b };
+        let behind = Box3 {
+            center: Point3::new(0.0, 0.0, -10.0),
+            ..b
+        };
         assert!(behind.project_to_image(&cam).is_none());
     }
 
@@ -255,7 +279,12 @@ mod tests {
 
     #[test]
     fn advanced_moves_along_velocity() {
-        let b = Box3::upright(Point3::origin(), Vector3::new(1.0, 1.0, 1.0), 0.0, Vector3::new(2.0, -1.0, 0.0));
+        let b = Box3::upright(
+            Point3::origin(),
+            Vector3::new(1.0, 1.0, 1.0),
+            0.0,
+            Vector3::new(2.0, -1.0, 0.0),
+        );
         assert!((b.advanced(0.5).center - Point3::new(1.0, -0.5, 0.0)).norm() < 1e-12);
     }
 }

@@ -77,10 +77,7 @@ impl CameraModel {
         if p.z < MIN_DEPTH {
             return Err(ProjectError::Behind);
         }
-        Ok((
-            self.fx * p.x / p.z + self.cx,
-            self.fy * p.y / p.z + self.cy,
-        ))
+        Ok((self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
     }
 
     /// Projects a camera-frame point to pixel coordinates inside the image.

@@ -167,7 +167,11 @@ mod tests {
         ]);
         // 1 ns at 10 m/s is 1e-8 m.
         let p = track.at(t0 + 1).unwrap();
-        assert!((p.translation.x - 1e-8).abs() < 1e-12, "{}", p.translation.x);
+        assert!(
+            (p.translation.x - 1e-8).abs() < 1e-12,
+            "{}",
+            p.translation.x
+        );
     }
 
     #[test]

@@ -961,7 +961,11 @@ impl LogReader {
         let e = self.topic_index(topic);
         let end = e.partition_point(|x| x.publish_time <= capture_bound);
         // Entries are in capture order; the first arrived one walking back is the newest.
-        e[..end].iter().rev().find(|x| x.log_time <= log_time).copied()
+        e[..end]
+            .iter()
+            .rev()
+            .find(|x| x.log_time <= log_time)
+            .copied()
     }
 
     // -----------------------------------------------------------------------------------------

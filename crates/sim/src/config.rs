@@ -22,7 +22,11 @@ pub struct RigConfig {
 impl Default for RigConfig {
     fn default() -> Self {
         let (lidars, cameras, radars) = crate::sensors::default_rig();
-        Self { lidars, cameras, radars }
+        Self {
+            lidars,
+            cameras,
+            radars,
+        }
     }
 }
 
@@ -72,24 +76,38 @@ impl SimConfig {
     /// Checks values that parse but make no sense, naming the key.
     pub fn validate(&self) -> Result<(), String> {
         if !(self.duration_s > 0.0 && self.duration_s <= 3600.0) {
-            return Err(format!("duration_s must be in (0, 3600], got {}", self.duration_s));
+            return Err(format!(
+                "duration_s must be in (0, 3600], got {}",
+                self.duration_s
+            ));
         }
         if self.segments == 0 {
             return Err("segments must be at least 1".into());
         }
         if self.rig.lidars.is_empty() {
-            return Err("rig.lidars must list at least one LiDAR (the cameras' phase reference)".into());
+            return Err(
+                "rig.lidars must list at least one LiDAR (the cameras' phase reference)".into(),
+            );
         }
-        if !(self.label_range_m > 0.0) {
-            return Err(format!("label_range_m must be > 0, got {}", self.label_range_m));
+        if self.label_range_m.is_nan() || self.label_range_m <= 0.0 {
+            return Err(format!(
+                "label_range_m must be > 0, got {}",
+                self.label_range_m
+            ));
         }
         let mut names = std::collections::BTreeSet::new();
-        let all = self.rig.lidars.iter().map(|l| ("lidars", &l.name))
+        let all = self
+            .rig
+            .lidars
+            .iter()
+            .map(|l| ("lidars", &l.name))
             .chain(self.rig.cameras.iter().map(|c| ("cameras", &c.name)))
             .chain(self.rig.radars.iter().map(|r| ("radars", &r.name)));
         for (kind, name) in all {
             if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
-                return Err(format!("rig.{kind}: sensor name {name:?} must be non-empty [A-Za-z0-9_]"));
+                return Err(format!(
+                    "rig.{kind}: sensor name {name:?} must be non-empty [A-Za-z0-9_]"
+                ));
             }
             if !names.insert((kind, name.clone())) {
                 return Err(format!("rig.{kind}: sensor name {name:?} is used twice"));

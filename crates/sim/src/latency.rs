@@ -76,7 +76,9 @@ impl DelayModel {
         ];
         for (name, v) in times {
             if !(v >= 0.0 && v.is_finite()) {
-                return Err(format!("{path}.{name} must be a finite value >= 0, got {v}"));
+                return Err(format!(
+                    "{path}.{name} must be a finite value >= 0, got {v}"
+                ));
             }
         }
         if self.spike_max_ms < self.spike_min_ms {
@@ -208,9 +210,17 @@ mod tests {
 
     #[test]
     fn ideal_profile_has_no_delay() {
-        let cfg = LatencyConfig { profile: LatencyProfile::Ideal, ..Default::default() };
+        let cfg = LatencyConfig {
+            profile: LatencyProfile::Ideal,
+            ..Default::default()
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        for m in [Modality::Lidar, Modality::Camera, Modality::Radar, Modality::Pose] {
+        for m in [
+            Modality::Lidar,
+            Modality::Camera,
+            Modality::Radar,
+            Modality::Pose,
+        ] {
             assert_eq!(cfg.model(m).sample(&mut rng), Some(0));
         }
     }
@@ -231,22 +241,33 @@ mod tests {
         for _ in 0..n {
             match model.sample(&mut rng) {
                 None => drops += 1,
-                Some(d) if d == 110_000_000 => spikes += 1,
+                Some(110_000_000) => spikes += 1,
                 Some(d) => assert_eq!(d, 10_000_000),
             }
         }
         // Binomial tolerances (about 5 sigma).
-        assert!((drops as f64 / n as f64 - 0.1).abs() < 0.011, "drops {drops}");
+        assert!(
+            (drops as f64 / n as f64 - 0.1).abs() < 0.011,
+            "drops {drops}"
+        );
         let spike_rate = spikes as f64 / (n - drops) as f64;
         assert!((spike_rate - 0.2).abs() < 0.015, "spikes {spike_rate}");
     }
 
     #[test]
     fn overrides_replace_profile_and_validation_names_the_field() {
-        let mut cfg = LatencyConfig::default();
-        cfg.camera = Some(DelayModel { drop_probability: 1.5, ..Default::default() });
+        let cfg = LatencyConfig {
+            camera: Some(DelayModel {
+                drop_probability: 1.5,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
         let err = cfg.validate().unwrap_err();
         assert!(err.contains("latency.camera.drop_probability"), "{err}");
-        assert_eq!(cfg.model(Modality::Lidar), profile_model(LatencyProfile::Nominal, Modality::Lidar));
+        assert_eq!(
+            cfg.model(Modality::Lidar),
+            profile_model(LatencyProfile::Nominal, Modality::Lidar)
+        );
     }
 }

@@ -482,7 +482,9 @@ mod tests {
             kind: ObjectKind::Building,
             track_id: None,
             parts: vec![Part {
-                shape: Shape::Cuboid { size: Vector3::new(2.0, 2.0, 2.0) },
+                shape: Shape::Cuboid {
+                    size: Vector3::new(2.0, 2.0, 2.0),
+                },
                 offset: planar_pose(0.0, 0.0, 1.0, 0.0),
                 material: Material::Brick,
                 color: [200, 80, 60],
@@ -500,7 +502,12 @@ mod tests {
             ego: Arc::new(Trajectory {
                 t0: 0,
                 period_ns: 10_000_000,
-                states: vec![State { x: 0.0, y: 0.0, yaw: 0.0, speed: 0.0 }],
+                states: vec![State {
+                    x: 0.0,
+                    y: 0.0,
+                    yaw: 0.0,
+                    speed: 0.0,
+                }],
             }),
         }
     }
@@ -523,12 +530,36 @@ mod tests {
     #[test]
     fn cylinder_and_sphere_known_hits() {
         let o = Point3::new(-5.0, 0.0, 1.0);
-        let (t, n) = intersect_shape(&Shape::Cylinder { radius: 0.5, height: 3.0 }, &o, &Vector3::x(), 100.0).unwrap();
+        let (t, n) = intersect_shape(
+            &Shape::Cylinder {
+                radius: 0.5,
+                height: 3.0,
+            },
+            &o,
+            &Vector3::x(),
+            100.0,
+        )
+        .unwrap();
         assert!((t - 4.5).abs() < 1e-9 && (n - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-9);
-        let (t, _) = intersect_shape(&Shape::Sphere { radius: 2.0 }, &Point3::new(-5.0, 0.0, 0.0), &Vector3::x(), 100.0).unwrap();
+        let (t, _) = intersect_shape(
+            &Shape::Sphere { radius: 2.0 },
+            &Point3::new(-5.0, 0.0, 0.0),
+            &Vector3::x(),
+            100.0,
+        )
+        .unwrap();
         assert!((t - 3.0).abs() < 1e-9);
         // Cylinder top cap from above.
-        let (t, n) = intersect_shape(&Shape::Cylinder { radius: 0.5, height: 3.0 }, &Point3::new(0.0, 0.0, 10.0), &-Vector3::z(), 100.0).unwrap();
+        let (t, n) = intersect_shape(
+            &Shape::Cylinder {
+                radius: 0.5,
+                height: 3.0,
+            },
+            &Point3::new(0.0, 0.0, 10.0),
+            &-Vector3::z(),
+            100.0,
+        )
+        .unwrap();
         assert!((t - 7.0).abs() < 1e-9 && n == Vector3::z());
     }
 
@@ -538,7 +569,12 @@ mod tests {
             t0: 0,
             period_ns: 10_000_000,
             states: (0..100)
-                .map(|i| State { x: i as f64 * 0.1, y: 0.0, yaw: 0.0, speed: 10.0 })
+                .map(|i| State {
+                    x: i as f64 * 0.1,
+                    y: 0.0,
+                    yaw: 0.0,
+                    speed: 10.0,
+                })
                 .collect(),
         };
         let s = traj.state_at(15_000_000);
@@ -552,8 +588,18 @@ mod tests {
             t0: 0,
             period_ns: 10,
             states: vec![
-                State { x: 0.0, y: 0.0, yaw: 3.1, speed: 0.0 },
-                State { x: 0.0, y: 0.0, yaw: -3.1, speed: 0.0 },
+                State {
+                    x: 0.0,
+                    y: 0.0,
+                    yaw: 3.1,
+                    speed: 0.0,
+                },
+                State {
+                    x: 0.0,
+                    y: 0.0,
+                    yaw: -3.1,
+                    speed: 0.0,
+                },
             ],
         };
         let yaw = traj.state_at(5).yaw;

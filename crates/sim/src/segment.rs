@@ -98,7 +98,8 @@ enum Stream {
 }
 
 fn rng_for(seed: u64, stream: Stream, sensor: usize, event: usize) -> ChaCha8Rng {
-    let s = splitmix(seed ^ splitmix(((stream as u64) << 56) ^ ((sensor as u64) << 40) ^ event as u64));
+    let s =
+        splitmix(seed ^ splitmix(((stream as u64) << 56) ^ ((sensor as u64) << 40) ^ event as u64));
     ChaCha8Rng::seed_from_u64(s)
 }
 
@@ -160,7 +161,11 @@ fn timeline(cfg: &SimConfig) -> Vec<Event> {
         for (sensor, cam) in rig.cameras.iter().enumerate() {
             let dtheta = (theta_l - cam.heading_ego()).rem_euclid(std::f64::consts::TAU);
             let offset = to_nanos(period * dtheta / std::f64::consts::TAU);
-            events.push(Event::Camera { sensor, k, t_c: t_l - offset });
+            events.push(Event::Camera {
+                sensor,
+                k,
+                t_c: t_l - offset,
+            });
         }
         events.push(Event::Labels { t: t_l });
         k += 1;
@@ -188,7 +193,13 @@ fn timeline(cfg: &SimConfig) -> Vec<Event> {
 }
 
 /// Simulates one event into a message with its arrival time (`None` if dropped).
-fn simulate_event(world: &World, cfg: &SimConfig, seed: u64, index: usize, event: Event) -> Option<Pending> {
+fn simulate_event(
+    world: &World,
+    cfg: &SimConfig,
+    seed: u64,
+    index: usize,
+    event: Event,
+) -> Option<Pending> {
     let rig = &cfg.rig;
     let (message, modality, sensor, n) = match event {
         Event::Lidar { sensor, k, t_l } => {
@@ -201,7 +212,12 @@ fn simulate_event(world: &World, cfg: &SimConfig, seed: u64, index: usize, event
             let cc = &rig.cameras[sensor];
             let mut rng = rng_for(seed, Stream::Camera, sensor, k);
             let rendered = sensors::render_frame(world, cc, &cc.mount.camera_pose(), t_c, &mut rng);
-            (Message::Camera(rendered.frame), Some(Modality::Camera), 100 + sensor, k)
+            (
+                Message::Camera(rendered.frame),
+                Some(Modality::Camera),
+                100 + sensor,
+                k,
+            )
         }
         Event::Radar { sensor, j, t_r } => {
             let rc = &rig.radars[sensor];
@@ -211,18 +227,36 @@ fn simulate_event(world: &World, cfg: &SimConfig, seed: u64, index: usize, event
         }
         Event::Pose { k, t } => {
             let pose = world.ego_pose(t);
-            let tf = Transform { t, parent: names::WORLD.into(), child: names::EGO.into(), pose };
+            let tf = Transform {
+                t,
+                parent: names::WORLD.into(),
+                child: names::EGO.into(),
+                pose,
+            };
             (Message::Pose(tf), Some(Modality::Pose), 300, k)
         }
-        Event::Labels { t } => (Message::Labels(labels_at(world, t, cfg.label_range_m)), None, 400, index),
+        Event::Labels { t } => (
+            Message::Labels(labels_at(world, t, cfg.label_range_m)),
+            None,
+            400,
+            index,
+        ),
     };
     let capture = event.time();
     // Labels are offline truth: they "arrive" when captured.
     let delay = match modality {
-        Some(m) => cfg.latency.model(m).sample(&mut rng_for(seed, Stream::Delay, sensor, n))?,
+        Some(m) => cfg
+            .latency
+            .model(m)
+            .sample(&mut rng_for(seed, Stream::Delay, sensor, n))?,
         None => 0,
     };
-    Some(Pending { log_time: capture + delay, capture, order: ((sensor as u64) << 32) | n as u64, message })
+    Some(Pending {
+        log_time: capture + delay,
+        capture,
+        order: ((sensor as u64) << 32) | n as u64,
+        message,
+    })
 }
 
 /// Ground truth at `t`: every agent within `range` metres of the ego.
@@ -233,7 +267,11 @@ pub fn labels_at(world: &World, t: Nanos, range: f64) -> LabelSet {
         .filter_map(|(i, track_id, class)| {
             let box3 = world.objects[i].label_box(t);
             let d = (box3.center.coords - ego).xy().norm();
-            (d <= range).then_some(Label { track_id, class, box3 })
+            (d <= range).then_some(Label {
+                track_id,
+                class,
+                box3,
+            })
         })
         .collect();
     LabelSet { t, objects }
@@ -250,19 +288,45 @@ fn write(writer: &mut LogWriter, p: &Pending) -> Result<(), LogError> {
 }
 
 /// Writes the static records: extrinsics, camera calibrations, rig and segment metadata.
-fn write_static(writer: &mut LogWriter, cfg: &SimConfig, seed: u64, index: usize) -> Result<(), SimError> {
+fn write_static(
+    writer: &mut LogWriter,
+    cfg: &SimConfig,
+    seed: u64,
+    index: usize,
+) -> Result<(), SimError> {
     let t0 = T_START - POSE_LEAD;
     let rig = &cfg.rig;
     let mut statics: Vec<(String, Pose)> = Vec::new();
-    statics.extend(rig.lidars.iter().map(|l| (names::lidar_frame(&l.name), l.mount.pose())));
-    statics.extend(rig.cameras.iter().map(|c| (names::camera_frame(&c.name), c.mount.camera_pose())));
-    statics.extend(rig.radars.iter().map(|r| (names::radar_frame(&r.name), r.mount.pose())));
+    statics.extend(
+        rig.lidars
+            .iter()
+            .map(|l| (names::lidar_frame(&l.name), l.mount.pose())),
+    );
+    statics.extend(
+        rig.cameras
+            .iter()
+            .map(|c| (names::camera_frame(&c.name), c.mount.camera_pose())),
+    );
+    statics.extend(
+        rig.radars
+            .iter()
+            .map(|r| (names::radar_frame(&r.name), r.mount.pose())),
+    );
     for (child, pose) in statics {
-        let tf = Transform { t: 0, parent: names::EGO.into(), child, pose };
+        let tf = Transform {
+            t: 0,
+            parent: names::EGO.into(),
+            child,
+            pose,
+        };
         writer.write_transform(&tf, t0)?;
     }
     for cam in &rig.cameras {
-        let info = CameraInfo { name: cam.name.clone(), t: t0, model: cam.model() };
+        let info = CameraInfo {
+            name: cam.name.clone(),
+            t: t0,
+            model: cam.model(),
+        };
         writer.write_camera_info(&info, t0)?;
     }
     let mut meta = BTreeMap::new();
@@ -271,7 +335,10 @@ fn write_static(writer: &mut LogWriter, cfg: &SimConfig, seed: u64, index: usize
     meta.insert("index".to_string(), index.to_string());
     meta.insert("duration_s".to_string(), cfg.duration_s.to_string());
     meta.insert("t_start_ns".to_string(), T_START.to_string());
-    meta.insert("latency_profile".to_string(), format!("{:?}", cfg.latency.profile).to_lowercase());
+    meta.insert(
+        "latency_profile".to_string(),
+        format!("{:?}", cfg.latency.profile).to_lowercase(),
+    );
     meta.insert("primary_lidar".to_string(), rig.lidars[0].name.clone());
     meta.insert(
         "config_toml".to_string(),
@@ -331,10 +398,19 @@ pub fn simulate_segment(
     }
     writer.finish()?;
     let bytes = std::fs::metadata(path)
-        .map_err(|source| SimError::Io { path: path.to_path_buf(), source })?
+        .map_err(|source| SimError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?
         .len();
     progress(1.0);
-    Ok(SegmentReport { path: path.to_path_buf(), duration_s: cfg.duration_s, messages, dropped, bytes })
+    Ok(SegmentReport {
+        path: path.to_path_buf(),
+        duration_s: cfg.duration_s,
+        messages,
+        dropped,
+        bytes,
+    })
 }
 
 /// The file name of segment `index`.
@@ -359,7 +435,10 @@ mod tests {
                 _ => None,
             })
             .collect();
-        assert_eq!(sweeps.len(), (cfg.duration_s * lidar0.rate_hz).round() as usize);
+        assert_eq!(
+            sweeps.len(),
+            (cfg.duration_s * lidar0.rate_hz).round() as usize
+        );
         let mut checked = 0;
         for e in &events {
             if let Event::Camera { sensor, k, t_c } = *e {
@@ -368,7 +447,10 @@ mod tests {
                 let d = (theta_l - theta_c).rem_euclid(std::f64::consts::TAU);
                 // Paper eq. 3 with the LiDAR period 0.1 s.
                 let expected = t_l - 0.1 * d / std::f64::consts::TAU;
-                assert!((t_c as f64 * 1e-9 - expected).abs() < 1e-6, "camera {sensor} frame {k}");
+                assert!(
+                    (t_c as f64 * 1e-9 - expected).abs() < 1e-6,
+                    "camera {sensor} frame {k}"
+                );
                 assert!(t_c <= sweeps[k].1 && sweeps[k].1 - t_c < 100_000_000);
                 checked += 1;
             }
@@ -405,7 +487,7 @@ mod tests {
             })
             .collect();
         assert!(poses.windows(2).all(|w| w[1] - w[0] == POSE_PERIOD));
-        assert!(poses[0] <= T_START - POSE_LEAD);
+        assert_eq!(poses[0], T_START - POSE_LEAD);
         assert!(*poses.last().unwrap() >= T_START + to_nanos(cfg.duration_s));
     }
 }

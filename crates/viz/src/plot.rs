@@ -62,16 +62,28 @@ pub fn density(samples: &[f64], range: (f64, f64), bins: usize) -> (Vec<f64>, Ve
         counts[i] += 1;
         n += 1;
     }
-    let centres = (0..bins).map(|i| range.0 + (i as f64 + 0.5) * width).collect();
+    let centres = (0..bins)
+        .map(|i| range.0 + (i as f64 + 0.5) * width)
+        .collect();
     let dens = counts
         .iter()
-        .map(|&c| if n == 0 { 0.0 } else { c as f64 / (n as f64 * width) })
+        .map(|&c| {
+            if n == 0 {
+                0.0
+            } else {
+                c as f64 / (n as f64 * width)
+            }
+        })
         .collect();
     (centres, dens)
 }
 
 /// Draws histogram panels side by side into an RGB buffer of `width x height`.
-pub fn histograms_rgb(panels: &[HistogramPanel<'_>], width: u32, height: u32) -> Result<Vec<u8>, PlotError> {
+pub fn histograms_rgb(
+    panels: &[HistogramPanel<'_>],
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>, PlotError> {
     ensure_font();
     let mut buf = vec![255u8; (width * height * 3) as usize];
     {
@@ -82,7 +94,10 @@ pub fn histograms_rgb(panels: &[HistogramPanel<'_>], width: u32, height: u32) ->
             let (centres, dens) = density(panel.samples, panel.range, panel.bins);
             let ymax = dens.iter().cloned().fold(0.0f64, f64::max).max(1e-9) * 1.1;
             let mut chart = ChartBuilder::on(area)
-                .caption(format!("{} (n = {})", panel.title, panel.samples.len()), ("sans-serif", 18))
+                .caption(
+                    format!("{} (n = {})", panel.title, panel.samples.len()),
+                    ("sans-serif", 18),
+                )
                 .margin(12)
                 .x_label_area_size(36)
                 .y_label_area_size(52)
@@ -98,7 +113,10 @@ pub fn histograms_rgb(panels: &[HistogramPanel<'_>], width: u32, height: u32) ->
             let half = (panel.range.1 - panel.range.0) / panel.bins as f64 / 2.0;
             chart
                 .draw_series(centres.iter().zip(dens.iter()).map(|(&c, &d)| {
-                    Rectangle::new([(c - half, 0.0), (c + half, d)], RGBColor(40, 110, 200).filled())
+                    Rectangle::new(
+                        [(c - half, 0.0), (c + half, d)],
+                        RGBColor(40, 110, 200).filled(),
+                    )
                 }))
                 .map_err(draw_err)?;
         }
@@ -112,7 +130,10 @@ pub fn save_rgb_png(buf: Vec<u8>, width: u32, height: u32, path: &Path) -> Resul
     let img = image::RgbImage::from_raw(width, height, buf)
         .ok_or_else(|| PlotError::Draw("buffer size does not match the image size".into()))?;
     img.save_with_format(path, image::ImageFormat::Png)
-        .map_err(|source| PlotError::Save { path: path.display().to_string(), source })
+        .map_err(|source| PlotError::Save {
+            path: path.display().to_string(),
+            source,
+        })
 }
 
 #[cfg(test)]
@@ -135,7 +156,13 @@ mod tests {
     fn histogram_png_is_written() {
         let dir = tempfile::tempdir().unwrap();
         let s: Vec<f64> = (0..100).map(|i| -0.1 + i as f64 * 0.001).collect();
-        let panel = HistogramPanel { title: "T_C - T_L", x_label: "s", samples: &s, range: (-0.3, 0.2), bins: 50 };
+        let panel = HistogramPanel {
+            title: "T_C - T_L",
+            x_label: "s",
+            samples: &s,
+            range: (-0.3, 0.2),
+            bins: 50,
+        };
         let buf = histograms_rgb(&[panel], 400, 300).unwrap();
         // Bars are drawn: some pixels of the bar colour exist.
         assert!(buf.chunks(3).any(|p| p == [40, 110, 200]));

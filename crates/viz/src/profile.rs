@@ -35,10 +35,22 @@ pub fn arrival_offsets(reader: &LogReader, budget: Nanos) -> ArrivalOffsets {
     };
     // The decision clock follows the first LiDAR's capture schedule (its median sweep period),
     // so a cycle whose sweep was lost still has a decision (with a stale LiDAR).
-    let sweeps: Vec<Nanos> = reader.lidar_sweeps(first).iter().map(|e| e.publish_time).collect();
-    let mut periods: Vec<Nanos> = sweeps.windows(2).map(|w| w[1] - w[0]).filter(|&p| p > 0).collect();
+    let sweeps: Vec<Nanos> = reader
+        .lidar_sweeps(first)
+        .iter()
+        .map(|e| e.publish_time)
+        .collect();
+    let mut periods: Vec<Nanos> = sweeps
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|&p| p > 0)
+        .collect();
     periods.sort_unstable();
-    let decisions: Vec<Nanos> = match (sweeps.first(), sweeps.last(), periods.get(periods.len() / 2)) {
+    let decisions: Vec<Nanos> = match (
+        sweeps.first(),
+        sweeps.last(),
+        periods.get(periods.len() / 2),
+    ) {
         (Some(&t0), Some(&t1), Some(&period)) => {
             let n = ((t1 - t0) as f64 / period as f64).round() as u64;
             (0..=n).map(|k| t0 + k * period + budget).collect()
@@ -61,7 +73,8 @@ pub fn arrival_offsets(reader: &LogReader, budget: Nanos) -> ArrivalOffsets {
             for c in &cameras {
                 let topic = names::camera_image_topic(c);
                 if let Some(t_c) = reader.latest_arrived_captured_by(&topic, d, d - budget) {
-                    out.camera_minus_lidar.push(secs_between(t_c.publish_time, t_l));
+                    out.camera_minus_lidar
+                        .push(secs_between(t_c.publish_time, t_l));
                 }
             }
             if let Some(t_r) = t_r {

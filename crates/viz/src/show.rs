@@ -96,7 +96,11 @@ pub fn project_sweep(
         let x = Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
         let in_cam = camera_from_world * (world_from_ego_i * (ego_from_lidar * x));
         if let Ok((u, v)) = camera.project(&in_cam) {
-            out.push(ProjectedPoint { u, v, range: in_cam.coords.norm() });
+            out.push(ProjectedPoint {
+                u,
+                v,
+                range: in_cam.coords.norm(),
+            });
         }
     }
     out
@@ -117,16 +121,24 @@ pub fn boxes_in_camera(
     labels
         .objects
         .iter()
-        .map(|l| (l.class.index(), l.box3.advanced(dt).transformed(&camera_from_world)))
+        .map(|l| {
+            (
+                l.class.index(),
+                l.box3.advanced(dt).transformed(&camera_from_world),
+            )
+        })
         .collect()
 }
 
 /// Renders the picture.
 pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowReport), ShowError> {
     let lidars = reader.lidars();
-    let lidar = lidars
-        .first()
-        .ok_or_else(|| ShowError::Missing(format!("{}: the log has no LiDAR topic", reader.path().display())))?;
+    let lidar = lidars.first().ok_or_else(|| {
+        ShowError::Missing(format!(
+            "{}: the log has no LiDAR topic",
+            reader.path().display()
+        ))
+    })?;
     let cam = &opts.camera;
     let info = reader.camera_info(cam)?.ok_or_else(|| {
         ShowError::Missing(format!(
@@ -153,45 +165,71 @@ pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowR
     // The synchronized frame of this sweep is the newest one captured no later than T_L.
     let sync_idx = frames.partition_point(|e| e.publish_time <= t_l);
     let sync = frames
-        .get(sync_idx.checked_sub(1).ok_or_else(|| ShowError::Missing(format!("no frame of {cam} before T_L")))?)
+        .get(
+            sync_idx
+                .checked_sub(1)
+                .ok_or_else(|| ShowError::Missing(format!("no frame of {cam} before T_L")))?,
+        )
         .copied()
         .ok_or_else(|| ShowError::Missing(format!("no frames of camera {cam}")))?;
     let t_c_sync = sync.publish_time;
-    let target = (t_c_sync as i128 - (opts.camera_staleness_s * 1e9).round() as i128).max(0) as Nanos;
+    let target =
+        (t_c_sync as i128 - (opts.camera_staleness_s * 1e9).round() as i128).max(0) as Nanos;
     let shown = reader
         .closest(&names::camera_image_topic(cam), target)
         .ok_or_else(|| ShowError::Missing(format!("no frames of camera {cam}")))?;
     let frame = reader.camera_frame(&shown)?;
     let mut img = image::load_from_memory_with_format(&frame.jpeg, image::ImageFormat::Jpeg)
-        .map_err(|source| ShowError::Image { t_c: frame.t_c, source })?
+        .map_err(|source| ShowError::Image {
+            t_c: frame.t_c,
+            source,
+        })?
         .to_rgb8();
 
     let mut npoints = 0;
     for name in &lidars {
-        let Some(e) = reader.closest(&names::lidar_topic(name), t_l) else { continue };
-        let Some(ego_from_lidar) = reader.extrinsic(&names::lidar_frame(name)) else { continue };
+        let Some(e) = reader.closest(&names::lidar_topic(name), t_l) else {
+            continue;
+        };
+        let Some(ego_from_lidar) = reader.extrinsic(&names::lidar_frame(name)) else {
+            continue;
+        };
         let sweep = reader.lidar_sweep(&e)?;
-        let pts = project_sweep(&sweep, &ego_from_lidar, ego_track, &ego_from_camera, &info.model, t_c_sync);
+        let pts = project_sweep(
+            &sweep,
+            &ego_from_lidar,
+            ego_track,
+            &ego_from_camera,
+            &info.model,
+            t_c_sync,
+        );
         for p in &pts {
             // Colour by -log(range), scaled over 2..80 m.
-            let x = ((80f64.ln() - p.range.max(1e-3).ln()) / (80f64.ln() - 2f64.ln())).clamp(0.0, 1.0);
+            let x =
+                ((80f64.ln() - p.range.max(1e-3).ln()) / (80f64.ln() - 2f64.ln())).clamp(0.0, 1.0);
             draw_point(&mut img, p.u, p.v, 1.0, turbo(1.0 - x));
         }
         npoints += pts.len();
     }
     let mut nboxes = 0;
-    if opts.boxes {
-        if let Some(labels) = reader.labels_closest(t_l)? {
-            for (class, b) in boxes_in_camera(&labels, ego_track, &ego_from_camera, t_c_sync) {
-                if b.project_to_image(&info.model).is_some() && b.center.z > 0.0 {
-                    draw_box3(&mut img, &info.model, &b, class_color(class));
-                    nboxes += 1;
-                }
+    if opts.boxes
+        && let Some(labels) = reader.labels_closest(t_l)?
+    {
+        for (class, b) in boxes_in_camera(&labels, ego_track, &ego_from_camera, t_c_sync) {
+            if b.project_to_image(&info.model).is_some() && b.center.z > 0.0 {
+                draw_box3(&mut img, &info.model, &b, class_color(class));
+                nboxes += 1;
             }
         }
     }
     Ok((
         img,
-        ShowReport { t_l, t_c_sync, t_c_shown: frame.t_c, points: npoints, boxes: nboxes },
+        ShowReport {
+            t_l,
+            t_c_sync,
+            t_c_shown: frame.t_c,
+            points: npoints,
+            boxes: nboxes,
+        },
     ))
 }

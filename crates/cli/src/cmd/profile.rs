@@ -33,7 +33,10 @@ pub fn run(args: Args) -> Result<()> {
     }
     let offsets = arrival_offsets(&reader, (args.budget_ms * 1e6).round() as u64);
     if offsets.decisions == 0 {
-        bail!("{}: no LiDAR sweeps, nothing to profile", args.log.display());
+        bail!(
+            "{}: no LiDAR sweeps, nothing to profile",
+            args.log.display()
+        );
     }
     let panels = [
         HistogramPanel {
@@ -57,7 +60,9 @@ pub fn run(args: Args) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     save_rgb_png(buf, w, h, &args.out)?;
-    let frac = |v: &[f64], f: &dyn Fn(f64) -> bool| v.iter().filter(|&&x| f(x)).count() as f64 / v.len().max(1) as f64;
+    let frac = |v: &[f64], f: &dyn Fn(f64) -> bool| {
+        v.iter().filter(|&&x| f(x)).count() as f64 / v.len().max(1) as f64
+    };
     let c = &offsets.camera_minus_lidar;
     println!(
         "{} decisions; T_C - T_L: {:.1} % in (-0.1, 0] s, {:.1} % camera stale (< -0.1 s), {:.1} % LiDAR stale (> 0); wrote {}",

@@ -48,18 +48,24 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
-    cfg.validate().map_err(|m| anyhow::anyhow!("invalid settings: {m}"))?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    cfg.validate()
+        .map_err(|m| anyhow::anyhow!("invalid settings: {m}"))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let resolved = toml::to_string(&cfg).context("serializing the resolved config")?;
     let dataset_toml = args.out.join("dataset.toml");
-    std::fs::write(&dataset_toml, resolved).with_context(|| format!("writing {}", dataset_toml.display()))?;
+    std::fs::write(&dataset_toml, resolved)
+        .with_context(|| format!("writing {}", dataset_toml.display()))?;
 
     let todo: Vec<usize> = (0..cfg.segments)
         .filter(|&i| args.force || !args.out.join(segment_file_name(i)).exists())
         .collect();
     let skipped = cfg.segments - todo.len();
     if skipped > 0 {
-        eprintln!("{skipped} segment(s) already present in {}, kept (use --force to redo)", args.out.display());
+        eprintln!(
+            "{skipped} segment(s) already present in {}, kept (use --force to redo)",
+            args.out.display()
+        );
     }
     let total_s = todo.len() as f64 * cfg.duration_s;
     let bar = ProgressBar::new((total_s * 10.0).round() as u64);
