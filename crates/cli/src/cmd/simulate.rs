@@ -18,8 +18,8 @@ pub struct Args {
     #[arg(long)]
     config: PathBuf,
     /// Output directory.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "print_config")]
+    out: Option<PathBuf>,
     /// Override the number of segments in the config.
     #[arg(long)]
     segments: Option<usize>,
@@ -35,6 +35,9 @@ pub struct Args {
     /// Rewrite segments that already exist.
     #[arg(long)]
     force: bool,
+    /// Print the resolved config (every default filled in) and exit.
+    #[arg(long)]
+    print_config: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -50,22 +53,49 @@ pub fn run(args: Args) -> Result<()> {
     }
     cfg.validate()
         .map_err(|m| anyhow::anyhow!("invalid settings: {m}"))?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    if args.print_config {
+        print!(
+            "{}",
+            toml::to_string(&cfg).context("serializing the resolved config")?
+        );
+        return Ok(());
+    }
+    let out = args.out.clone().context("--out is required")?;
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let resolved = toml::to_string(&cfg).context("serializing the resolved config")?;
-    let dataset_toml = args.out.join("dataset.toml");
+    let dataset_toml = out.join("dataset.toml");
+    // Kept segments must come from the same config, or the dataset would mix two.
+    if !args.force
+        && let Ok(previous) = std::fs::read_to_string(&dataset_toml)
+        && previous != resolved
+    {
+        anyhow::bail!(
+            "{} holds a dataset simulated with a different config ({}); use another --out, or \
+             --force to simulate every segment again",
+            out.display(),
+            dataset_toml.display()
+        );
+    }
     std::fs::write(&dataset_toml, resolved)
         .with_context(|| format!("writing {}", dataset_toml.display()))?;
 
     let todo: Vec<usize> = (0..cfg.segments)
-        .filter(|&i| args.force || !args.out.join(segment_file_name(i)).exists())
+        .filter(|&i| args.force || !out.join(segment_file_name(i)).exists())
         .collect();
     let skipped = cfg.segments - todo.len();
     if skipped > 0 {
         eprintln!(
             "{skipped} segment(s) already present in {}, kept (use --force to redo)",
-            args.out.display()
+            out.display()
         );
+    }
+    if todo.is_empty() {
+        println!(
+            "all {} segment(s) already in {}; nothing to simulate",
+            cfg.segments,
+            out.display()
+        );
+        return Ok(());
     }
     let total_s = todo.len() as f64 * cfg.duration_s;
     let bar = ProgressBar::new((total_s * 10.0).round() as u64);
@@ -94,7 +124,7 @@ pub fn run(args: Args) -> Result<()> {
         todo.par_iter()
             .enumerate()
             .map(|(slot, &i)| {
-                let path = args.out.join(segment_file_name(i));
+                let path = out.join(segment_file_name(i));
                 simulate_segment(&cfg, i, &path, &|f| update(slot, f))
                     .with_context(|| format!("simulating segment {i} into {}", path.display()))
             })
@@ -109,7 +139,7 @@ pub fn run(args: Args) -> Result<()> {
         "wrote {} segment(s) to {} ({:.1} MB, {messages} messages, {dropped} dropped by the latency model) \
          in {wall:.1} s: {:.2} simulated s per wall s",
         reports.len(),
-        args.out.display(),
+        out.display(),
         bytes as f64 / 1e6,
         total_s / wall.max(1e-9),
     );
