@@ -64,10 +64,19 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let resolved = toml::to_string(&cfg).context("serializing the resolved config")?;
     let dataset_toml = out.join("dataset.toml");
-    // Kept segments must come from the same config, or the dataset would mix two.
+    // Kept segments must come from the same config, or the dataset would mix two; only the
+    // number of segments may change (a dataset can grow).
+    let same_but_count = |previous: &str| {
+        stalefusion_config::from_str::<SimConfig>(previous, &dataset_toml).is_ok_and(|p| {
+            SimConfig {
+                segments: cfg.segments,
+                ..p
+            } == cfg
+        })
+    };
     if !args.force
         && let Ok(previous) = std::fs::read_to_string(&dataset_toml)
-        && previous != resolved
+        && !same_but_count(&previous)
     {
         anyhow::bail!(
             "{} holds a dataset simulated with a different config ({}); use another --out, or \
