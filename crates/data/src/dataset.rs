@@ -4,7 +4,7 @@
 //! extrinsics, camera models, the primary LiDAR's sweep times, the ego pose track); the logs
 //! themselves are opened on demand through a small LRU of memory-mapped [`LogReader`]s.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use rand::{Rng, RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use stalefusion_geom::pose::MAX_EXTRAPOLATION_NS;
 use stalefusion_geom::{CameraModel, Nanos, Pose, PoseTrack, secs_between};
 use stalefusion_logs::types::{RadarScan, names};
 use stalefusion_logs::{IndexEntry, LogError, LogReader};
@@ -61,8 +62,8 @@ struct LogMeta {
     sweeps: Vec<Nanos>,
     /// Median primary sweep period, ns.
     period_ns: Nanos,
-    /// `world <- ego`, decoded once at open.
-    track: Arc<PoseTrack>,
+    /// `world <- ego`, decoded when the log is first sampled.
+    track: OnceLock<Arc<PoseTrack>>,
     labeled: bool,
 }
 
@@ -222,6 +223,23 @@ fn closest_within(reader: &LogReader, topic: &str, t: Nanos, tol: Nanos) -> Opti
         .filter(|e| e.publish_time.abs_diff(t) <= tol)
 }
 
+/// The static extrinsics `ego <- frame` published at the start of `/tf` (capture time 0 or
+/// the first pose time), decoding only those messages.
+fn static_extrinsics(reader: &LogReader, first_pose: Nanos) -> BTreeMap<String, Pose> {
+    let mut out = BTreeMap::new();
+    for e in reader.topic_index(names::TF) {
+        if e.publish_time > first_pose {
+            break;
+        }
+        if let Ok(tf) = reader.transform(e)
+            && tf.parent == names::EGO
+        {
+            out.insert(tf.child, tf.pose);
+        }
+    }
+    out
+}
+
 /// What a log contributes: its metadata and sample keys `(sweep, camera)`, plus notes.
 type Scanned = (LogMeta, Vec<(u32, u16)>, Vec<String>);
 
@@ -242,15 +260,32 @@ fn scan_log_into(
 ) -> std::result::Result<(LogMeta, Vec<(u32, u16)>), String> {
     let reader = LogReader::open(path).map_err(|e| e.to_string())?;
     notes.extend(reader.damage().iter().map(|d| d.to_string()));
-    let track = reader.ego_track().clone();
-    if track.is_empty() {
+    // Opening must not decode the whole of /tf (its messages are spread over every chunk):
+    // the pose span comes from the index, the static extrinsics from the start of /tf, and
+    // the ego track is decoded when the log is first sampled.
+    let tf = reader.topic_index(names::TF);
+    let pose_times: Vec<Nanos> = tf
+        .iter()
+        .map(|e| e.publish_time)
+        .filter(|&t| t > 0)
+        .collect();
+    let (Some(&first_pose), Some(&last_pose)) = (pose_times.first(), pose_times.last()) else {
         return Err("no ego poses (world <- ego) on /tf".into());
-    }
+    };
+    let covered =
+        |t: Nanos| t + MAX_EXTRAPOLATION_NS >= first_pose && t <= last_pose + MAX_EXTRAPOLATION_NS;
+    let statics = static_extrinsics(&reader, first_pose);
+    let extrinsic = |frame: &str| {
+        statics
+            .get(frame)
+            .copied()
+            .or_else(|| reader.extrinsic(frame))
+    };
     let sensors =
         |list: Vec<String>, frame: fn(&str) -> String, kind: &str, notes: &mut Vec<String>| {
             let mut out = Vec::new();
             for name in list {
-                match reader.extrinsic(&frame(&name)) {
+                match extrinsic(&frame(&name)) {
                     Some(p) => out.push(Sensor {
                         name,
                         ego_from_sensor: p,
@@ -307,7 +342,7 @@ fn scan_log_into(
                 continue;
             }
         };
-        let Some(ego_from_camera) = reader.extrinsic(&names::camera_frame(&name)) else {
+        let Some(ego_from_camera) = extrinsic(&names::camera_frame(&name)) else {
             notes.push(format!(
                 "camera {name}: no extrinsic ego <- {} on /tf; left out",
                 names::camera_frame(&name)
@@ -341,7 +376,7 @@ fn scan_log_into(
     let mut keys = Vec::new();
     let mut lost = 0usize;
     for (k, &t_l) in sweeps.iter().enumerate() {
-        if track.at(t_l).is_none() || track.at(t_l.saturating_sub(period_ns)).is_none() {
+        if !covered(t_l) || !covered(t_l.saturating_sub(period_ns)) {
             lost += cameras.len();
             continue;
         }
@@ -396,7 +431,7 @@ fn scan_log_into(
         cameras,
         sweeps,
         period_ns,
-        track: Arc::new(track),
+        track: OnceLock::new(),
         labeled: !reader.labels().is_empty(),
     };
     Ok((meta, keys))
@@ -829,7 +864,10 @@ impl Dataset {
         let cfg = &self.cfg;
         let open = self.readers.get(key.log, meta)?;
         let reader = &open.reader;
-        let track = meta.track.as_ref();
+        let track = meta
+            .track
+            .get_or_init(|| Arc::new(reader.ego_track().clone()))
+            .as_ref();
         let mut times = StageTimes::default();
         let mut warnings = Vec::new();
         let choice = self.choose(reader, meta, key, rng, &mut warnings)?;
