@@ -1,0 +1,180 @@
+//! Convolution blocks: `BaseConv` (conv + BN + SiLU) and its optional depthwise-separable form.
+
+use burn::nn::activation::SiLU;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
+use burn::prelude::*;
+
+/// Configuration of a [`BaseConv`].
+#[derive(Config, Debug)]
+pub struct BaseConvConfig {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Square kernel size (odd).
+    pub kernel_size: usize,
+    /// Stride.
+    #[config(default = 1)]
+    pub stride: usize,
+    /// Convolution groups (`in_channels` for a depthwise convolution).
+    #[config(default = 1)]
+    pub groups: usize,
+    /// Batch-norm epsilon (YOLOX: 1e-3).
+    #[config(default = 1e-3)]
+    pub epsilon: f64,
+    /// Batch-norm momentum (YOLOX: 0.03).
+    #[config(default = 0.03)]
+    pub momentum: f64,
+}
+
+impl BaseConvConfig {
+    /// Builds the block on `device`.
+    pub fn init(&self, device: &Device) -> BaseConv {
+        let pad = (self.kernel_size - 1) / 2;
+        BaseConv {
+            // No bias: the batch norm that follows removes it.
+            conv: Conv2dConfig::new(
+                [self.in_channels, self.out_channels],
+                [self.kernel_size, self.kernel_size],
+            )
+            .with_stride([self.stride, self.stride])
+            .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+            .with_groups(self.groups)
+            .with_bias(false)
+            .init(device),
+            norm: BatchNormConfig::new(self.out_channels)
+                .with_epsilon(self.epsilon)
+                .with_momentum(self.momentum)
+                .init(device),
+            activation: SiLU::new(),
+        }
+    }
+}
+
+/// YOLOX `BaseConv`: `y = SiLU(BN(conv_k,s(x)))`, padding `(k - 1) / 2`.
+///
+/// Shapes: `[B, C_in, H, W] → [B, C_out, ⌈H/s⌉, ⌈W/s⌉]`.
+#[derive(Module, Debug)]
+pub struct BaseConv {
+    conv: Conv2d,
+    norm: BatchNorm,
+    activation: SiLU,
+}
+
+impl BaseConv {
+    /// Applies the block; see [`BaseConv`].
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.activation
+            .forward(self.norm.forward(self.conv.forward(x)))
+    }
+}
+
+/// Configuration of a [`SpatialConv`].
+#[derive(Config, Debug)]
+pub struct SpatialConvConfig {
+    /// Input channels.
+    pub in_channels: usize,
+    /// Output channels.
+    pub out_channels: usize,
+    /// Square kernel size (odd).
+    pub kernel_size: usize,
+    /// Stride.
+    #[config(default = 1)]
+    pub stride: usize,
+    /// Depthwise-separable (YOLOX `DWConv`) instead of a dense [`BaseConv`].
+    #[config(default = false)]
+    pub depthwise: bool,
+}
+
+impl SpatialConvConfig {
+    /// Builds the block on `device`.
+    pub fn init(&self, device: &Device) -> SpatialConv {
+        if self.depthwise {
+            SpatialConv {
+                depthwise: Some(
+                    BaseConvConfig::new(self.in_channels, self.in_channels, self.kernel_size)
+                        .with_stride(self.stride)
+                        .with_groups(self.in_channels)
+                        .init(device),
+                ),
+                conv: BaseConvConfig::new(self.in_channels, self.out_channels, 1).init(device),
+            }
+        } else {
+            SpatialConv {
+                depthwise: None,
+                conv: BaseConvConfig::new(self.in_channels, self.out_channels, self.kernel_size)
+                    .with_stride(self.stride)
+                    .init(device),
+            }
+        }
+    }
+}
+
+/// A `k x k` convolution block: a dense [`BaseConv`], or YOLOX's `DWConv` (a depthwise
+/// `BaseConv` with `groups = C_in` followed by a pointwise 1x1 `BaseConv`) when depthwise.
+///
+/// Shapes: `[B, C_in, H, W] → [B, C_out, ⌈H/s⌉, ⌈W/s⌉]`.
+#[derive(Module, Debug)]
+pub struct SpatialConv {
+    depthwise: Option<BaseConv>,
+    conv: BaseConv,
+}
+
+impl SpatialConv {
+    /// Applies the block; see [`SpatialConv`].
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = match &self.depthwise {
+            Some(depthwise) => depthwise.forward(x),
+            None => x,
+        };
+        self.conv.forward(x)
+    }
+}
+
+/// Nearest-neighbour 2x upsampling: `y[b, c, i, j] = x[b, c, ⌊i/2⌋, ⌊j/2⌋]`,
+/// `[B, C, H, W] → [B, C, 2H, 2W]` (exact; built from reshape and expand, so its backward is a
+/// plain sum).
+pub fn upsample_nearest_2x(x: Tensor<4>) -> Tensor<4> {
+    let [b, c, h, w] = x.dims();
+    x.reshape([b, c, h, 1, w, 1])
+        .expand([b, c, h, 2, w, 2])
+        .reshape([b, c, 2 * h, 2 * w])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upsample_repeats_each_pixel_2x2() {
+        let device = Device::flex();
+        let x = Tensor::<4>::from_data(
+            TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [1, 1, 2, 2]),
+            &device,
+        );
+        let y: Vec<f32> = upsample_nearest_2x(x).into_data().try_into_vec().unwrap();
+        assert_eq!(
+            y,
+            [
+                1., 1., 2., 2., 1., 1., 2., 2., 3., 3., 4., 4., 3., 3., 4., 4.
+            ]
+        );
+    }
+
+    #[test]
+    fn depthwise_block_has_fewer_parameters_and_same_shape() {
+        let device = Device::flex();
+        let dense = SpatialConvConfig::new(16, 32, 3)
+            .with_stride(2)
+            .init(&device);
+        let dw = SpatialConvConfig::new(16, 32, 3)
+            .with_stride(2)
+            .with_depthwise(true)
+            .init(&device);
+        let x = Tensor::<4>::ones([1, 16, 8, 8], &device);
+        assert_eq!(dense.forward(x.clone()).dims(), [1, 32, 4, 4]);
+        assert_eq!(dw.forward(x).dims(), [1, 32, 4, 4]);
+        assert!(crate::trainable_params(&dw) < crate::trainable_params(&dense));
+    }
+}
