@@ -1,20 +1,21 @@
 //! Samples per second of sample assembly on one core, and where the time goes.
 //!
-//! Input: a log with the default rig's sizes: one 32-beam LiDAR (32 x 1024 returns per sweep),
-//! six 384 x 192 rolling-shutter cameras (JPEG, quality 85), five radars (~70 scans/s of up to
-//! 64 points), ego poses at 100 Hz, 20 labelled objects, 2 s (20 sweeps x 6 cameras = 120
-//! samples). Every sample: read (decompress + decode), JPEG decode and normalization, point
-//! transforms (motion compensation), projection, labels, pillar binning.
+//! Input: one simulated 2 s segment of the default rig (`SimConfig::default()`: one 32-beam
+//! LiDAR, six 384 x 192 rolling-shutter cameras, five radars, nominal latencies): 20 sweeps x
+//! 6 cameras = 120 samples. Every sample: read (chunk decompression + decoding), JPEG decode
+//! and normalization, point transforms (motion compensation), projection, labels, pillar
+//! binning. The radar scans of an open log are decoded once and cached, so after the first
+//! pass the radar read is nearly free.
 //!
 //! Run: `cargo bench -p stalefusion-data --bench pipeline`; the time split is printed first.
-
-mod rig;
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use stalefusion_data::{Dataset, Mode, SampleConfig, StageTimes, epoch_order};
+use stalefusion_sim::config::SimConfig;
+use stalefusion_sim::segment::simulate_segment;
 
 fn report(name: &str, ds: &Dataset, order: &[usize]) {
     let mut sum = StageTimes::default();
@@ -59,7 +60,12 @@ fn report(name: &str, ds: &Dataset, order: &[usize]) {
 fn bench(c: &mut Criterion) {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("bench.mcap");
-    rig::write_log(&path, 20);
+    let cfg = SimConfig {
+        duration_s: 2.0,
+        segments: 1,
+        ..SimConfig::default()
+    };
+    simulate_segment(&cfg, 0, &path, &|_| {}).expect("simulate");
     let sync = Dataset::open(&[&path], SampleConfig::default()).expect("dataset");
     let aug = Dataset::open(
         &[&path],

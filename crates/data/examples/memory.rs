@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release -p stalefusion-data --example memory -- <dir> [--generate N] [--seconds S]
-//!     [--batches B] [--workers W] [--open-readers R]
+//!     [--batches B] [--workers W] [--open-readers R] [--log-window L]
 //! ```
 //!
 //! With `--generate N` it first writes N synthetic default-rig segments of S seconds (default
@@ -45,6 +45,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         2usize,
         stalefusion_data::DEFAULT_OPEN_READERS,
     );
+    let mut log_window = LoaderConfig::default().log_window;
     while let Some(a) = args.next() {
         let v: u64 = args.next().ok_or("missing value")?.parse()?;
         match a.as_str() {
@@ -53,6 +54,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "--batches" => batches = v as usize,
             "--workers" => workers = v as usize,
             "--open-readers" => open_readers = v as usize,
+            "--log-window" => log_window = v as usize,
             other => return Err(format!("unknown option {other}").into()),
         }
     }
@@ -101,6 +103,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         LoaderConfig {
             batch_size: 8,
             workers,
+            log_window,
             ..LoaderConfig::default()
         },
         0,
@@ -115,7 +118,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let wall = t.elapsed().as_secs_f64();
     println!(
         "{n} samples ({failed} failed) in {wall:.1} s = {:.0} samples/s with {workers} workers, \
-         {} logs opened, at most {open_readers} open",
+         {} logs opened, at most {open_readers} open, log window {log_window}",
         n as f64 / wall,
         ds.readers_opened()
     );

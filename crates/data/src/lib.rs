@@ -95,7 +95,7 @@ pub use dataset::{DEFAULT_OPEN_READERS, Dataset};
 pub use error::{DataError, Result};
 pub use image::{ImageArray, decode_jpeg};
 pub use labels::{Target, targets_at};
-pub use loader::{Batch, Loader, LoaderConfig, epoch_order, sample_seed};
+pub use loader::{Batch, Loader, LoaderConfig, epoch_order, epoch_order_windowed, sample_seed};
 pub use pillars::{Pillars, bin_points, grid_size};
 pub use points::{CameraAtTc, PointSet, PointStats, project_sweep};
 pub use sample::{Jitter, Sample, SampleKey, SampleMeta, StageTimes, Staleness};

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use crate::dataset::Dataset;
 use crate::error::{DataError, Result};
-use crate::sample::Sample;
+use crate::sample::{Sample, SampleKey};
 
 /// How a [`Loader`] batches and schedules.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -25,6 +25,11 @@ pub struct LoaderConfig {
     pub batch_size: usize,
     /// Shuffle the order every epoch (seeded); otherwise dataset order.
     pub shuffle: bool,
+    /// Shuffle this many logs at a time: the epoch visits the logs in a shuffled order, in
+    /// windows of `log_window` logs, and shuffles all samples of a window. It keeps the logs
+    /// in use few (each is opened about once per epoch when the dataset keeps at least this
+    /// many open, see [`Dataset::with_open_readers`]); 0 shuffles across all logs at once.
+    pub log_window: usize,
     /// The dataset seed: with the epoch and the sample index it seeds every random choice.
     pub seed: u64,
     /// Worker threads assembling samples; 0 assembles in the calling thread, on demand.
@@ -40,6 +45,7 @@ impl Default for LoaderConfig {
         Self {
             batch_size: 8,
             shuffle: true,
+            log_window: 16,
             seed: 0,
             workers: 2,
             prefetch: 2,
@@ -75,15 +81,54 @@ pub fn sample_seed(seed: u64, epoch: u64, index: usize) -> u64 {
     splitmix(splitmix(splitmix(seed) ^ epoch) ^ index as u64)
 }
 
+fn shuffle_in_place<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
+    for i in (1..v.len()).rev() {
+        let j = rng.random_range(0..=i);
+        v.swap(i, j);
+    }
+}
+
+fn order_rng(seed: u64, epoch: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(splitmix(seed ^ 0x5EED_0F0D) ^ splitmix(epoch))
+}
+
 /// The sample order of `epoch`: `0..len`, shuffled by a stream seeded from `(seed, epoch)`.
 pub fn epoch_order(len: usize, seed: u64, epoch: u64, shuffle: bool) -> Vec<usize> {
     let mut order: Vec<usize> = (0..len).collect();
     if shuffle {
-        let mut rng = ChaCha8Rng::seed_from_u64(splitmix(seed ^ 0x5EED_0F0D) ^ splitmix(epoch));
-        for i in (1..len).rev() {
-            let j = rng.random_range(0..=i);
-            order.swap(i, j);
+        shuffle_in_place(&mut order, &mut order_rng(seed, epoch));
+    }
+    order
+}
+
+/// The sample order of `epoch` visiting logs `window` at a time: the logs (`SampleKey::log`
+/// of `keys`) in a seeded shuffled order, and within each window of `window` logs all their
+/// samples shuffled. `window` 0 (or at least the number of logs) is [`epoch_order`].
+pub fn epoch_order_windowed(
+    keys: &[SampleKey],
+    seed: u64,
+    epoch: u64,
+    window: usize,
+) -> Vec<usize> {
+    let mut logs: Vec<u32> = keys.iter().map(|k| k.log).collect();
+    logs.sort_unstable();
+    logs.dedup();
+    if window == 0 || window >= logs.len() {
+        return epoch_order(keys.len(), seed, epoch, true);
+    }
+    let mut rng = order_rng(seed, epoch);
+    shuffle_in_place(&mut logs, &mut rng);
+    let mut by_log: std::collections::HashMap<u32, Vec<usize>> = Default::default();
+    for (i, k) in keys.iter().enumerate() {
+        by_log.entry(k.log).or_default().push(i);
+    }
+    let mut order = Vec::with_capacity(keys.len());
+    for w in logs.chunks(window) {
+        let start = order.len();
+        for l in w {
+            order.extend_from_slice(by_log.get(l).map_or(&[][..], |v| v.as_slice()));
         }
+        shuffle_in_place(&mut order[start..], &mut rng);
     }
     order
 }
@@ -152,7 +197,11 @@ impl Loader {
         if cfg.batch_size == 0 {
             return Err(DataError::Config("loader batch_size must be >= 1".into()));
         }
-        let order = epoch_order(dataset.len(), cfg.seed, epoch, cfg.shuffle);
+        let order = if cfg.shuffle {
+            epoch_order_windowed(dataset.keys(), cfg.seed, epoch, cfg.log_window)
+        } else {
+            epoch_order(dataset.len(), cfg.seed, epoch, false)
+        };
         let mut batches: Vec<Vec<usize>> = order
             .chunks(cfg.batch_size)
             .map(<[usize]>::to_vec)
@@ -261,5 +310,41 @@ mod tests {
         assert_eq!(epoch_order(5, 7, 3, false), vec![0, 1, 2, 3, 4]);
         assert_ne!(sample_seed(1, 0, 5), sample_seed(1, 0, 6));
         assert_ne!(sample_seed(1, 0, 5), sample_seed(1, 1, 5));
+    }
+
+    #[test]
+    fn windowed_orders_visit_few_logs_at_a_time() {
+        let keys: Vec<SampleKey> = (0..10u32)
+            .flat_map(|log| {
+                (0..7u32).map(move |sweep| SampleKey {
+                    log,
+                    sweep,
+                    camera: 0,
+                })
+            })
+            .collect();
+        let order = epoch_order_windowed(&keys, 3, 0, 3);
+        let mut sorted = order.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, (0..70).collect::<Vec<_>>());
+        assert_eq!(order, epoch_order_windowed(&keys, 3, 0, 3));
+        assert_ne!(order, epoch_order_windowed(&keys, 3, 1, 3));
+        // Windows of 3 logs (21 samples), the last of 1 log.
+        for (w, chunk) in order.chunks(21).enumerate() {
+            let mut logs: Vec<u32> = chunk.iter().map(|&i| keys[i].log).collect();
+            logs.sort_unstable();
+            logs.dedup();
+            assert_eq!(logs.len(), if w < 3 { 3 } else { 1 });
+        }
+        // Samples are mixed within a window, not log after log.
+        assert!(
+            order[..21]
+                .windows(2)
+                .any(|p| keys[p[0]].log != keys[p[1]].log)
+        );
+        assert_eq!(
+            epoch_order_windowed(&keys, 3, 0, 0),
+            epoch_order(70, 3, 0, true)
+        );
     }
 }

@@ -7,6 +7,10 @@
 //! The pillar features `D = F + 5` of a point are its `F` point features followed by the
 //! PointPillars augmentations: the offsets of its camera-frame `x, y, z` to the mean of the
 //! pillar's kept points, and the offsets of its pixel `u, v` to the cell centre.
+//!
+//! The sparse form ([`Pillars`]: non-empty pillars and their cells) is what a sample holds;
+//! [`Pillars::write_dense`] scatters it into the dense `[grid_h * grid_w, N, D]` + mask layout
+//! of the `pillars` crate's encoder (cells row-major), e.g. into a batch buffer.
 
 use rand::{Rng, RngExt};
 
@@ -67,6 +71,55 @@ impl Pillars {
         let d = self.num_features;
         let i = (p * self.max_points + slot) * d;
         &self.features[i..i + d]
+    }
+
+    /// Lengths of the dense layout: `grid_h * grid_w * N * D` features and
+    /// `grid_h * grid_w * N` mask values.
+    pub fn dense_len(&self) -> (usize, usize) {
+        let cells = self.grid_h * self.grid_w;
+        (
+            cells * self.max_points * self.num_features,
+            cells * self.max_points,
+        )
+    }
+
+    /// Scatters the pillars into the dense layout the pillar encoder takes: every cell of the
+    /// grid in row-major order, `features: [grid_h * grid_w, N, D]` (empty cells and padding
+    /// zero) and `mask: [grid_h * grid_w, N]` (1.0 real, 0.0 padding). The slices (e.g. one
+    /// sample's part of a batch buffer) must have the [`Pillars::dense_len`] lengths.
+    pub fn write_dense(&self, features: &mut [f32], mask: &mut [f32]) -> Result<(), String> {
+        let (nf, nm) = self.dense_len();
+        if features.len() != nf || mask.len() != nm {
+            return Err(format!(
+                "dense pillars need {nf} features and {nm} mask values, got {} and {}",
+                features.len(),
+                mask.len()
+            ));
+        }
+        features.fill(0.0);
+        mask.fill(0.0);
+        let (n, d) = (self.max_points, self.num_features);
+        for (p, &cell) in self.cells.iter().enumerate() {
+            let c = cell as usize;
+            features[c * n * d..(c + 1) * n * d]
+                .copy_from_slice(&self.features[p * n * d..(p + 1) * n * d]);
+            for (dst, &m) in mask[c * n..(c + 1) * n]
+                .iter_mut()
+                .zip(&self.mask[p * n..(p + 1) * n])
+            {
+                *dst = f32::from(m);
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Pillars::write_dense`] into new vectors: `(features, mask)`.
+    pub fn to_dense(&self) -> (Vec<f32>, Vec<f32>) {
+        let (nf, nm) = self.dense_len();
+        let (mut f, mut m) = (vec![0.0; nf], vec![0.0; nm]);
+        // The lengths are the ones asked for, so this cannot fail.
+        let _ = self.write_dense(&mut f, &mut m);
+        (f, m)
     }
 }
 

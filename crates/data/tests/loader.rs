@@ -25,6 +25,7 @@ fn run(ds: &Arc<Dataset>, workers: usize, epoch: u64) -> Vec<(usize, Vec<usize>,
     let cfg = LoaderConfig {
         batch_size: 5,
         shuffle: true,
+        log_window: 16,
         seed: 11,
         workers,
         prefetch: 2,

@@ -72,6 +72,24 @@ fn check(set: &PointSet, p: &Pillars, w: u32, h: u32, stride: u32, n: usize) {
     }
     assert_eq!(p.dropped, dropped);
     assert_eq!(p.features.len(), p.len() * n * 11);
+    // The dense layout: every cell row-major, empty cells zero.
+    let (dense, dmask) = p.to_dense();
+    assert_eq!(dense.len(), gh * gw * n * 11);
+    for c in 0..gh * gw {
+        let filled = non_empty.iter().position(|&x| x == c);
+        for slot in 0..n {
+            let m = dmask[c * n + slot];
+            let f = &dense[(c * n + slot) * 11..(c * n + slot + 1) * 11];
+            match filled {
+                Some(pi) => {
+                    assert_eq!(m, p.mask[pi * n + slot] as f32);
+                    assert_eq!(f, p.slot(pi, slot));
+                }
+                None => assert!(m == 0.0 && f.iter().all(|&x| x == 0.0)),
+            }
+        }
+    }
+    assert!(p.write_dense(&mut [0.0; 3], &mut [0.0; 1]).is_err());
 }
 
 #[test]

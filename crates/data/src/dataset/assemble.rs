@@ -1,0 +1,508 @@
+//! Assembling one sample: choosing the camera frame, sweeps and radar buffer by mode, then
+//! decoding, motion compensation, projection, labels and pillars.
+
+use std::time::Instant;
+
+use rand::{Rng, RngExt};
+use stalefusion_geom::{Nanos, secs_between};
+use stalefusion_logs::IndexEntry;
+use stalefusion_logs::LogReader;
+use stalefusion_logs::types::names;
+use std::sync::Arc;
+
+use super::Dataset;
+use super::scan::{LogMeta, closest_within, shift, sync_frame};
+use crate::config::Mode;
+use crate::error::{DataError, Result};
+use crate::image::decode_jpeg;
+use crate::labels::targets_at;
+use crate::pillars::bin_points;
+use crate::points::{
+    CameraAtTc, CameraPoint, Layout, PointSet, PointStats, lidar_input, point_time, project_into,
+    radar_input, to_camera,
+};
+use crate::sample::{Jitter, Sample, SampleKey, SampleMeta, StageTimes, Staleness};
+
+/// What [`Dataset::choose`] picked for a sample.
+pub(super) struct Choice {
+    pub(super) frame: IndexEntry,
+    /// `(lidar index, sweep)`.
+    pub(super) lidar: Vec<(usize, IndexEntry)>,
+    /// The radar buffer ends at the newest scan captured at or before this time.
+    pub(super) radar_end: Option<Nanos>,
+    /// Only scans that had arrived by then count (on-vehicle).
+    pub(super) arrived_by: Option<Nanos>,
+    pub(super) jitter: Option<Jitter>,
+    pub(super) decision: Option<Nanos>,
+}
+
+/// A radar buffer: its end `T_R` and the scans in it, `(radar, scan index)`.
+pub(super) struct RadarBuffer {
+    pub(super) t_r: Option<Nanos>,
+    pub(super) scans: Vec<(usize, usize)>,
+}
+
+impl Dataset {
+    /// The primary sweep closest to `t` and every other LiDAR's sweep closest to it (within
+    /// half a period).
+    fn lidar_near(
+        &self,
+        reader: &LogReader,
+        meta: &LogMeta,
+        primary: Option<IndexEntry>,
+        warnings: &mut Vec<String>,
+    ) -> Vec<(usize, IndexEntry)> {
+        let Some(p) = primary else {
+            return Vec::new();
+        };
+        let mut out = vec![(meta.primary, p)];
+        for (i, l) in meta.lidars.iter().enumerate() {
+            if i == meta.primary {
+                continue;
+            }
+            let topic = names::lidar_topic(&l.name);
+            match closest_within(reader, &topic, p.publish_time, meta.period_ns / 2) {
+                Some(e) => out.push((i, e)),
+                None => warnings.push(format!(
+                    "LiDAR {}: no sweep within half a period of T_L = {} ns; left out",
+                    l.name, p.publish_time
+                )),
+            }
+        }
+        out
+    }
+
+    /// The newest radar scan time at or before `end` over all radars (arrived by `arrived_by`).
+    fn newest_radar(
+        reader: &LogReader,
+        meta: &LogMeta,
+        end: Nanos,
+        arrived_by: Option<Nanos>,
+    ) -> Option<Nanos> {
+        meta.radars
+            .iter()
+            .filter_map(|r| {
+                let e = reader.radar_scans(&r.name);
+                let i = e.partition_point(|x| x.publish_time <= end);
+                e[..i]
+                    .iter()
+                    .rev()
+                    .find(|x| arrived_by.is_none_or(|d| x.log_time <= d))
+                    .map(|x| x.publish_time)
+            })
+            .max()
+    }
+
+    /// Chooses the messages of a sample by the configured mode.
+    fn choose<R: Rng + ?Sized>(
+        &self,
+        reader: &LogReader,
+        meta: &LogMeta,
+        key: SampleKey,
+        rng: &mut R,
+        warnings: &mut Vec<String>,
+    ) -> Result<Choice> {
+        let cam = &meta.cameras[key.camera as usize];
+        let t_l = meta.sweeps[key.sweep as usize];
+        let frames = reader.camera_frames(&cam.name);
+        let cam_topic = names::camera_image_topic(&cam.name);
+        let primary = &meta.lidars[meta.primary];
+        let lidar_topic = names::lidar_topic(&primary.name);
+        let key_sweep = reader
+            .lidar_sweeps(&primary.name)
+            .get(key.sweep as usize)
+            .copied();
+        let missing = |what: String| DataError::Missing {
+            log: meta.path.clone(),
+            what,
+        };
+        let sync = || {
+            sync_frame(frames, t_l, meta.period_ns).ok_or_else(|| {
+                missing(format!(
+                    "camera {}: no frame phase-locked to the sweep at T_L = {t_l} ns",
+                    cam.name
+                ))
+            })
+        };
+        let radar_sync = Self::newest_radar(reader, meta, t_l, None);
+        let mut choice = Choice {
+            frame: match frames.first() {
+                Some(f) => *f,
+                None => return Err(missing(format!("camera {}: no frames", cam.name))),
+            },
+            lidar: Vec::new(),
+            radar_end: radar_sync,
+            arrived_by: None,
+            jitter: None,
+            decision: None,
+        };
+        match self.cfg.mode {
+            Mode::Synchronized => {
+                choice.frame = sync()?;
+                choice.lidar = self.lidar_near(reader, meta, key_sweep, warnings);
+            }
+            Mode::Stale {
+                camera_s,
+                lidar_s,
+                radar_s,
+            } => {
+                let s = sync()?;
+                let tol = meta.period_ns / 2;
+                choice.frame = if camera_s > 0.0 {
+                    let want = shift(s.publish_time, -camera_s);
+                    closest_within(reader, &cam_topic, want, tol).ok_or_else(|| {
+                        missing(format!("camera {}: no frame near {want} ns", cam.name))
+                    })?
+                } else {
+                    s
+                };
+                let sweep = if lidar_s > 0.0 {
+                    let want = shift(t_l, -lidar_s);
+                    let e = closest_within(reader, &lidar_topic, want, tol).ok_or_else(|| {
+                        missing(format!("LiDAR {}: no sweep near {want} ns", primary.name))
+                    })?;
+                    Some(e)
+                } else {
+                    key_sweep
+                };
+                choice.lidar = self.lidar_near(reader, meta, sweep, warnings);
+                choice.radar_end = radar_sync.map(|t| shift(t, -radar_s));
+            }
+            Mode::Augmented {
+                p_s,
+                t_j,
+                radar_jitter,
+            } => {
+                // Always three draws, so the streams after them do not depend on the outcome.
+                let stale = rng.random_bool(p_s);
+                let dt_c = rng.random_range(-t_j..=t_j);
+                let dt_r = rng.random_range(-t_j..=t_j);
+                let s = sync()?;
+                choice.frame = if stale {
+                    reader
+                        .closest(&cam_topic, shift(s.publish_time, dt_c))
+                        .unwrap_or(s)
+                } else {
+                    s
+                };
+                choice.lidar = self.lidar_near(reader, meta, key_sweep, warnings);
+                let jitter_radar = stale && radar_jitter;
+                if jitter_radar {
+                    choice.radar_end = radar_sync.map(|t| shift(t, dt_r));
+                }
+                choice.jitter = Some(Jitter {
+                    stale,
+                    camera_s: if stale { dt_c } else { 0.0 },
+                    radar_s: jitter_radar.then_some(dt_r),
+                });
+            }
+            Mode::OnVehicle { budget_s } => {
+                let d = shift(t_l, budget_s);
+                choice.decision = Some(d);
+                choice.frame = reader.latest_arrived(&cam_topic, d).ok_or_else(|| {
+                    missing(format!(
+                        "camera {}: no frame had arrived by {d} ns",
+                        cam.name
+                    ))
+                })?;
+                for (i, l) in meta.lidars.iter().enumerate() {
+                    match reader.latest_arrived(&names::lidar_topic(&l.name), d) {
+                        Some(e) => choice.lidar.push((i, e)),
+                        None => warnings.push(format!(
+                            "LiDAR {}: no sweep had arrived by the decision time {d} ns",
+                            l.name
+                        )),
+                    }
+                }
+                // Primary first, as in the other modes.
+                choice.lidar.sort_by_key(|(i, _)| *i != meta.primary);
+                choice.radar_end = Some(d);
+                choice.arrived_by = Some(d);
+            }
+        }
+        Ok(choice)
+    }
+
+    /// The radar buffer ending at the newest scan captured at or before `end` (and arrived by
+    /// `arrived_by`): the scans with `T_R - L < time <= T_R`, in file order.
+    fn radar_buffer(
+        &self,
+        reader: &LogReader,
+        meta: &LogMeta,
+        end: Option<Nanos>,
+        arrived_by: Option<Nanos>,
+    ) -> RadarBuffer {
+        let Some(t_r) = end.and_then(|e| Self::newest_radar(reader, meta, e, arrived_by)) else {
+            return RadarBuffer {
+                t_r: None,
+                scans: Vec::new(),
+            };
+        };
+        let lo = t_r.saturating_sub(self.buffer_ns());
+        let mut scans: Vec<(usize, usize, IndexEntry)> = Vec::new();
+        for (i, r) in meta.radars.iter().enumerate() {
+            let e = reader.radar_scans(&r.name);
+            let a = e.partition_point(|x| x.publish_time <= lo);
+            let b = e.partition_point(|x| x.publish_time <= t_r);
+            scans.extend(
+                (a..b.max(a))
+                    .filter(|&j| arrived_by.is_none_or(|d| e[j].log_time <= d))
+                    .map(|j| (i, j, e[j])),
+            );
+        }
+        // File order, so that each chunk is decompressed once.
+        scans.sort_by_key(|(i, _, e)| (reader.record_range(e).start, e.publish_time, *i));
+        RadarBuffer {
+            t_r: Some(t_r),
+            scans: scans.into_iter().map(|(i, j, _)| (i, j)).collect(),
+        }
+    }
+
+    fn buffer_ns(&self) -> Nanos {
+        (self.cfg.radar_buffer_s * 1e9).round() as Nanos
+    }
+
+    /// Assembles the sample `key`, drawing every random choice (augmentation, pillar
+    /// subsampling) from `rng`.
+    pub fn sample<R: Rng + ?Sized>(&self, key: SampleKey, rng: &mut R) -> Result<Sample> {
+        let start = Instant::now();
+        let out_of_range = || DataError::OutOfRange {
+            index: usize::MAX,
+            len: self.keys.len(),
+        };
+        let meta = self.logs.get(key.log as usize).ok_or_else(out_of_range)?;
+        let cam = meta
+            .cameras
+            .get(key.camera as usize)
+            .ok_or_else(out_of_range)?;
+        if key.sweep as usize >= meta.sweeps.len() {
+            return Err(out_of_range());
+        }
+        let cfg = &self.cfg;
+        let open = self.readers.get(key.log, meta)?;
+        let reader = &open.reader;
+        let track = meta
+            .track
+            .get_or_init(|| Arc::new(reader.ego_track().clone()))
+            .as_ref();
+        let mut times = StageTimes::default();
+        let mut warnings = Vec::new();
+        let choice = self.choose(reader, meta, key, rng, &mut warnings)?;
+
+        // Camera.
+        let t = Instant::now();
+        let frame = reader
+            .camera_frame(&choice.frame)
+            .map_err(|e| self.log_err(reader, e))?;
+        times.read_camera += t.elapsed();
+        let t = Instant::now();
+        let image_err = |reason: String| DataError::Image {
+            log: meta.path.clone(),
+            camera: cam.name.clone(),
+            t_c: frame.t_c,
+            reason,
+        };
+        let image = decode_jpeg(&frame.jpeg, &cfg.normalize).map_err(image_err)?;
+        if (image.width, image.height) != (cam.model.width, cam.model.height) {
+            return Err(image_err(format!(
+                "decoded {}x{}, the calibration says {}x{}",
+                image.width, image.height, cam.model.width, cam.model.height
+            )));
+        }
+        times.jpeg += t.elapsed();
+        let t_c = frame.t_c;
+        let cam_tc =
+            CameraAtTc::new(track, &cam.ego_from_camera, cam.model, t_c).ok_or_else(|| {
+                DataError::Missing {
+                    log: meta.path.clone(),
+                    what: format!("no ego pose at T_C = {t_c} ns"),
+                }
+            })?;
+
+        // LiDAR: every LiDAR's sweep, merged.
+        let mut lidar = PointSet::empty(cfg.lidar_feature_names());
+        let mut lidar_stats = PointStats::default();
+        let mut staged: Vec<CameraPoint<1>> = Vec::new();
+        for &(li, e) in &choice.lidar {
+            let t = Instant::now();
+            let sweep = reader
+                .lidar_sweep(&e)
+                .map_err(|err| self.log_err(reader, err))?;
+            times.read_lidar += t.elapsed();
+            let t = Instant::now();
+            staged.clear();
+            let ego_from_lidar = &meta.lidars[li].ego_from_sensor;
+            to_camera(
+                &cam_tc,
+                track,
+                ego_from_lidar,
+                lidar_input(&sweep),
+                &mut staged,
+                &mut lidar_stats,
+            );
+            times.transform += t.elapsed();
+            let t = Instant::now();
+            project_into(
+                &cam_tc,
+                &staged,
+                Layout::Lidar,
+                cfg.dt_feature,
+                &mut lidar,
+                &mut lidar_stats,
+            );
+            times.projection += t.elapsed();
+        }
+        if choice.lidar.is_empty() {
+            warnings.push("no LiDAR sweep: LiDAR points empty".into());
+        }
+
+        // Radar: the buffer of all radars, merged.
+        let mut radar = PointSet::empty(cfg.radar_feature_names());
+        let mut radar_stats = PointStats::default();
+        let buffer = self.radar_buffer(reader, meta, choice.radar_end, choice.arrived_by);
+        if meta.radars.is_empty() {
+            warnings.push("no radar topic in the log: radar points empty".into());
+        } else if buffer.t_r.is_none() {
+            warnings.push("no radar scan before the buffer end: radar points empty".into());
+        }
+        if let Some(t_r) = buffer.t_r {
+            let lo = t_r.saturating_sub(self.buffer_ns());
+            let mut staged: Vec<CameraPoint<4>> = Vec::new();
+            let mut damaged = 0usize;
+            for &(ri, j) in &buffer.scans {
+                let t = Instant::now();
+                let scan = match open.radar_scan(meta, ri, j) {
+                    Ok(s) => s,
+                    Err(err) => {
+                        damaged += 1;
+                        if damaged == 1 {
+                            warnings.push(format!("radar scan skipped: {err}"));
+                        }
+                        self.note_damage(reader);
+                        continue;
+                    }
+                };
+                times.read_radar += t.elapsed();
+                let t = Instant::now();
+                let input = scan.points.iter().filter_map(|p| {
+                    let t_i = point_time(scan.t_r, p.t);
+                    // Outside the buffer window: not part of this sample (not counted).
+                    if t_i.is_some_and(|ti| ti <= lo || ti > t_r) {
+                        return None;
+                    }
+                    Some(radar_input(scan.t_r, p))
+                });
+                to_camera(
+                    &cam_tc,
+                    track,
+                    &meta.radars[ri].ego_from_sensor,
+                    input,
+                    &mut staged,
+                    &mut radar_stats,
+                );
+                times.transform += t.elapsed();
+            }
+            if damaged > 1 {
+                warnings.push(format!("{damaged} damaged radar scans skipped in all"));
+            }
+            let t = Instant::now();
+            project_into(
+                &cam_tc,
+                &staged,
+                Layout::Radar,
+                cfg.dt_feature,
+                &mut radar,
+                &mut radar_stats,
+            );
+            times.projection += t.elapsed();
+        }
+        for (name, s) in [("LiDAR", &lidar_stats), ("radar", &radar_stats)] {
+            if s.non_finite > 0 {
+                warnings.push(format!(
+                    "{name}: {} points with non-finite values dropped",
+                    s.non_finite
+                ));
+            }
+            if s.no_pose > 0 {
+                warnings.push(format!(
+                    "{name}: {} points outside the ego pose track dropped",
+                    s.no_pose
+                ));
+            }
+        }
+
+        // Labels at T_C.
+        let mut targets = Vec::new();
+        let mut label_time = None;
+        if meta.labeled {
+            let t = Instant::now();
+            let labels = reader
+                .labels_closest(t_l_of(meta, key))
+                .map_err(|e| self.log_err(reader, e))?;
+            times.read_labels += t.elapsed();
+            let t = Instant::now();
+            if let Some(labels) = labels {
+                label_time = Some(labels.t);
+                targets = targets_at(&labels, &cam_tc, &cfg.ignore, &[&lidar, &radar]);
+            }
+            times.labels += t.elapsed();
+        }
+
+        // Pillars.
+        let t = Instant::now();
+        let (w, h) = (cam.model.width, cam.model.height);
+        let lidar_pillars = bin_points(&lidar, w, h, cfg.stride, cfg.lidar_points_per_pillar, rng);
+        let radar_pillars = bin_points(&radar, w, h, cfg.stride, cfg.radar_points_per_pillar, rng);
+        times.pillars += t.elapsed();
+
+        // Staleness against the newest synchronized pairing the sample uses.
+        let lidar_t_l = choice.lidar.first().map(|(_, e)| e.publish_time);
+        let t_ref = t_l_of(meta, key)
+            .max(lidar_t_l.unwrap_or(0))
+            .max(t_c.saturating_add(cam.phase_ns));
+        let t_c_on_time = t_ref.saturating_sub(cam.phase_ns);
+        let radar_on_time = Self::newest_radar(reader, meta, t_ref, None);
+        let staleness = Staleness {
+            camera_s: secs_between(t_c_on_time, t_c),
+            lidar_s: lidar_t_l.map(|x| secs_between(t_ref, x)),
+            radar_s: match (radar_on_time, buffer.t_r) {
+                (Some(on), Some(used)) => Some(secs_between(on, used)),
+                _ => None,
+            },
+        };
+        times.total = start.elapsed();
+        Ok(Sample {
+            key,
+            meta: SampleMeta {
+                log: meta.path.clone(),
+                camera: cam.name.clone(),
+                mode: cfg.mode.name(),
+                t_l: t_l_of(meta, key),
+                t_c,
+                t_c_on_time,
+                lidar_t_l,
+                t_r: buffer.t_r,
+                label_time,
+                decision_time: choice.decision,
+                staleness,
+                jitter: choice.jitter,
+            },
+            camera: cam.model,
+            image,
+            lidar,
+            radar,
+            lidar_stats,
+            radar_stats,
+            lidar_pillars,
+            radar_pillars,
+            targets,
+            labeled: meta.labeled,
+            warnings,
+            times,
+        })
+    }
+}
+
+pub(super) fn t_l_of(meta: &LogMeta, key: SampleKey) -> Nanos {
+    meta.sweeps[key.sweep as usize]
+}

@@ -1,0 +1,318 @@
+//! Scanning a log at open: what the dataset keeps of it (sensors, extrinsics, camera models,
+//! sweep times) and which (sweep, camera) pairs the mode can assemble. Only indexes and a few
+//! small messages are read; nothing proportional to the log.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+use stalefusion_geom::pose::MAX_EXTRAPOLATION_NS;
+use stalefusion_geom::{CameraModel, Nanos, Pose, PoseTrack};
+use stalefusion_logs::types::names;
+use stalefusion_logs::{IndexEntry, LogReader};
+
+use crate::config::{Mode, SampleConfig};
+
+/// Assumed LiDAR period when a log has a single sweep, ns (10 Hz).
+pub(super) const DEFAULT_PERIOD_NS: Nanos = 100_000_000;
+
+/// A LiDAR or radar of a log with its extrinsic `ego <- sensor`.
+#[derive(Debug, Clone)]
+pub(super) struct Sensor {
+    pub(super) name: String,
+    pub(super) ego_from_sensor: Pose,
+}
+
+/// A camera of a log: intrinsics, extrinsic `ego <- camera`, phase lock.
+#[derive(Debug, Clone)]
+pub(super) struct Camera {
+    pub(super) name: String,
+    pub(super) model: CameraModel,
+    pub(super) ego_from_camera: Pose,
+    /// Phase lock `T_L - T_C` of this camera's synchronized frames, ns (median over the log).
+    pub(super) phase_ns: Nanos,
+}
+
+/// What the dataset keeps of a log between samples.
+#[derive(Debug)]
+pub(super) struct LogMeta {
+    pub(super) path: PathBuf,
+    /// LiDARs with extrinsics; `lidars[primary]` keys the samples.
+    pub(super) lidars: Vec<Sensor>,
+    pub(super) primary: usize,
+    pub(super) radars: Vec<Sensor>,
+    pub(super) cameras: Vec<Camera>,
+    /// `T_L` of every primary sweep, in index order.
+    pub(super) sweeps: Vec<Nanos>,
+    /// Median primary sweep period, ns.
+    pub(super) period_ns: Nanos,
+    /// `world <- ego`, decoded when the log is first sampled.
+    pub(super) track: OnceLock<Arc<PoseTrack>>,
+    pub(super) labeled: bool,
+}
+
+/// The median difference of sorted times.
+pub(super) fn median_gap(t: &[Nanos]) -> Option<Nanos> {
+    let mut gaps: Vec<Nanos> = t
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|&g| g > 0)
+        .collect();
+    if gaps.is_empty() {
+        return None;
+    }
+    gaps.sort_unstable();
+    Some(gaps[gaps.len() / 2])
+}
+
+/// The newest entry captured at or before `t` (the first to arrive among equal capture times).
+pub(super) fn newest_at_or_before(entries: &[IndexEntry], t: Nanos) -> Option<IndexEntry> {
+    let i = entries.partition_point(|e| e.publish_time <= t);
+    let p = entries.get(i.checked_sub(1)?)?.publish_time;
+    entries
+        .get(entries.partition_point(|e| e.publish_time < p))
+        .copied()
+}
+
+/// The camera frame phase-locked to the sweep ending at `t_l`: the newest frame captured at or
+/// before `t_l`, if it is less than one LiDAR period older (else the frame was lost).
+pub(super) fn sync_frame(frames: &[IndexEntry], t_l: Nanos, period: Nanos) -> Option<IndexEntry> {
+    newest_at_or_before(frames, t_l).filter(|e| t_l - e.publish_time < period)
+}
+
+/// `t + s` seconds, saturating at the ends of the time range.
+pub(super) fn shift(t: Nanos, s: f64) -> Nanos {
+    let v = t as f64 + s * 1e9;
+    if v <= 0.0 {
+        0
+    } else if v >= u64::MAX as f64 {
+        u64::MAX
+    } else {
+        (t as i128 + (s * 1e9).round() as i128).clamp(0, u64::MAX as i128) as Nanos
+    }
+}
+
+pub(super) fn closest_within(
+    reader: &LogReader,
+    topic: &str,
+    t: Nanos,
+    tol: Nanos,
+) -> Option<IndexEntry> {
+    reader
+        .closest(topic, t)
+        .filter(|e| e.publish_time.abs_diff(t) <= tol)
+}
+
+/// The static extrinsics `ego <- frame` published at the start of `/tf` (capture time 0 or
+/// the first pose time), decoding only those messages.
+pub(super) fn static_extrinsics(reader: &LogReader, first_pose: Nanos) -> BTreeMap<String, Pose> {
+    let mut out = BTreeMap::new();
+    for e in reader.topic_index(names::TF) {
+        if e.publish_time > first_pose {
+            break;
+        }
+        if let Ok(tf) = reader.transform(e)
+            && tf.parent == names::EGO
+        {
+            out.insert(tf.child, tf.pose);
+        }
+    }
+    out
+}
+
+/// What a log contributes: its metadata and sample keys `(sweep, camera)`, plus notes.
+pub(super) type Scanned = (LogMeta, Vec<(u32, u16)>, Vec<String>);
+
+/// Scans a log; on failure the reason includes the notes gathered before it.
+pub(super) fn scan_log(path: &Path, cfg: &SampleConfig) -> std::result::Result<Scanned, String> {
+    let mut notes = Vec::new();
+    match scan_log_into(path, cfg, &mut notes) {
+        Ok((meta, keys)) => Ok((meta, keys, notes)),
+        Err(reason) if notes.is_empty() => Err(reason),
+        Err(reason) => Err(format!("{reason} ({})", notes.join("; "))),
+    }
+}
+
+pub(super) fn scan_log_into(
+    path: &Path,
+    cfg: &SampleConfig,
+    notes: &mut Vec<String>,
+) -> std::result::Result<(LogMeta, Vec<(u32, u16)>), String> {
+    let reader = LogReader::open(path).map_err(|e| e.to_string())?;
+    notes.extend(reader.damage().iter().map(|d| d.to_string()));
+    // Opening must not decode the whole of /tf (its messages are spread over every chunk):
+    // the pose span comes from the index, the static extrinsics from the start of /tf, and
+    // the ego track is decoded when the log is first sampled.
+    let tf = reader.topic_index(names::TF);
+    let pose_times: Vec<Nanos> = tf
+        .iter()
+        .map(|e| e.publish_time)
+        .filter(|&t| t > 0)
+        .collect();
+    let (Some(&first_pose), Some(&last_pose)) = (pose_times.first(), pose_times.last()) else {
+        return Err("no ego poses (world <- ego) on /tf".into());
+    };
+    let covered =
+        |t: Nanos| t + MAX_EXTRAPOLATION_NS >= first_pose && t <= last_pose + MAX_EXTRAPOLATION_NS;
+    let statics = static_extrinsics(&reader, first_pose);
+    let extrinsic = |frame: &str| {
+        statics
+            .get(frame)
+            .copied()
+            .or_else(|| reader.extrinsic(frame))
+    };
+    let sensors =
+        |list: Vec<String>, frame: fn(&str) -> String, kind: &str, notes: &mut Vec<String>| {
+            let mut out = Vec::new();
+            for name in list {
+                match extrinsic(&frame(&name)) {
+                    Some(p) => out.push(Sensor {
+                        name,
+                        ego_from_sensor: p,
+                    }),
+                    None => notes.push(format!(
+                        "{kind} {name}: no extrinsic ego <- {} on /tf; left out",
+                        frame(&name)
+                    )),
+                }
+            }
+            out
+        };
+    let lidars = sensors(reader.lidars(), names::lidar_frame, "LiDAR", notes);
+    if lidars.is_empty() {
+        return Err("no LiDAR topic with an extrinsic (samples are made per LiDAR sweep)".into());
+    }
+    let radars = sensors(reader.radars(), names::radar_frame, "radar", notes);
+    if radars.is_empty() {
+        notes.push("no radar topic: samples have no radar points".into());
+    }
+    let primary = reader
+        .metadata_named("stalefusion.segment")
+        .and_then(|m| m.get("primary_lidar"))
+        .and_then(|n| lidars.iter().position(|l| &l.name == n))
+        .unwrap_or(0);
+    let sweeps: Vec<Nanos> = reader
+        .lidar_sweeps(&lidars[primary].name)
+        .iter()
+        .map(|e| e.publish_time)
+        .collect();
+    let period_ns = median_gap(&sweeps).unwrap_or(DEFAULT_PERIOD_NS);
+
+    let mut cameras = Vec::new();
+    let in_log = reader.cameras();
+    for want in &cfg.cameras {
+        if !in_log.contains(want) {
+            notes.push(format!("camera {want} (from the config) is not in the log"));
+        }
+    }
+    for name in in_log {
+        if !cfg.cameras.is_empty() && !cfg.cameras.contains(&name) {
+            continue;
+        }
+        let info = match reader.camera_info(&name) {
+            Ok(Some(i)) => i,
+            Ok(None) => {
+                notes.push(format!("camera {name}: no calibration; left out"));
+                continue;
+            }
+            Err(e) => {
+                notes.push(format!(
+                    "camera {name}: calibration unreadable ({e}); left out"
+                ));
+                continue;
+            }
+        };
+        let Some(ego_from_camera) = extrinsic(&names::camera_frame(&name)) else {
+            notes.push(format!(
+                "camera {name}: no extrinsic ego <- {} on /tf; left out",
+                names::camera_frame(&name)
+            ));
+            continue;
+        };
+        let frames = reader.camera_frames(&name);
+        let mut phases: Vec<Nanos> = sweeps
+            .iter()
+            .filter_map(|&t_l| sync_frame(frames, t_l, period_ns).map(|e| t_l - e.publish_time))
+            .collect();
+        if phases.is_empty() {
+            notes.push(format!(
+                "camera {name}: no frame within one LiDAR period before any sweep end; left out"
+            ));
+            continue;
+        }
+        phases.sort_unstable();
+        cameras.push(Camera {
+            name,
+            model: info.model,
+            ego_from_camera,
+            phase_ns: phases[phases.len() / 2],
+        });
+    }
+    if cameras.is_empty() {
+        return Err("no usable camera (calibration, extrinsic and frames)".into());
+    }
+
+    let lidar_topic = names::lidar_topic(&lidars[primary].name);
+    let mut keys = Vec::new();
+    let mut lost = 0usize;
+    for (k, &t_l) in sweeps.iter().enumerate() {
+        if !covered(t_l) || !covered(t_l.saturating_sub(period_ns)) {
+            lost += cameras.len();
+            continue;
+        }
+        for (c, cam) in cameras.iter().enumerate() {
+            let frames = reader.camera_frames(&cam.name);
+            let topic = names::camera_image_topic(&cam.name);
+            let sync = sync_frame(frames, t_l, period_ns);
+            let ok = match cfg.mode {
+                Mode::Synchronized | Mode::Augmented { .. } => sync.is_some(),
+                Mode::Stale {
+                    camera_s, lidar_s, ..
+                } => {
+                    let tol = period_ns / 2;
+                    sync.is_some_and(|s| {
+                        (camera_s == 0.0
+                            || closest_within(
+                                &reader,
+                                &topic,
+                                shift(s.publish_time, -camera_s),
+                                tol,
+                            )
+                            .is_some())
+                            && (lidar_s == 0.0
+                                || closest_within(&reader, &lidar_topic, shift(t_l, -lidar_s), tol)
+                                    .is_some())
+                    })
+                }
+                Mode::OnVehicle { budget_s } => reader
+                    .latest_arrived(&topic, shift(t_l, budget_s))
+                    .is_some(),
+            };
+            if ok {
+                keys.push((k as u32, c as u16));
+            } else {
+                lost += 1;
+            }
+        }
+    }
+    if lost > 0 {
+        notes.push(format!(
+            "{lost} of {} (sweep, camera) pairs cannot be assembled in mode {} (lost frames, \
+             log edges or missing poses)",
+            sweeps.len() * cameras.len(),
+            cfg.mode.name()
+        ));
+    }
+    let meta = LogMeta {
+        path: path.to_path_buf(),
+        lidars,
+        primary,
+        radars,
+        cameras,
+        sweeps,
+        period_ns,
+        track: OnceLock::new(),
+        labeled: !reader.labels().is_empty(),
+    };
+    Ok((meta, keys))
+}
