@@ -22,6 +22,8 @@ enum Command {
     Profile(cmd::profile::Args),
     /// Draw one camera image with LiDAR points and ground-truth boxes projected into it.
     Show(cmd::show::Args),
+    /// Dataset tools: statistics of assembled samples per mode.
+    Dataset(cmd::dataset::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,5 +32,6 @@ fn main() -> anyhow::Result<()> {
         Command::Simulate(args) => cmd::simulate::run(args),
         Command::Profile(args) => cmd::profile::run(args),
         Command::Show(args) => cmd::show::run(args),
+        Command::Dataset(args) => cmd::dataset::run(args),
     }
 }

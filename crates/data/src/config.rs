@@ -58,8 +58,10 @@ pub enum Mode {
         radar_jitter: bool,
     },
     /// What had arrived at the perception computer (`log_time <=` the decision time
-    /// `d = T_L + budget_s`): the newest LiDAR sweep, the newest frame of the camera, the radar
-    /// scans; the staleness of each modality is reported with the sample.
+    /// `d = T_L + budget_s`), cycle by cycle: the newest LiDAR sweep and camera frame captured
+    /// no later than this cycle's `T_L` (this cycle's if it has arrived, an older, stale one if
+    /// not; never the next cycle's), and the radar scans that had arrived by `d`. The
+    /// staleness of each modality is reported with the sample.
     OnVehicle {
         /// Time from the sweep end `T_L` to the decision, seconds.
         #[serde(default = "default_budget_s")]
@@ -77,7 +79,8 @@ fn default_true() -> bool {
     true
 }
 fn default_budget_s() -> f64 {
-    0.05
+    // Covers the nominal LiDAR delay (35 ms + jitter) and most of the busy one (45 ms + jitter).
+    0.08
 }
 
 impl Mode {
@@ -330,7 +333,7 @@ mod tests {
             }
         );
         let c = parse("[mode]\nkind = \"on_vehicle\"\n").unwrap();
-        assert_eq!(c.mode, Mode::OnVehicle { budget_s: 0.05 });
+        assert_eq!(c.mode, Mode::OnVehicle { budget_s: 0.08 });
         assert_eq!(c.mode.name(), "on_vehicle");
     }
 

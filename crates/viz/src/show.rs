@@ -233,3 +233,36 @@ pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowR
         },
     ))
 }
+
+/// Draws an assembled sample (from `stalefusion-data`) on its camera image: LiDAR points
+/// coloured by `dt = T_C - T_i` over [-0.2, 0.2] s (blue = captured after the image, red =
+/// before), radar points as larger dots with a white rim, targets as 3D boxes (class colours;
+/// ignore-flagged ones grey).
+pub fn render_sample(
+    sample: &stalefusion_data::Sample,
+    jpeg: &[u8],
+) -> Result<RgbImage, ShowError> {
+    let mut img = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
+        .map_err(|source| ShowError::Image {
+            t_c: sample.meta.t_c,
+            source,
+        })?
+        .to_rgb8();
+    let colour = |dt: f32| turbo(((0.2 - dt as f64) / 0.4).clamp(0.0, 1.0));
+    for (uv, &dt) in sample.lidar.uv.iter().zip(&sample.lidar.dt) {
+        draw_point(&mut img, uv[0] as f64, uv[1] as f64, 1.0, colour(dt));
+    }
+    for (uv, &dt) in sample.radar.uv.iter().zip(&sample.radar.dt) {
+        draw_point(&mut img, uv[0] as f64, uv[1] as f64, 3.0, [255, 255, 255]);
+        draw_point(&mut img, uv[0] as f64, uv[1] as f64, 2.0, colour(dt));
+    }
+    for t in &sample.targets {
+        let c = if t.ignore {
+            [150, 150, 150]
+        } else {
+            class_color(t.class.index())
+        };
+        draw_box3(&mut img, &sample.camera, &t.box3, c);
+    }
+    Ok(img)
+}

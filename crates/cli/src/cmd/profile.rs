@@ -19,7 +19,7 @@ pub struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Decision time after each sweep's capture, milliseconds.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 80.0)]
     budget_ms: f64,
 }
 

@@ -27,12 +27,24 @@ pub struct Args {
     /// Do not draw ground-truth boxes.
     #[arg(long)]
     no_boxes: bool,
+    /// Show an assembled training/evaluation sample instead: synchronized,
+    /// camera-stale-<ms>ms, lidar-stale-<ms>ms, radar-stale-<ms>ms, augmented, on-vehicle.
+    /// Points are then coloured by dt = T_C - T_i (red = older than the image, blue = newer),
+    /// radar points ringed in white, ignore-flagged boxes grey.
+    #[arg(long)]
+    mode: Option<String>,
+    /// Seed of the augmentation draws (with --mode augmented).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     /// Output PNG.
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run(args: Args) -> Result<()> {
+    if let Some(mode) = &args.mode {
+        return show_sample(&args, mode);
+    }
     let reader = LogReader::open(&args.log)?;
     for d in reader.damage() {
         eprintln!("warning: {d}");
@@ -60,5 +72,82 @@ pub fn run(args: Args) -> Result<()> {
         report.boxes,
         args.out.display()
     );
+    Ok(())
+}
+
+/// `--mode`: assemble the sample of the sweep closest to `--time` for `--camera` and draw it.
+fn show_sample(args: &Args, mode: &str) -> Result<()> {
+    use rand::SeedableRng;
+    let mut cfg = stalefusion_data::SampleConfig::default();
+    cfg.mode = crate::cmd::dataset::parse_mode(mode, &cfg)?;
+    let dataset = stalefusion_data::Dataset::open(std::slice::from_ref(&args.log), cfg)?;
+    let reader = LogReader::open(&args.log)?;
+    let cameras = dataset.cameras(0);
+    let cam = cameras
+        .iter()
+        .position(|c| *c == args.camera)
+        .with_context(|| {
+            format!(
+                "no camera {:?} in {} (cameras: {})",
+                args.camera,
+                args.log.display(),
+                cameras.join(", ")
+            )
+        })?;
+    let (start, _) = reader
+        .ego_track()
+        .span()
+        .context("the log has no ego poses on /tf")?;
+    let t = start + stalefusion_geom::to_nanos(args.time);
+    let lidar = reader
+        .lidars()
+        .first()
+        .cloned()
+        .context("the log has no LiDAR")?;
+    let sweeps = reader.lidar_sweeps(&lidar);
+    // The key whose sweep is closest to the requested time, for this camera.
+    let key = dataset
+        .keys()
+        .iter()
+        .filter(|k| k.camera as usize == cam)
+        .min_by_key(|k| {
+            sweeps
+                .get(k.sweep as usize)
+                .map_or(u64::MAX, |e| e.publish_time.abs_diff(t))
+        })
+        .copied()
+        .context("no sample can be assembled for this camera")?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let sample = dataset.sample(key, &mut rng)?;
+    let frame = reader
+        .closest_camera_frame(&args.camera, sample.meta.t_c)?
+        .context("the sample's camera frame is not in the log")?;
+    let img = stalefusion_viz::show::render_sample(&sample, &frame.jpeg)?;
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    img.save_with_format(&args.out, image::ImageFormat::Png)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    let st = &sample.meta.staleness;
+    println!(
+        "mode {}: T_C = {:.3} s (on time {:.3} s), staleness camera {:.0} ms, LiDAR {}, radar {}; \
+         {} LiDAR + {} radar points, {} targets ({} ignored); wrote {}",
+        sample.meta.mode,
+        sample.meta.t_c as f64 * 1e-9,
+        sample.meta.t_c_on_time as f64 * 1e-9,
+        st.camera_s * 1e3,
+        st.lidar_s
+            .map_or("-".into(), |x| format!("{:.0} ms", x * 1e3)),
+        st.radar_s
+            .map_or("-".into(), |x| format!("{:.0} ms", x * 1e3)),
+        sample.lidar.len(),
+        sample.radar.len(),
+        sample.targets.len(),
+        sample.targets.iter().filter(|t| t.ignore).count(),
+        args.out.display()
+    );
+    for w in &sample.warnings {
+        eprintln!("warning: {w}");
+    }
     Ok(())
 }

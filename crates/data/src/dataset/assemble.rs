@@ -199,14 +199,16 @@ impl Dataset {
             Mode::OnVehicle { budget_s } => {
                 let d = shift(t_l, budget_s);
                 choice.decision = Some(d);
-                choice.frame = reader.latest_arrived(&cam_topic, d).ok_or_else(|| {
+                // Cycle by cycle: this sweep's data if it has arrived, older (stale) data if
+                // not, never the next cycle's (the camera frames of a cycle precede its T_L).
+                choice.frame = reader.latest_arrived_captured_by(&cam_topic, d, t_l).ok_or_else(|| {
                     missing(format!(
                         "camera {}: no frame had arrived by {d} ns",
                         cam.name
                     ))
                 })?;
                 for (i, l) in meta.lidars.iter().enumerate() {
-                    match reader.latest_arrived(&names::lidar_topic(&l.name), d) {
+                    match reader.latest_arrived_captured_by(&names::lidar_topic(&l.name), d, t_l) {
                         Some(e) => choice.lidar.push((i, e)),
                         None => warnings.push(format!(
                             "LiDAR {}: no sweep had arrived by the decision time {d} ns",
