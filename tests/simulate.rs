@@ -335,6 +335,23 @@ fn show_and_profile_write_pictures() {
     let prof = dir.path().join("profile.png");
     ok(&["profile", "--log", path(&log), "--out", path(&prof)]);
     assert!(image::open(&prof).expect("profile PNG").width() > 0);
+    // An assembled sample with a stale camera.
+    let sample_png = dir.path().join("sample.png");
+    let stdout = ok(&[
+        "show",
+        "--log",
+        path(&log),
+        "--time",
+        "1.8",
+        "--camera",
+        &cameras[0],
+        "--mode",
+        "camera-stale-100ms",
+        "--out",
+        path(&sample_png),
+    ]);
+    assert!(stdout.contains("staleness camera 100 ms"), "{stdout}");
+    assert_eq!(image::open(&sample_png).expect("sample PNG").width(), 384);
     // A camera that does not exist is a clear error.
     let out = run(&[
         "show",
@@ -350,4 +367,47 @@ fn show_and_profile_write_pictures() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope"));
     let _ = &s.config;
+}
+
+#[test]
+fn dataset_stats_summarize_every_mode() {
+    let s = sim();
+    let stdout = ok(&[
+        "dataset",
+        "stats",
+        "--logs",
+        path(&s.out_a),
+        "--max-samples",
+        "24",
+    ]);
+    for mode in [
+        "synchronized",
+        "camera-stale-100ms",
+        "augmented",
+        "on-vehicle",
+    ] {
+        assert!(
+            stdout.contains(&format!("== {mode}:")),
+            "{mode} missing:\n{stdout}"
+        );
+    }
+    // In the stale-camera set every summarized sample has camera staleness 0.1 s.
+    let stale = stdout
+        .split("== camera-stale-100ms")
+        .nth(1)
+        .expect("stale section");
+    assert!(
+        stale.contains("camera staleness (s): mean 0.100"),
+        "{stale}"
+    );
+    let out = run(&[
+        "dataset",
+        "stats",
+        "--logs",
+        path(&s.out_a),
+        "--modes",
+        "sideways",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown mode"));
 }
