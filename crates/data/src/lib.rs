@@ -5,8 +5,8 @@
 //!
 //! **Role and dependencies.** This crate may depend on `geom`, `logs` and `config` (and on
 //! general crates: nalgebra, image, rand, rayon, serde). It knows nothing of tensors or Burn:
-//! it produces `Vec<f32>` arrays with documented shapes, and one batcher elsewhere turns them
-//! into tensors. The simulator is only a dev-dependency (tests and benches).
+//! it produces `Vec<f32>` arrays with documented shapes, and one module, [`batcher`], turns
+//! them into Burn tensors. The simulator is only a dev-dependency (tests and benches).
 //!
 //! # Samples
 //!
@@ -25,9 +25,10 @@
 //! - `augmented`: with probability `P_S` the frame closest to `T' = T_C + δt`,
 //!   `δt ~ U(-t_J, t_J)` (older = stale camera, newer = stale LiDAR), LiDAR and labels
 //!   unchanged; radar independently with its own `δt` moving the buffer end to `T_R + δt`.
-//! - `on_vehicle`: what had arrived (`log_time <= d`) by the decision time `d = T_L + budget`:
-//!   every LiDAR's newest arrived sweep, the camera's newest arrived frame, the radar scans
-//!   that had arrived.
+//! - `on_vehicle`: what had arrived (`log_time <= d`) by the decision time `d = T_L + budget`,
+//!   cycle by cycle: every LiDAR's and the camera's newest arrived message captured no later
+//!   than this cycle's `T_L` (an older, stale one when this cycle's is late), and the radar
+//!   scans that had arrived by `d`.
 //!
 //! A radar buffer is made of whole scans (a scan's time is its newest point): its end `T_R` is
 //! the newest scan captured at or before the buffer end asked for, and it holds every point
@@ -76,6 +77,7 @@
 
 #![warn(missing_docs)]
 
+pub mod batcher;
 pub mod config;
 pub mod dataset;
 mod error;
@@ -87,6 +89,7 @@ pub mod points;
 pub mod sample;
 pub mod stats;
 
+pub use batcher::{BOX3_VALUES, SampleBatch, SampleBatcher, to_tensors};
 pub use config::{
     IgnoreRule, LIDAR_FEATURES, Mode, Normalization, PILLAR_EXTRA_FEATURES, RADAR_FEATURES,
     SampleConfig,
