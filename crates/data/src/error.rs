@@ -45,6 +45,10 @@ pub enum DataError {
         /// Why.
         reason: String,
     },
+    /// Samples that cannot be stacked into one batch (no samples, different image sizes or
+    /// pillar grids, arrays whose lengths disagree with their shapes).
+    #[error("cannot batch samples: {0}")]
+    Batch(String),
 }
 
 /// Result with a [`DataError`].

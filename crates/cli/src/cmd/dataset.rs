@@ -85,7 +85,7 @@ pub fn parse_mode(name: &str, base: &SampleConfig) -> Result<Mode> {
     match name {
         "synchronized" => Ok(Mode::Synchronized),
         "augmented" => Ok(match base.mode {
-            Mode::Augmented { .. } => base.mode.clone(),
+            Mode::Augmented { .. } => base.mode,
             _ => Mode::Augmented {
                 p_s: 0.5,
                 t_j: 0.1,
@@ -93,7 +93,7 @@ pub fn parse_mode(name: &str, base: &SampleConfig) -> Result<Mode> {
             },
         }),
         "on-vehicle" => Ok(match base.mode {
-            Mode::OnVehicle { .. } => base.mode.clone(),
+            Mode::OnVehicle { .. } => base.mode,
             _ => Mode::OnVehicle { budget_s: 0.08 },
         }),
         other => bail!(

@@ -201,12 +201,14 @@ impl Dataset {
                 choice.decision = Some(d);
                 // Cycle by cycle: this sweep's data if it has arrived, older (stale) data if
                 // not, never the next cycle's (the camera frames of a cycle precede its T_L).
-                choice.frame = reader.latest_arrived_captured_by(&cam_topic, d, t_l).ok_or_else(|| {
-                    missing(format!(
-                        "camera {}: no frame had arrived by {d} ns",
-                        cam.name
-                    ))
-                })?;
+                choice.frame = reader
+                    .latest_arrived_captured_by(&cam_topic, d, t_l)
+                    .ok_or_else(|| {
+                        missing(format!(
+                            "camera {}: no frame had arrived by {d} ns",
+                            cam.name
+                        ))
+                    })?;
                 for (i, l) in meta.lidars.iter().enumerate() {
                     match reader.latest_arrived_captured_by(&names::lidar_topic(&l.name), d, t_l) {
                         Some(e) => choice.lidar.push((i, e)),
