@@ -5,10 +5,10 @@
 
 use crate::draw::{class_color, draw_box3, draw_point, turbo};
 use image::RgbImage;
-use nalgebra::Point3;
-use stalefusion_geom::{Box3, CameraModel, Nanos, Pose, PoseTrack, secs_between, to_nanos};
+use stalefusion_data::{CameraAtTc, project_sweep, targets_at};
+use stalefusion_geom::{Nanos, to_nanos};
 use stalefusion_logs::LogReader;
-use stalefusion_logs::types::{LabelSet, LidarSweep, names};
+use stalefusion_logs::types::names;
 
 /// What to show.
 #[derive(Debug, Clone)]
@@ -56,78 +56,6 @@ pub struct ShowReport {
     pub points: usize,
     /// Boxes drawn.
     pub boxes: usize,
-}
-
-/// A LiDAR point projected into an image.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ProjectedPoint {
-    /// Pixel column coordinate.
-    pub u: f64,
-    /// Pixel row coordinate.
-    pub v: f64,
-    /// Range from the camera, metres.
-    pub range: f64,
-}
-
-/// Moves every point of a sweep to camera frame at `t_c` (ego-motion compensation, paper eq. 2)
-/// and projects it; points outside the image, behind the camera, NaN, or outside the pose
-/// track are dropped.
-pub fn project_sweep(
-    sweep: &LidarSweep,
-    ego_from_lidar: &Pose,
-    ego_track: &PoseTrack,
-    ego_from_camera: &Pose,
-    camera: &CameraModel,
-    t_c: Nanos,
-) -> Vec<ProjectedPoint> {
-    let Some(world_from_ego_c) = ego_track.at(t_c) else {
-        return Vec::new();
-    };
-    let camera_from_world = (world_from_ego_c * ego_from_camera).inverse();
-    let mut out = Vec::new();
-    for p in &sweep.points {
-        if !(p.xyz.iter().all(|v| v.is_finite()) && p.t.is_finite()) {
-            continue;
-        }
-        let t_i = (sweep.t_l as i128 + (p.t as f64 * 1e9).round() as i128).max(0) as Nanos;
-        let Some(world_from_ego_i) = ego_track.at(t_i) else {
-            continue;
-        };
-        let x = Point3::new(p.xyz[0] as f64, p.xyz[1] as f64, p.xyz[2] as f64);
-        let in_cam = camera_from_world * (world_from_ego_i * (ego_from_lidar * x));
-        if let Ok((u, v)) = camera.project(&in_cam) {
-            out.push(ProjectedPoint {
-                u,
-                v,
-                range: in_cam.coords.norm(),
-            });
-        }
-    }
-    out
-}
-
-/// Label boxes moved to `t_c` with constant velocity and expressed in the camera frame.
-pub fn boxes_in_camera(
-    labels: &LabelSet,
-    ego_track: &PoseTrack,
-    ego_from_camera: &Pose,
-    t_c: Nanos,
-) -> Vec<(usize, Box3)> {
-    let Some(world_from_ego) = ego_track.at(t_c) else {
-        return Vec::new();
-    };
-    let camera_from_world = (world_from_ego * ego_from_camera).inverse();
-    let dt = secs_between(t_c, labels.t);
-    labels
-        .objects
-        .iter()
-        .map(|l| {
-            (
-                l.class.index(),
-                l.box3.advanced(dt).transformed(&camera_from_world),
-            )
-        })
-        .collect()
 }
 
 /// Renders the picture.
@@ -186,6 +114,9 @@ pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowR
         })?
         .to_rgb8();
 
+    // Motion compensation and projection are the data pipeline's (paper eq. 2).
+    let cam_at = CameraAtTc::new(ego_track, &ego_from_camera, info.model, t_c_sync)
+        .ok_or_else(|| ShowError::Missing("no ego pose at the synchronized camera time".into()))?;
     let mut npoints = 0;
     for name in &lidars {
         let Some(e) = reader.closest(&names::lidar_topic(name), t_l) else {
@@ -195,19 +126,15 @@ pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowR
             continue;
         };
         let sweep = reader.lidar_sweep(&e)?;
-        let pts = project_sweep(
-            &sweep,
-            &ego_from_lidar,
-            ego_track,
-            &ego_from_camera,
-            &info.model,
-            t_c_sync,
-        );
-        for p in &pts {
+        let (pts, _) = project_sweep(&sweep, &ego_from_lidar, ego_track, &cam_at, false);
+        // Feature column 4 is the range from the camera.
+        let nf = pts.num_features();
+        for (i, uv) in pts.uv.iter().enumerate() {
+            let range = pts.features[i * nf + 4] as f64;
             // Colour by -log(range), scaled over 2..80 m.
             let x =
-                ((80f64.ln() - p.range.max(1e-3).ln()) / (80f64.ln() - 2f64.ln())).clamp(0.0, 1.0);
-            draw_point(&mut img, p.u, p.v, 1.0, turbo(1.0 - x));
+                ((80f64.ln() - range.max(1e-3).ln()) / (80f64.ln() - 2f64.ln())).clamp(0.0, 1.0);
+            draw_point(&mut img, uv[0] as f64, uv[1] as f64, 1.0, turbo(1.0 - x));
         }
         npoints += pts.len();
     }
@@ -215,11 +142,10 @@ pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowR
     if opts.boxes
         && let Some(labels) = reader.labels_closest(t_l)?
     {
-        for (class, b) in boxes_in_camera(&labels, ego_track, &ego_from_camera, t_c_sync) {
-            if b.project_to_image(&info.model).is_some() && b.center.z > 0.0 {
-                draw_box3(&mut img, &info.model, &b, class_color(class));
-                nboxes += 1;
-            }
+        let rule = stalefusion_data::IgnoreRule::default();
+        for t in targets_at(&labels, &cam_at, &rule, &[]) {
+            draw_box3(&mut img, &info.model, &t.box3, class_color(t.class.index()));
+            nboxes += 1;
         }
     }
     Ok((
