@@ -14,6 +14,8 @@ pub mod boxes;
 pub mod deform_attn;
 pub mod loss;
 pub mod matcher;
+pub mod output;
 
 pub use deform_attn::{LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused};
 pub use matcher::{HungarianMatcher, MatcherConfig};
+pub use output::{BOX3_ENCODED, DinoOutput, DnMeta, DnOutput, HeadOutput, ImageTargets};

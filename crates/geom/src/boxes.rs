@@ -36,6 +36,26 @@ impl Box3 {
         }
     }
 
+    /// An upright box in an OpenCV camera frame (y down) with KITTI `rotation_y` about the
+    /// camera y axis: the box's height axis points up (camera −y), its length along
+    /// `(cos ry, 0, −sin ry)`. Inverse of [`Box3::rotation_y`].
+    pub fn in_camera(
+        center: Point3<f64>,
+        size: Vector3<f64>,
+        rotation_y: f64,
+        velocity: Vector3<f64>,
+    ) -> Self {
+        let about_y = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), rotation_y);
+        let height_up =
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2);
+        Self {
+            center,
+            size,
+            rotation: about_y * height_up,
+            velocity,
+        }
+    }
+
     /// The box expressed in another frame: `pose` maps this box's frame into the new one.
     /// Velocities rotate with the frame (the frames are taken as not moving relative to each
     /// other; ego motion is handled by the caller).
@@ -230,6 +250,21 @@ mod tests {
             velocity: Vector3::zeros(),
         };
         assert!((b.rotation_y() - FRAC_PI_2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn in_camera_round_trips_rotation_y_and_stands_upright() {
+        for ry in [-3.0, -1.2, 0.0, 0.4, 2.9] {
+            let b = Box3::in_camera(
+                Point3::new(1.0, 1.5, 20.0),
+                Vector3::new(4.0, 2.0, 1.5),
+                ry,
+                Vector3::zeros(),
+            );
+            assert!((b.rotation_y() - ry).abs() < 1e-12, "{ry}");
+            let up = b.rotation * Vector3::z();
+            assert!((up - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12);
+        }
     }
 
     #[test]

@@ -10,12 +10,14 @@
 pub mod boxes;
 pub mod camera;
 pub mod class;
+pub mod detection;
 pub mod pose;
 pub mod time;
 
 pub use boxes::{Box2, Box3};
 pub use camera::{CameraModel, ProjectError};
 pub use class::Class;
+pub use detection::Detection;
 pub use pose::{Pose, PoseTrack, interpolate_pose, planar_pose};
 pub use time::{Nanos, secs, secs_between, to_nanos};
 
