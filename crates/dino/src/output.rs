@@ -38,7 +38,7 @@ pub struct DnMeta {
     /// The largest number of (non-ignored) ground-truth objects of an image in the batch.
     pub max_gt: usize,
     /// Ground-truth objects used per image (the first `num_gt[b]` of its
-    /// [`ImageTargets`]` ` with `ignore == false`, in order).
+    /// [`ImageTargets`] with `ignore == false`, in order).
     pub num_gt: Vec<usize>,
 }
 
