@@ -7,13 +7,14 @@
 
 use bytes::Bytes;
 use foxglove::messages::{
-    CameraCalibration, Color, CompressedImage, CubePrimitive, FrameTransform, KeyValuePair,
-    PackedElementField, PointCloud, Pose as FxPose, Quaternion as FxQuaternion, SceneEntity,
-    SceneEntityDeletion, SceneUpdate, Timestamp, Vector3 as FxVector3,
-    packed_element_field::NumericType, scene_entity_deletion,
+    CameraCalibration, Color, CompressedImage, CubePrimitive, FrameTransform, ImageAnnotations,
+    KeyValuePair, PackedElementField, Point2, PointCloud, PointsAnnotation, Pose as FxPose,
+    Quaternion as FxQuaternion, SceneEntity, SceneEntityDeletion, SceneUpdate, TextAnnotation,
+    Timestamp, Vector3 as FxVector3, packed_element_field::NumericType, points_annotation,
+    scene_entity_deletion,
 };
 use stalefusion_geom::nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
-use stalefusion_geom::{Box3, CameraModel, Class, Nanos, Pose};
+use stalefusion_geom::{Box2, Box3, CameraModel, Class, Detection, Nanos, Pose};
 
 use crate::types::{
     CameraFrame, CameraInfo, Label, LabelSet, LidarPoint, LidarSweep, RadarPoint, RadarScan,
@@ -687,10 +688,162 @@ pub fn decode_labels(update: &SceneUpdate, publish_time: Nanos) -> Result<LabelS
     Ok(LabelSet { t, objects })
 }
 
+// ---------------------------------------------------------------------------------------------
+// Detections
+
+/// Encodes one camera image's 3D detections as a `foxglove.SceneUpdate` in the camera frame
+/// `cam_<camera>`: a delete-all at `t` (the image's capture time `T_C`), then one entity per
+/// detection (id = its rank, one cube, metadata `class`, `score`, `vx`, `vy`, `vz`).
+pub fn encode_detections_3d(t: Nanos, camera: &str, detections: &[Detection]) -> Result<SceneUpdate> {
+    let ts = timestamp(t)?;
+    let entities = detections
+        .iter()
+        .enumerate()
+        .map(|(i, d)| {
+            let b = &d.box3;
+            let mut color = class_color(d.class);
+            color.a = 0.3 + 0.5 * d.score.clamp(0.0, 1.0) as f64;
+            SceneEntity {
+                timestamp: Some(ts),
+                frame_id: names::camera_frame(camera),
+                id: i.to_string(),
+                lifetime: None,
+                frame_locked: false,
+                metadata: vec![
+                    kv("class", d.class.name().to_string()),
+                    kv("score", d.score.to_string()),
+                    kv("vx", b.velocity.x.to_string()),
+                    kv("vy", b.velocity.y.to_string()),
+                    kv("vz", b.velocity.z.to_string()),
+                ],
+                cubes: vec![CubePrimitive {
+                    pose: Some(FxPose {
+                        position: Some(fx_vector(&b.center.coords)),
+                        orientation: Some(fx_quaternion(&b.rotation)),
+                    }),
+                    size: Some(fx_vector(&b.size)),
+                    color: Some(color),
+                }],
+                ..Default::default()
+            }
+        })
+        .collect();
+    Ok(SceneUpdate {
+        deletions: vec![SceneEntityDeletion {
+            timestamp: Some(ts),
+            r#type: scene_entity_deletion::Type::All as i32,
+            id: String::new(),
+        }],
+        entities,
+    })
+}
+
+/// Encodes one camera image's 2D detections as `foxglove.ImageAnnotations`: a closed line
+/// loop per box and a `class score` text at its top-left corner (pixels).
+pub fn encode_detections_2d(t: Nanos, detections: &[Detection]) -> Result<ImageAnnotations> {
+    let ts = timestamp(t)?;
+    let point = |x: f64, y: f64| Point2 { x, y };
+    let mut out = ImageAnnotations {
+        timestamp: Some(ts),
+        ..Default::default()
+    };
+    for d in detections {
+        let Box2 { x1, y1, x2, y2 } = d.box2;
+        let mut color = class_color(d.class);
+        color.a = 1.0;
+        out.points.push(PointsAnnotation {
+            timestamp: Some(ts),
+            r#type: points_annotation::Type::LineLoop as i32,
+            points: vec![point(x1, y1), point(x2, y1), point(x2, y2), point(x1, y2)],
+            outline_color: Some(color),
+            thickness: 2.0,
+            ..Default::default()
+        });
+        out.texts.push(TextAnnotation {
+            timestamp: Some(ts),
+            position: Some(point(x1, y1)),
+            text: format!("{} {:.2}", d.class.name(), d.score),
+            font_size: 10.0,
+            text_color: Some(color),
+            background_color: Some(Color {
+                r: 0.0,
+                g: 0.0,
+                b: 0.0,
+                a: 0.5,
+            }),
+            ..Default::default()
+        });
+    }
+    Ok(out)
+}
+
+/// Decodes 3D detections written by [`encode_detections_3d`] (2D boxes are not part of the
+/// scene update; they come back empty).
+pub fn decode_detections_3d(update: &SceneUpdate) -> Result<Vec<Detection>> {
+    update
+        .entities
+        .iter()
+        .map(|e| {
+            let class_name = meta(e, "class")?;
+            let Some(class) = Class::from_name(class_name) else {
+                return layout(format!("entity {:?}: unknown class {class_name:?}", e.id));
+            };
+            let score = meta_f64(e, "score")? as f32;
+            let Some(cube) = e.cubes.first() else {
+                return layout(format!("entity {:?}: no cube primitive", e.id));
+            };
+            let pose = cube.pose.as_ref();
+            let center = decode_translation(pose.and_then(|p| p.position.as_ref()))?;
+            let rotation = decode_rotation(pose.and_then(|p| p.orientation.as_ref()))?;
+            let size = decode_translation(cube.size.as_ref())?;
+            let velocity =
+                Vector3::new(meta_f64(e, "vx")?, meta_f64(e, "vy")?, meta_f64(e, "vz")?);
+            Ok(Detection {
+                class,
+                score,
+                box2: Box2::new(0.0, 0.0, 0.0, 0.0),
+                box3: Box3 {
+                    center: Point3::from(center),
+                    size,
+                    rotation,
+                    velocity,
+                },
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use stalefusion_geom::planar_pose;
+
+    #[test]
+    fn detections_round_trip_through_a_scene_update_and_annotate_the_image() {
+        let d = Detection {
+            class: Class::Cyc,
+            score: 0.75,
+            box2: Box2::new(10.0, 20.0, 50.0, 80.0),
+            box3: Box3::in_camera(
+                Point3::new(1.0, 1.2, 14.0),
+                Vector3::new(1.8, 0.6, 1.7),
+                0.4,
+                Vector3::new(0.5, 0.0, 3.0),
+            ),
+        };
+        let update = encode_detections_3d(5_000_000_000, "front", &[d]).unwrap();
+        assert_eq!(update.entities[0].frame_id, "cam_front");
+        let back = decode_detections_3d(&update).unwrap();
+        assert_eq!(back.len(), 1);
+        assert_eq!((back[0].class, back[0].score), (Class::Cyc, 0.75));
+        assert!((back[0].box3.center - d.box3.center).norm() < 1e-12);
+        assert!((back[0].box3.rotation_y() - 0.4).abs() < 1e-9);
+        assert_eq!(back[0].box3.velocity, d.box3.velocity);
+        let ann = encode_detections_2d(5_000_000_000, &[d]).unwrap();
+        let corners: Vec<(f64, f64)> = ann.points[0].points.iter().map(|p| (p.x, p.y)).collect();
+        assert_eq!(corners, [(10.0, 20.0), (50.0, 20.0), (50.0, 80.0), (10.0, 80.0)]);
+        assert_eq!(ann.texts[0].text, "Cyc 0.75");
+    }
 
     #[test]
     fn timestamps_round_trip_and_reject_overflow() {

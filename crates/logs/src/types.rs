@@ -152,4 +152,12 @@ pub mod names {
     pub fn camera_frame(name: &str) -> String {
         format!("cam_{name}")
     }
+    /// 3D detections of a camera (`foxglove.SceneUpdate` in the camera frame).
+    pub fn detections_topic(name: &str) -> String {
+        format!("/cam_{name}/detections")
+    }
+    /// 2D detections of a camera (`foxglove.ImageAnnotations` over its image).
+    pub fn annotations_topic(name: &str) -> String {
+        format!("/cam_{name}/annotations")
+    }
 }

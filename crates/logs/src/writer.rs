@@ -281,6 +281,26 @@ impl LogWriter {
         self.write_message(names::LABELS, &msg, labels.t, log_time)
     }
 
+    /// Writes one camera image's detections: the 3D boxes on `/cam_<camera>/detections`
+    /// (`SceneUpdate`) and the 2D boxes on `/cam_<camera>/annotations` (`ImageAnnotations`),
+    /// both stamped with the image's capture time `t` and arriving at `log_time`.
+    pub fn write_detections(
+        &mut self,
+        camera: &str,
+        t: Nanos,
+        detections: &[stalefusion_geom::Detection],
+        log_time: Nanos,
+    ) -> Result<()> {
+        let topic3 = names::detections_topic(camera);
+        let topic2 = names::annotations_topic(camera);
+        let scene = codec::encode_detections_3d(t, camera, detections)
+            .map_err(|e| self.encode_err(&topic3, e))?;
+        let image = codec::encode_detections_2d(t, detections)
+            .map_err(|e| self.encode_err(&topic2, e))?;
+        self.write_message(&topic3, &scene, t, log_time)?;
+        self.write_message(&topic2, &image, t, log_time)
+    }
+
     /// Writes an MCAP metadata record (e.g. `stalefusion.segment`). It closes the current chunk,
     /// so write metadata at the start or the end rather than between messages.
     pub fn write_metadata(&mut self, name: &str, map: &BTreeMap<String, String>) -> Result<()> {

@@ -1,0 +1,185 @@
+//! Line charts: one panel per set (or modality), one line per class — the P_S figure
+//! (normalized F1 vs the stale-sample ratio) and F1 vs staleness.
+
+use plotters::prelude::*;
+
+use crate::plot::{PlotError, ensure_font};
+
+/// One line of a panel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    /// Legend entry.
+    pub name: String,
+    /// `(x, y)` points, drawn in the given order; non-finite points are left out.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One chart panel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinePanel {
+    /// Title above the panel.
+    pub title: String,
+    /// X axis label.
+    pub x_label: String,
+    /// Y axis label.
+    pub y_label: String,
+    /// The lines.
+    pub series: Vec<Series>,
+    /// A horizontal reference line (e.g. 1.0 for normalized F1), if any.
+    pub reference_y: Option<f64>,
+}
+
+/// Colours of successive series (colour-blind friendly: Okabe-Ito).
+pub const PALETTE: [RGBColor; 6] = [
+    RGBColor(0, 114, 178),
+    RGBColor(213, 94, 0),
+    RGBColor(0, 158, 115),
+    RGBColor(204, 121, 167),
+    RGBColor(230, 159, 0),
+    RGBColor(86, 180, 233),
+];
+
+fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+fn bounds(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
+    if lo > hi {
+        return None;
+    }
+    let pad = ((hi - lo) * 0.08).max(1e-3);
+    Some((lo - pad, hi + pad))
+}
+
+/// Draws `panels` side by side into an RGB buffer of `width x height`.
+pub fn line_panels_rgb(panels: &[LinePanel], width: u32, height: u32) -> Result<Vec<u8>, PlotError> {
+    if panels.is_empty() {
+        return Err(PlotError::Empty("no panels to draw".into()));
+    }
+    ensure_font();
+    let mut buf = vec![255u8; (width * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        let areas = root.split_evenly((1, panels.len()));
+        for (panel, area) in panels.iter().zip(areas.iter()) {
+            let points = || panel.series.iter().flat_map(|s| s.points.iter());
+            let Some(x) = bounds(points().map(|p| p.0)) else {
+                return Err(PlotError::Empty(format!("panel {:?} has no points", panel.title)));
+            };
+            let y = bounds(points().map(|p| p.1).chain(panel.reference_y)).unwrap_or((0.0, 1.0));
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.title, ("sans-serif", 18))
+                .margin(12)
+                .x_label_area_size(36)
+                .y_label_area_size(52)
+                .build_cartesian_2d(x.0..x.1, y.0..y.1)
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .x_desc(panel.x_label.as_str())
+                .y_desc(panel.y_label.as_str())
+                .label_style(("sans-serif", 13))
+                .draw()
+                .map_err(draw_err)?;
+            if let Some(r) = panel.reference_y {
+                chart
+                    .draw_series(LineSeries::new([(x.0, r), (x.1, r)], BLACK.mix(0.4)))
+                    .map_err(draw_err)?;
+            }
+            for (i, s) in panel.series.iter().enumerate() {
+                let colour = PALETTE[i % PALETTE.len()];
+                let pts: Vec<(f64, f64)> = s
+                    .points
+                    .iter()
+                    .copied()
+                    .filter(|(a, b)| a.is_finite() && b.is_finite())
+                    .collect();
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
+                    .map_err(draw_err)?
+                    .label(s.name.as_str())
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2))
+                    });
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
+                    .map_err(draw_err)?;
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK.mix(0.3))
+                .label_font(("sans-serif", 13))
+                .draw()
+                .map_err(draw_err)?;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    Ok(buf)
+}
+
+/// [`line_panels_rgb`] saved as a PNG at `path`, 420 pixels wide per panel.
+pub fn save_line_panels(panels: &[LinePanel], path: &std::path::Path) -> Result<(), PlotError> {
+    let (w, h) = (420 * panels.len().max(1) as u32, 340);
+    let buf = line_panels_rgb(panels, w, h)?;
+    crate::plot::save_rgb_png(buf, w, h, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn panel(title: &str) -> LinePanel {
+        LinePanel {
+            title: title.into(),
+            x_label: "P_S".into(),
+            y_label: "F1 / F1(P_S = 0)".into(),
+            series: vec![
+                Series {
+                    name: "Car".into(),
+                    points: vec![(0.0, 1.0), (0.1, 1.05), (0.5, 1.2)],
+                },
+                Series {
+                    name: "Ped".into(),
+                    points: vec![(0.0, 1.0), (0.1, f64::NAN), (0.5, 0.9)],
+                },
+            ],
+            reference_y: Some(1.0),
+        }
+    }
+
+    #[test]
+    fn lines_in_both_colours_are_drawn_and_saved() {
+        let buf = line_panels_rgb(&[panel("synchronized"), panel("camera stale")], 840, 340)
+            .expect("draw");
+        for colour in &PALETTE[..2] {
+            let c = [colour.0, colour.1, colour.2];
+            assert!(buf.chunks(3).any(|p| p == c), "colour {c:?} drawn");
+        }
+        // The third colour is not used by two series.
+        let c = [PALETTE[2].0, PALETTE[2].1, PALETTE[2].2];
+        assert!(!buf.chunks(3).any(|p| p == c));
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("ps.png");
+        save_line_panels(&[panel("a")], &path).expect("save");
+        assert_eq!(image::open(&path).expect("png").width(), 420);
+    }
+
+    #[test]
+    fn a_panel_without_points_is_an_error() {
+        let empty = LinePanel {
+            series: vec![],
+            ..panel("empty")
+        };
+        assert!(matches!(
+            line_panels_rgb(&[empty], 400, 300),
+            Err(PlotError::Empty(_))
+        ));
+    }
+}
