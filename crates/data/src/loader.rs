@@ -194,6 +194,17 @@ impl Loader {
     /// The batches of `epoch`. With `workers > 0` a background thread assembles up to
     /// `prefetch` batches ahead, each batch's samples in parallel on `workers` threads.
     pub fn new(dataset: Arc<Dataset>, cfg: LoaderConfig, epoch: u64) -> Result<Self> {
+        Self::starting_at(dataset, cfg, epoch, 0)
+    }
+
+    /// The batches of `epoch` from batch `first` on (a resumed run continues mid-epoch with
+    /// exactly the batches an uninterrupted run would have seen).
+    pub fn starting_at(
+        dataset: Arc<Dataset>,
+        cfg: LoaderConfig,
+        epoch: u64,
+        first: usize,
+    ) -> Result<Self> {
         if cfg.batch_size == 0 {
             return Err(DataError::Config("loader batch_size must be >= 1".into()));
         }
@@ -209,12 +220,13 @@ impl Loader {
         if cfg.drop_last && batches.last().is_some_and(|b| b.len() < cfg.batch_size) {
             batches.pop();
         }
+        let first = first.min(batches.len());
         let mut loader = Self {
             dataset,
             cfg,
             epoch,
             batches,
-            next: 0,
+            next: first,
             rx: None,
             worker: None,
         };
@@ -232,7 +244,7 @@ impl Loader {
             let handle = std::thread::Builder::new()
                 .name("stalefusion-data-loader".into())
                 .spawn(move || {
-                    for (i, ids) in batches.iter().enumerate() {
+                    for (i, ids) in batches.iter().enumerate().skip(first) {
                         let b = pool.install(|| assemble(&dataset, seed, epoch, i, ids));
                         if tx.send(b).is_err() {
                             return; // the loader was dropped

@@ -84,6 +84,20 @@ fn batches_are_the_same_for_any_number_of_workers() {
     // The same sample made directly equals the loader's.
     let s = ds.sample_at(a[1].1[2], 11, 0).expect("sample");
     assert_eq!(s.digest(), a[1].2[2]);
+    // A loader started mid-epoch (a resumed run) yields exactly the remaining batches.
+    for workers in [0, 2] {
+        let cfg = LoaderConfig {
+            batch_size: 5,
+            seed: 11,
+            workers,
+            ..LoaderConfig::default()
+        };
+        let rest: Vec<(usize, Vec<usize>, Vec<u64>)> = Loader::starting_at(ds.clone(), cfg, 0, 3)
+            .expect("loader")
+            .map(|b| (b.index, b.indices, b.samples.iter().map(|s| s.digest()).collect()))
+            .collect();
+        assert_eq!(rest, a[3..].to_vec(), "workers {workers}");
+    }
 }
 
 #[test]
