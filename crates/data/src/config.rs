@@ -69,6 +69,66 @@ pub enum Mode {
     },
 }
 
+impl Mode {
+    /// Parses a mode as sets and tools name it: `synchronized`, `camera-stale-<ms>ms`,
+    /// `lidar-stale-<ms>ms`, `radar-stale-<ms>ms` (milliseconds, may be negative or
+    /// fractional), `augmented`, `on-vehicle`. `augmented` and `on-vehicle` keep the
+    /// parameters of `base` when it is of that kind, else take the defaults.
+    pub fn from_name(name: &str, base: &Mode) -> Result<Mode, String> {
+        let stale_s = |prefix: &str| -> Option<Result<f64, String>> {
+            let ms = name.strip_prefix(prefix)?.strip_suffix("ms")?;
+            Some(match ms.parse::<f64>() {
+                Ok(v) if v.is_finite() => Ok(v / 1000.0),
+                _ => Err(format!(
+                    "mode {name:?}: {ms:?} is not a number of milliseconds"
+                )),
+            })
+        };
+        if let Some(s) = stale_s("camera-stale-") {
+            return s.map(|camera_s| Mode::Stale {
+                camera_s,
+                lidar_s: 0.0,
+                radar_s: 0.0,
+            });
+        }
+        if let Some(s) = stale_s("lidar-stale-") {
+            return s.map(|lidar_s| Mode::Stale {
+                camera_s: 0.0,
+                lidar_s,
+                radar_s: 0.0,
+            });
+        }
+        if let Some(s) = stale_s("radar-stale-") {
+            return s.map(|radar_s| Mode::Stale {
+                camera_s: 0.0,
+                lidar_s: 0.0,
+                radar_s,
+            });
+        }
+        match name {
+            "synchronized" => Ok(Mode::Synchronized),
+            "augmented" => Ok(match base {
+                Mode::Augmented { .. } => *base,
+                _ => Mode::Augmented {
+                    p_s: default_p_s(),
+                    t_j: default_t_j(),
+                    radar_jitter: true,
+                },
+            }),
+            "on-vehicle" => Ok(match base {
+                Mode::OnVehicle { .. } => *base,
+                _ => Mode::OnVehicle {
+                    budget_s: default_budget_s(),
+                },
+            }),
+            other => Err(format!(
+                "unknown mode {other:?}: expected synchronized, camera-stale-<ms>ms, \
+                 lidar-stale-<ms>ms, radar-stale-<ms>ms, augmented or on-vehicle"
+            )),
+        }
+    }
+}
+
 fn default_p_s() -> f64 {
     0.5
 }
@@ -305,6 +365,36 @@ mod tests {
         stalefusion_config::from_str::<SampleConfig>(text, Path::new("test.toml"))
             .map_err(|e| e.to_string())
             .and_then(|c| c.validate().map(|()| c))
+    }
+
+    #[test]
+    fn modes_parse_from_set_names() {
+        let sync = Mode::Synchronized;
+        assert_eq!(
+            Mode::from_name("camera-stale-100ms", &sync),
+            Ok(Mode::Stale {
+                camera_s: 0.1,
+                lidar_s: 0.0,
+                radar_s: 0.0
+            })
+        );
+        assert_eq!(
+            Mode::from_name("lidar-stale--50ms", &sync),
+            Ok(Mode::Stale {
+                camera_s: 0.0,
+                lidar_s: -0.05,
+                radar_s: 0.0
+            })
+        );
+        let busy = Mode::OnVehicle { budget_s: 0.12 };
+        assert_eq!(Mode::from_name("on-vehicle", &busy), Ok(busy));
+        assert_eq!(
+            Mode::from_name("on-vehicle", &sync),
+            Ok(Mode::OnVehicle { budget_s: 0.08 })
+        );
+        assert!(Mode::from_name("radar-stale-xms", &sync).is_err());
+        let err = Mode::from_name("sync", &sync).unwrap_err();
+        assert!(err.contains("\"sync\"") && err.contains("synchronized"), "{err}");
     }
 
     #[test]

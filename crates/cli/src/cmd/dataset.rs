@@ -51,56 +51,9 @@ pub fn run(args: Args) -> Result<()> {
     }
 }
 
-/// Parses a mode name as the eval sets name them.
+/// Parses a mode name as the eval sets name them (see `Mode::from_name`).
 pub fn parse_mode(name: &str, base: &SampleConfig) -> Result<Mode> {
-    let stale_ms = |prefix: &str| -> Option<Result<f64>> {
-        let ms = name.strip_prefix(prefix)?.strip_suffix("ms")?;
-        Some(
-            ms.parse::<f64>()
-                .map(|v| v / 1000.0)
-                .with_context(|| format!("mode {name:?}: {ms:?} is not a number of milliseconds")),
-        )
-    };
-    if let Some(s) = stale_ms("camera-stale-") {
-        return Ok(Mode::Stale {
-            camera_s: s?,
-            lidar_s: 0.0,
-            radar_s: 0.0,
-        });
-    }
-    if let Some(s) = stale_ms("lidar-stale-") {
-        return Ok(Mode::Stale {
-            camera_s: 0.0,
-            lidar_s: s?,
-            radar_s: 0.0,
-        });
-    }
-    if let Some(s) = stale_ms("radar-stale-") {
-        return Ok(Mode::Stale {
-            camera_s: 0.0,
-            lidar_s: 0.0,
-            radar_s: s?,
-        });
-    }
-    match name {
-        "synchronized" => Ok(Mode::Synchronized),
-        "augmented" => Ok(match base.mode {
-            Mode::Augmented { .. } => base.mode,
-            _ => Mode::Augmented {
-                p_s: 0.5,
-                t_j: 0.1,
-                radar_jitter: true,
-            },
-        }),
-        "on-vehicle" => Ok(match base.mode {
-            Mode::OnVehicle { .. } => base.mode,
-            _ => Mode::OnVehicle { budget_s: 0.08 },
-        }),
-        other => bail!(
-            "unknown mode {other:?}: expected synchronized, camera-stale-<ms>ms, lidar-stale-<ms>ms, \
-             radar-stale-<ms>ms, augmented or on-vehicle"
-        ),
-    }
+    Mode::from_name(name, &base.mode).map_err(anyhow::Error::msg)
 }
 
 fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
