@@ -3,6 +3,7 @@
 //! (`.mcap`) per segment. Depends on `geom` and `logs` only.
 
 pub mod config;
+pub mod dataset;
 pub mod latency;
 pub mod scene;
 pub mod segment;
