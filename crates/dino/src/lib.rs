@@ -1,6 +1,8 @@
-//! DINO-style detection head parts for stalefusion (first part: the operators and the
-//! training-side matching; encoder, query selection, denoising and decoder come later).
+//! DINO-style detection head for stalefusion: the deformable transformer head and its
+//! training-side matching and losses.
 //!
+//! - [`head`]: the [`DinoHead`] wiring input projection, [`encoder`], [`query_selection`],
+//!   [`denoising`] and [`decoder`] (with [`position`] embeddings and [`mlp`] heads);
 //! - [`deform_attn`]: multi-scale deformable attention, composed from Burn ops (the reference,
 //!   any device) and as a fused Flex op with a hand-written backward;
 //! - [`boxes`]: box conversions, IoU and generalized IoU;
@@ -10,12 +12,25 @@
 //! Depends on Burn, `lsap` (assignment), `rayon` (the fused kernel's threads) and `thiserror`;
 //! it never opens a file.
 
+pub mod box3d;
 pub mod boxes;
+pub mod criterion;
+pub mod decoder;
 pub mod deform_attn;
+pub mod denoising;
+pub mod encoder;
+pub mod head;
 pub mod loss;
 pub mod matcher;
+pub mod mlp;
 pub mod output;
+pub mod position;
+pub mod postprocess;
+pub mod query_selection;
 
+pub use criterion::{Criterion, CriterionConfig, Losses};
 pub use deform_attn::{LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused};
+pub use head::{DinoConfigError, DinoHead, DinoHeadConfig};
 pub use matcher::{HungarianMatcher, MatcherConfig};
 pub use output::{BOX3_ENCODED, DinoOutput, DnMeta, DnOutput, HeadOutput, ImageTargets};
+pub use postprocess::{PostprocessConfig, RawDetection, postprocess, to_detection};

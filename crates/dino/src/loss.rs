@@ -3,7 +3,7 @@
 //! normalizes (`num_boxes`, at least 1).
 
 use burn::tensor::Tensor;
-use burn::tensor::activation::sigmoid;
+use burn::tensor::activation::{sigmoid, softplus};
 
 use crate::boxes::{box_cxcywh_to_xyxy, generalized_box_iou_aligned};
 
@@ -23,9 +23,9 @@ pub fn sigmoid_focal_loss(
     gamma: f32,
 ) -> Tensor<1> {
     let p = sigmoid(logits.clone());
-    // BCE with logits: max(x, 0) − x·t + log(1 + exp(−|x|)).
-    let ce = logits.clone().clamp_min(0.0) - logits.clone() * targets.clone()
-        + logits.abs().neg().exp().log1p();
+    // BCE with logits: softplus(x) − x·t. (The common `max(x, 0) − x·t + log(1 + exp(−|x|))`
+    // has kinks at 0 that autodiff resolves to a wrong subgradient there.)
+    let ce = softplus(logits.clone(), 1.0) - logits * targets.clone();
     let p_t = p.clone() * targets.clone() + (p.neg() + 1.0) * (targets.clone().neg() + 1.0);
     let modulating = (p_t.neg() + 1.0).powf_scalar(gamma);
     let alpha_t = targets.clone().mul_scalar(alpha) + (targets.neg() + 1.0).mul_scalar(1.0 - alpha);
@@ -57,4 +57,39 @@ pub fn focal_term(logit: f32, target: f32, alpha: f32, gamma: f32) -> f32 {
     let p_t = p * target + (1.0 - p) * (1.0 - target);
     let alpha_t = alpha * target + (1.0 - alpha) * (1.0 - target);
     alpha_t * (1.0 - p_t).powf(gamma) * ce
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, TensorData};
+
+    /// The gradient of the focal loss against central differences of [`focal_term`], at
+    /// logits including 0 (where the stable BCE formulas have a kink) and large magnitudes.
+    #[test]
+    fn focal_gradient_matches_finite_differences() {
+        let device = Device::flex().autodiff();
+        let xs = [0.0f32, -0.7, 1.3, -12.0, 25.0, 0.0];
+        let ts = [1.0f32, 0.0, 1.0, 1.0, 0.0, 0.0];
+        let leaf =
+            Tensor::<2>::from_data(TensorData::new(xs.to_vec(), [3, 2]), &device).require_grad();
+        let targets = Tensor::<2>::from_data(TensorData::new(ts.to_vec(), [3, 2]), &device);
+        let loss = sigmoid_focal_loss(leaf.clone(), targets, 2.0, 0.25, 2.0);
+        let grads = loss.backward();
+        let g = leaf
+            .grad(&grads)
+            .expect("logit gradient")
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .unwrap();
+        for ((x, t), g) in xs.iter().zip(&ts).zip(&g) {
+            let (x, h) = (f64::from(*x), 1e-2);
+            let f = |x: f64| f64::from(focal_term(x as f32, *t, 0.25, 2.0));
+            let fd = (f(x + h) - f(x - h)) / (2.0 * h) / 2.0;
+            assert!(
+                (f64::from(*g) - fd).abs() < 1e-4,
+                "x {x}, t {t}: {g} vs {fd}"
+            );
+        }
+    }
 }

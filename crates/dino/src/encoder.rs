@@ -1,0 +1,338 @@
+//! The deformable transformer encoder (Deformable DETR, Zhu et al. 2021) and its
+//! multi-scale deformable attention module, also used by the decoder's cross-attention.
+//!
+//! Every token `q` of the flattened multi-scale memory (`S = Σ_l H_l·W_l` tokens) attends to
+//! `M` heads × `L` levels × `P` points around its reference point `p_q` (its pixel centre,
+//! normalized):
+//!
+//! `MSDA(z_q, p_q, x) = W_o Σ_m Σ_l Σ_p A_mlqp · W_v x_l(p_q + Δp_mlqp / (W_l, H_l))`
+//!
+//! with `Δp = Linear(z_q)`, `A = softmax_{l,p}(Linear(z_q))`, `z_q = x_q + pos_q`. A layer is
+//! post-norm: `x = LN(x + MSDA(x + pos, p, x))`, `x = LN(x + FFN(x))`, FFN = Linear, ReLU,
+//! Linear. No dropout: the head is deterministic.
+
+use std::f32::consts::TAU;
+
+use burn::module::Param;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::{relu, softmax};
+
+use crate::deform_attn::{LevelShapes, ms_deform_attn};
+
+/// Configuration of an [`MsDeformAttn`] module.
+#[derive(Config, Debug)]
+pub struct MsDeformAttnConfig {
+    /// Model width `d`.
+    pub d_model: usize,
+    /// Attention heads `M` (must divide `d`).
+    pub num_heads: usize,
+    /// Feature levels `L`.
+    pub num_levels: usize,
+    /// Sampling points per head and level `P`.
+    pub num_points: usize,
+}
+
+impl MsDeformAttnConfig {
+    /// Builds the module with Deformable DETR's initialization: zero offset weights with the
+    /// radial bias (head `m` looks along direction `2πm/M`, point `p` at distance `p + 1`),
+    /// zero attention weights (uniform attention), Xavier value/output projections.
+    pub fn init(&self, device: &Device) -> MsDeformAttn {
+        let (d, m, l, p) = (
+            self.d_model,
+            self.num_heads,
+            self.num_levels,
+            self.num_points,
+        );
+        let mut sampling_offsets = LinearConfig::new(d, m * l * p * 2).init(device);
+        sampling_offsets.weight = Param::from_tensor(Tensor::zeros([d, m * l * p * 2], device));
+        let mut bias = Vec::with_capacity(m * l * p * 2);
+        for head in 0..m {
+            let theta = head as f32 * TAU / m as f32;
+            let (x, y) = (theta.cos(), theta.sin());
+            let norm = x.abs().max(y.abs());
+            for _ in 0..l {
+                for point in 0..p {
+                    let scale = (point + 1) as f32 / norm;
+                    bias.push(x * scale);
+                    bias.push(y * scale);
+                }
+            }
+        }
+        sampling_offsets.bias = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(bias, [m * l * p * 2]),
+            device,
+        )));
+        let mut attention_weights = LinearConfig::new(d, m * l * p).init(device);
+        attention_weights.weight = Param::from_tensor(Tensor::zeros([d, m * l * p], device));
+        attention_weights.bias = Some(Param::from_tensor(Tensor::zeros([m * l * p], device)));
+        let xavier = |d_in, d_out| {
+            let mut linear = LinearConfig::new(d_in, d_out)
+                .with_initializer(burn::nn::Initializer::XavierUniform { gain: 1.0 })
+                .init(device);
+            linear.bias = Some(Param::from_tensor(Tensor::zeros([d_out], device)));
+            linear
+        };
+        MsDeformAttn {
+            sampling_offsets,
+            attention_weights,
+            value_proj: xavier(d, d),
+            output_proj: xavier(d, d),
+            num_heads: m,
+            num_levels: l,
+            num_points: p,
+        }
+    }
+}
+
+/// Where the queries of an [`MsDeformAttn`] look.
+#[derive(Debug, Clone)]
+pub enum Reference {
+    /// `[B, Q, 2]` points `(x, y)` in `0..1`; offsets are in pixels of each level:
+    /// `loc = p + Δp / (W_l, H_l)` (the encoder).
+    Points(Tensor<3>),
+    /// `[B, Q, 4]` boxes `(cx, cy, w, h)` in `0..1`; offsets are relative to the box:
+    /// `loc = c + Δp / P · wh / 2` (the decoder).
+    Boxes(Tensor<3>),
+}
+
+/// Multi-scale deformable attention, see the [module docs](self).
+#[derive(Module, Debug)]
+pub struct MsDeformAttn {
+    sampling_offsets: Linear,
+    attention_weights: Linear,
+    value_proj: Linear,
+    output_proj: Linear,
+    num_heads: usize,
+    num_levels: usize,
+    num_points: usize,
+}
+
+impl MsDeformAttn {
+    /// `query [B, Q, d]` attends to `input [B, S, d]` (the flattened levels `shapes`) around
+    /// `reference`; returns `[B, Q, d]`.
+    pub fn forward(
+        &self,
+        query: Tensor<3>,
+        reference: Reference,
+        input: Tensor<3>,
+        shapes: &LevelShapes,
+    ) -> Tensor<3> {
+        let [b, q, d] = query.dims();
+        let [_, s, _] = input.dims();
+        let (m, l, p) = (self.num_heads, self.num_levels, self.num_points);
+        assert_eq!(
+            shapes.num_levels(),
+            l,
+            "deformable attention: built for {l} levels, given {}",
+            shapes.num_levels()
+        );
+        let value = self.value_proj.forward(input).reshape([b, s, m, d / m]);
+        let offsets = self
+            .sampling_offsets
+            .forward(query.clone())
+            .reshape([b, q, m, l, p, 2]);
+        let weights = softmax(
+            self.attention_weights
+                .forward(query)
+                .reshape([b, q, m, l * p]),
+            3,
+        )
+        .reshape([b, q, m, l, p]);
+        let device = offsets.device();
+        let locations = match reference {
+            Reference::Points(points) => {
+                let normalizer: Vec<f32> = shapes
+                    .shapes()
+                    .iter()
+                    .flat_map(|&[h, w]| [w as f32, h as f32])
+                    .collect();
+                let normalizer =
+                    Tensor::<1>::from_data(TensorData::new(normalizer, [l * 2]), &device)
+                        .reshape([1, 1, 1, l, 1, 2]);
+                points.reshape([b, q, 1, 1, 1, 2]) + offsets / normalizer
+            }
+            Reference::Boxes(boxes) => {
+                let centre = boxes
+                    .clone()
+                    .slice([0..b, 0..q, 0..2])
+                    .reshape([b, q, 1, 1, 1, 2]);
+                let half_wh = boxes
+                    .slice([0..b, 0..q, 2..4])
+                    .mul_scalar(0.5 / p as f32)
+                    .reshape([b, q, 1, 1, 1, 2]);
+                centre + offsets * half_wh
+            }
+        };
+        let out = ms_deform_attn(value, shapes, locations, weights);
+        self.output_proj.forward(out)
+    }
+}
+
+/// Configuration of the [`Encoder`].
+#[derive(Config, Debug)]
+pub struct EncoderConfig {
+    /// Model width `d`.
+    pub d_model: usize,
+    /// Attention heads `M`.
+    pub num_heads: usize,
+    /// Feature levels `L`.
+    pub num_levels: usize,
+    /// Sampling points `P`.
+    pub num_points: usize,
+    /// Hidden width of the feed-forward network.
+    pub ffn_dim: usize,
+    /// Number of layers.
+    pub num_layers: usize,
+}
+
+impl EncoderConfig {
+    /// Builds the encoder on `device`.
+    pub fn init(&self, device: &Device) -> Encoder {
+        let layer = || EncoderLayer {
+            self_attn: MsDeformAttnConfig::new(
+                self.d_model,
+                self.num_heads,
+                self.num_levels,
+                self.num_points,
+            )
+            .init(device),
+            norm1: LayerNormConfig::new(self.d_model).init(device),
+            ffn: Ffn::new(self.d_model, self.ffn_dim, device),
+            norm2: LayerNormConfig::new(self.d_model).init(device),
+        };
+        Encoder {
+            layers: (0..self.num_layers).map(|_| layer()).collect(),
+        }
+    }
+}
+
+/// The feed-forward block `Linear(d, d_ffn), ReLU, Linear(d_ffn, d)`.
+#[derive(Module, Debug)]
+pub struct Ffn {
+    linear1: Linear,
+    linear2: Linear,
+}
+
+impl Ffn {
+    /// A block of width `d` and hidden width `d_ffn`.
+    pub fn new(d: usize, d_ffn: usize, device: &Device) -> Self {
+        Self {
+            linear1: LinearConfig::new(d, d_ffn).init(device),
+            linear2: LinearConfig::new(d_ffn, d).init(device),
+        }
+    }
+
+    /// `[…, d] → […, d]`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.linear2.forward(relu(self.linear1.forward(x)))
+    }
+}
+
+/// One post-norm encoder layer, see the [module docs](self).
+#[derive(Module, Debug)]
+pub struct EncoderLayer {
+    self_attn: MsDeformAttn,
+    norm1: LayerNorm,
+    ffn: Ffn,
+    norm2: LayerNorm,
+}
+
+impl EncoderLayer {
+    /// `x, pos: [B, S, d]`, `reference: [B, S, 2]` → `[B, S, d]`.
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        pos: Tensor<3>,
+        reference: Tensor<3>,
+        shapes: &LevelShapes,
+    ) -> Tensor<3> {
+        let attn = self.self_attn.forward(
+            x.clone() + pos,
+            Reference::Points(reference),
+            x.clone(),
+            shapes,
+        );
+        let x = self.norm1.forward(x + attn);
+        let ffn = self.ffn.forward(x.clone());
+        self.norm2.forward(x + ffn)
+    }
+}
+
+/// The encoder: a stack of [`EncoderLayer`]s over the flattened multi-scale memory.
+#[derive(Module, Debug)]
+pub struct Encoder {
+    layers: Vec<EncoderLayer>,
+}
+
+impl Encoder {
+    /// `src, pos: [B, S, d]` (tokens of `shapes`, level-major, row-major) → memory `[B, S, d]`.
+    pub fn forward(&self, src: Tensor<3>, pos: Tensor<3>, shapes: &LevelShapes) -> Tensor<3> {
+        let [b, s, _] = src.dims();
+        let reference = token_centres(shapes, &src.device())
+            .unsqueeze_dim::<3>(0)
+            .expand([b, s, 2]);
+        self.layers.iter().fold(src, |x, layer| {
+            layer.forward(x, pos.clone(), reference.clone(), shapes)
+        })
+    }
+}
+
+/// `[S, 2]` normalized pixel centres `((x + ½)/W_l, (y + ½)/H_l)` of every token of `shapes`
+/// (the encoder's reference points; no padding, so the same on every level).
+pub fn token_centres(shapes: &LevelShapes, device: &Device) -> Tensor<2> {
+    let mut values = Vec::with_capacity(shapes.num_tokens() * 2);
+    for &[h, w] in shapes.shapes() {
+        for y in 0..h {
+            for x in 0..w {
+                values.push((x as f32 + 0.5) / w as f32);
+                values.push((y as f32 + 0.5) / h as f32);
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(values, [shapes.num_tokens(), 2]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::deform_attn::ms_deform_attn_composed;
+    use stalefusion_testkit::uniform;
+
+    #[test]
+    fn encoder_keeps_the_token_shape() {
+        let device = Device::flex();
+        let shapes = LevelShapes::new(vec![[4, 6], [2, 3]]);
+        let s = shapes.num_tokens();
+        let enc = EncoderConfig::new(16, 4, 2, 2, 32, 2).init(&device);
+        let out = enc.forward(
+            uniform([2, s, 16], -1.0, 1.0, 1, &device),
+            uniform([2, s, 16], -1.0, 1.0, 2, &device),
+            &shapes,
+        );
+        assert_eq!(out.dims(), [2, s, 16]);
+    }
+
+    /// At initialization (zero offset weights) a point query samples at `p + bias / (W, H)`:
+    /// check against the composed op fed with those locations by hand.
+    #[test]
+    fn point_reference_offsets_are_in_level_pixels() {
+        let device = Device::flex();
+        let shapes = LevelShapes::new(vec![[4, 8]]);
+        let attn = MsDeformAttnConfig::new(8, 2, 1, 1).init(&device);
+        let query = uniform([1, 1, 8], -1.0, 1.0, 3, &device);
+        let input = uniform([1, 32, 8], -1.0, 1.0, 4, &device);
+        let point = Tensor::<3>::from_data(TensorData::new(vec![0.3f32, 0.6], [1, 1, 2]), &device);
+        let got = attn.forward(query, Reference::Points(point), input.clone(), &shapes);
+        // Head 0 looks along +x by 1 pixel, head 1 along -x (θ = π).
+        let loc = vec![0.3 + 1.0 / 8.0, 0.6, 0.3 - 1.0 / 8.0, 0.6];
+        let loc = Tensor::<6>::from_data(TensorData::new(loc, [1, 1, 2, 1, 1, 2]), &device);
+        let value = attn.value_proj.forward(input).reshape([1, 32, 2, 4]);
+        let weights = Tensor::<5>::ones([1, 1, 2, 1, 1], &device);
+        let want = attn
+            .output_proj
+            .forward(ms_deform_attn_composed(value, &shapes, loc, weights));
+        let diff = (got - want).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "{diff}");
+    }
+}
