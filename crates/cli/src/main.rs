@@ -1,6 +1,6 @@
-//! `stalefusion`: simulate sensor logs, look at them, and (in later stages) train, evaluate
-//! and run the detector. Each subcommand lives in its own file under `cmd/` and only parses
-//! arguments and calls library code.
+//! `stalefusion`: simulate sensor logs, look at them, train, evaluate and run the detector.
+//! Each subcommand lives in its own file under `cmd/` and only parses arguments and calls
+//! library code.
 
 use clap::{Parser, Subcommand};
 
@@ -24,6 +24,12 @@ enum Command {
     Show(cmd::show::Args),
     /// Dataset tools: statistics of assembled samples per mode.
     Dataset(cmd::dataset::Args),
+    /// Train a detector from a run config (simulating missing data first); resumable.
+    Train(cmd::train::Args),
+    /// Evaluate a trained model into the paper's precision / recall / F1 table.
+    Eval(cmd::eval::Args),
+    /// Run the detector over a log as on the vehicle and write the detections as a log.
+    Infer(cmd::infer::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,5 +39,8 @@ fn main() -> anyhow::Result<()> {
         Command::Profile(args) => cmd::profile::run(args),
         Command::Show(args) => cmd::show::run(args),
         Command::Dataset(args) => cmd::dataset::run(args),
+        Command::Train(args) => cmd::train::run(args),
+        Command::Eval(args) => cmd::eval::run(args),
+        Command::Infer(args) => cmd::infer::run(args),
     }
 }

@@ -57,7 +57,11 @@ fn bounds(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
 }
 
 /// Draws `panels` side by side into an RGB buffer of `width x height`.
-pub fn line_panels_rgb(panels: &[LinePanel], width: u32, height: u32) -> Result<Vec<u8>, PlotError> {
+pub fn line_panels_rgb(
+    panels: &[LinePanel],
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>, PlotError> {
     if panels.is_empty() {
         return Err(PlotError::Empty("no panels to draw".into()));
     }
@@ -70,7 +74,10 @@ pub fn line_panels_rgb(panels: &[LinePanel], width: u32, height: u32) -> Result<
         for (panel, area) in panels.iter().zip(areas.iter()) {
             let points = || panel.series.iter().flat_map(|s| s.points.iter());
             let Some(x) = bounds(points().map(|p| p.0)) else {
-                return Err(PlotError::Empty(format!("panel {:?} has no points", panel.title)));
+                return Err(PlotError::Empty(format!(
+                    "panel {:?} has no points",
+                    panel.title
+                )));
             };
             let y = bounds(points().map(|p| p.1).chain(panel.reference_y)).unwrap_or((0.0, 1.0));
             let mut chart = ChartBuilder::on(area)

@@ -3,7 +3,7 @@
 //! synchronized camera time of the chosen sweep; the image may be a stale frame, so staleness
 //! shows as misalignment.
 
-use crate::draw::{class_color, draw_box3, draw_point, turbo};
+use crate::draw::{class_color, draw_box2, draw_box3, draw_point, turbo};
 use image::RgbImage;
 use stalefusion_data::{CameraAtTc, project_sweep, targets_at};
 use stalefusion_geom::{Nanos, to_nanos};
@@ -189,6 +189,28 @@ pub fn render_sample(
             class_color(t.class.index())
         };
         draw_box3(&mut img, &sample.camera, &t.box3, c);
+    }
+    Ok(img)
+}
+
+/// Draws detections on an assembled sample's camera image: the 2D boxes in class colours and
+/// the 3D boxes projected with the sample's camera model in a lighter shade.
+pub fn render_detections(
+    sample: &stalefusion_data::Sample,
+    jpeg: &[u8],
+    detections: &[stalefusion_geom::Detection],
+) -> Result<RgbImage, ShowError> {
+    let mut img = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
+        .map_err(|source| ShowError::Image {
+            t_c: sample.meta.t_c,
+            source,
+        })?
+        .to_rgb8();
+    for d in detections {
+        let c = class_color(d.class.index());
+        let light = c.map(|v| ((v as u16 + 255) / 2) as u8);
+        draw_box3(&mut img, &sample.camera, &d.box3, light);
+        draw_box2(&mut img, &d.box2, c);
     }
     Ok(img)
 }

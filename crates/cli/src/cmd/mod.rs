@@ -1,6 +1,9 @@
 //! One module per subcommand.
 
 pub mod dataset;
+pub mod eval;
+pub mod infer;
 pub mod profile;
 pub mod show;
 pub mod simulate;
+pub mod train;

@@ -79,7 +79,9 @@ pub fn run(args: Args) -> Result<()> {
         bar.set_length((total_s * 10.0).round() as u64);
         bar.set_position((done_s * 10.0).round() as u64);
         let rate = done_s / start.elapsed().as_secs_f64().max(1e-9);
-        bar.set_message(format!("{done_s:.1}/{total_s:.0} sim-s ({rate:.2} sim-s/s)"));
+        bar.set_message(format!(
+            "{done_s:.1}/{total_s:.0} sim-s ({rate:.2} sim-s/s)"
+        ));
     };
     let reports = simulate_dataset(&cfg, &out, args.force, args.jobs.unwrap_or(0), &progress)
         .with_context(|| format!("simulating into {}", out.display()))?;

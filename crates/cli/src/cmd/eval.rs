@@ -1,0 +1,251 @@
+//! `stalefusion eval`: the paper's table for a trained model on named validation sets.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use stalefusion_eval::{EvalRecord, MatchCriterion, markdown_table, write_csv, write_json};
+use stalefusion_geom::Class;
+use stalefusion_run::model::{device, load};
+use stalefusion_run::{EvalOptions, EvalSet, RunConfig, SetResult, evaluate, sources};
+use stalefusion_viz::curves::{LinePanel, Series, save_line_panels};
+
+use crate::cmd::train::{run_dir, simulation_bar};
+
+/// Evaluate a trained model: precision, recall and F1 per class (Cyc, Car, Ped) on each
+/// validation set, printed as the paper's table and written to `<out>/table.md`,
+/// `<out>/metrics.csv` and `<out>/metrics.json`.
+///
+/// Sets: synchronized, camera-stale-<ms>ms, lidar-stale-<ms>ms, radar-stale-<ms>ms,
+/// camera-dropout (synchronized data, camera dropped at inference), lidar-dropout,
+/// radar-dropout, on-vehicle (what had arrived at the decision time). The matching rule is
+/// in docs/evaluation.md.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run config (TOML) of the model: its validation logs and [eval] defaults.
+    #[arg(long)]
+    config: PathBuf,
+    /// The model: a run directory, a model directory or a checkpoint
+    /// [default: the run directory of --config].
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Output directory [default: <run directory>/eval].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Sets to evaluate, comma separated [default: the config's eval.sets].
+    #[arg(long, value_delimiter = ',')]
+    sets: Option<Vec<String>>,
+    /// Match by 2D IoU >= 0.5 instead of the BEV centre distance.
+    #[arg(long)]
+    iou: bool,
+    /// Score threshold of precision, recall and F1 [default: the config's].
+    #[arg(long)]
+    score_threshold: Option<f32>,
+    /// At most this many samples per set [default: the config's].
+    #[arg(long)]
+    max_samples: Option<usize>,
+    /// The model's name in the table [default: the config's name].
+    #[arg(long)]
+    model_name: Option<String>,
+    /// Also sweep camera, LiDAR and radar staleness from -200 ms to +200 ms and write F1
+    /// per class as `<out>/staleness_curve.csv` and `.png`.
+    #[arg(long)]
+    staleness_curve: bool,
+    /// Staleness step of the curve, ms.
+    #[arg(long, default_value_t = 50)]
+    curve_step_ms: u32,
+}
+
+fn bar() -> ProgressBar {
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} samples, ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// The records of set results for model `name`.
+pub fn records(results: &[SetResult], name: &str) -> Vec<EvalRecord> {
+    results
+        .iter()
+        .flat_map(|r| r.result.records(&r.set, name))
+        .collect()
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let cfg = RunConfig::load(&args.config)?;
+    let run = run_dir(None, &cfg);
+    let checkpoint = args.checkpoint.clone().unwrap_or_else(|| run.clone());
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| checkpoint_run_dir(&checkpoint).join("eval"));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let device = device(&cfg.device)?;
+    let (model, model_cfg) = load(&checkpoint, &device)
+        .with_context(|| format!("loading the model from {}", checkpoint.display()))?;
+
+    let sim_bar = simulation_bar();
+    let logs = sources::resolve(&cfg.data, &|done, total| {
+        sim_bar.set_length((total * 10.0) as u64);
+        sim_bar.set_position((done * 10.0) as u64);
+    })?;
+    sim_bar.finish_and_clear();
+    let names = args.sets.clone().unwrap_or_else(|| cfg.eval.sets.clone());
+    let sets = names
+        .iter()
+        .map(|n| EvalSet::parse(n).map_err(anyhow::Error::msg))
+        .collect::<Result<Vec<_>>>()?;
+    if sets.is_empty() {
+        bail!("no evaluation sets");
+    }
+    let opts = EvalOptions {
+        sets,
+        criterion: if args.iou {
+            MatchCriterion::iou2d()
+        } else {
+            cfg.eval.criterion.clone()
+        },
+        score_threshold: args.score_threshold.unwrap_or(cfg.eval.score_threshold),
+        max_samples: args.max_samples.unwrap_or(cfg.eval.max_samples),
+        batch_size: cfg.eval.batch_size,
+        // Evaluation sets are never augmented: their modes replace the training mode.
+        sample: cfg.data.sample.clone(),
+    };
+    let name = args
+        .model_name
+        .clone()
+        .unwrap_or_else(|| cfg.name().to_string());
+    let progress = bar();
+    let report = |set: &str, done: usize, total: usize| {
+        progress.set_message(set.to_string());
+        progress.set_length(total as u64);
+        progress.set_position(done as u64);
+    };
+    let results = evaluate(&model, &model_cfg, &logs.val, &opts, &device, &report)?;
+    progress.finish_and_clear();
+    for r in &results {
+        if r.failed > 0 {
+            eprintln!(
+                "warning: set {}: {} samples failed to assemble",
+                r.set, r.failed
+            );
+        }
+    }
+    let recs = records(&results, &name);
+    let table = markdown_table(&recs);
+    println!("{table}");
+    std::fs::write(out.join("table.md"), &table)
+        .with_context(|| format!("writing {}", out.join("table.md").display()))?;
+    write_csv(&out.join("metrics.csv"), &recs)?;
+    write_json(&out.join("metrics.json"), &recs)?;
+    println!(
+        "{} samples per set at most, {} frames in all; written to {}",
+        opts.max_samples,
+        results.iter().map(|r| r.samples).sum::<usize>(),
+        out.display()
+    );
+
+    if args.staleness_curve {
+        staleness_curve(
+            &args, &model, &model_cfg, &logs.val, &opts, &device, &out, &name,
+        )?;
+    }
+    Ok(())
+}
+
+/// The run directory a model path belongs to (for the default output directory).
+fn checkpoint_run_dir(path: &Path) -> PathBuf {
+    if path.join("state.json").is_file() {
+        // <run>/checkpoints/step_N
+        return path
+            .parent()
+            .and_then(Path::parent)
+            .map_or_else(|| path.to_path_buf(), Path::to_path_buf);
+    }
+    if path.join("model.json").is_file() && path.join("run.toml").is_file() {
+        return path.to_path_buf();
+    }
+    if path.join("model.bpk").is_file() {
+        return path
+            .parent()
+            .map_or_else(|| path.to_path_buf(), Path::to_path_buf);
+    }
+    path.to_path_buf()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn staleness_curve(
+    args: &Args,
+    model: &stalefusion_detector::Detector,
+    model_cfg: &stalefusion_detector::DetectorConfig,
+    val: &[PathBuf],
+    base: &EvalOptions,
+    device: &burn::prelude::Device,
+    out: &Path,
+    name: &str,
+) -> Result<()> {
+    let step = args.curve_step_ms.max(1) as i64;
+    let offsets: Vec<i64> = (-200 / step..=200 / step).map(|i| i * step).collect();
+    let mut csv = String::from("modality,staleness_ms,class,precision,recall,f1,ap\n");
+    let mut panels = Vec::new();
+    let progress = bar();
+    for modality in ["camera", "lidar", "radar"] {
+        let sets = offsets
+            .iter()
+            .map(|ms| {
+                EvalSet::parse(&format!("{modality}-stale-{ms}ms")).map_err(anyhow::Error::msg)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let opts = EvalOptions {
+            sets,
+            ..base.clone()
+        };
+        let report = |set: &str, done: usize, total: usize| {
+            progress.set_message(format!("staleness curve: {set}"));
+            progress.set_length(total as u64);
+            progress.set_position(done as u64);
+        };
+        let results = evaluate(model, model_cfg, val, &opts, device, &report)?;
+        let mut series: Vec<Series> = Class::ALL
+            .iter()
+            .map(|c| Series {
+                name: c.name().to_string(),
+                points: Vec::new(),
+            })
+            .collect();
+        for (ms, r) in offsets.iter().zip(&results) {
+            for (i, class) in Class::ALL.iter().enumerate() {
+                let m = r.result.class(*class);
+                csv.push_str(&format!(
+                    "{modality},{ms},{},{},{},{},{}\n",
+                    class.name(),
+                    m.precision,
+                    m.recall,
+                    m.f1,
+                    m.ap
+                ));
+                series[i].points.push((*ms as f64, m.f1));
+            }
+        }
+        panels.push(LinePanel {
+            title: format!("{name}: {modality} staleness"),
+            x_label: format!("{modality} staleness (ms)"),
+            y_label: "F1".into(),
+            series,
+            reference_y: None,
+        });
+    }
+    progress.finish_and_clear();
+    let csv_path = out.join("staleness_curve.csv");
+    std::fs::write(&csv_path, csv).with_context(|| format!("writing {}", csv_path.display()))?;
+    let png = out.join("staleness_curve.png");
+    save_line_panels(&panels, &png)?;
+    println!(
+        "staleness curve: {} and {}",
+        csv_path.display(),
+        png.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,148 @@
+//! `stalefusion train`: train a detector from a run config.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use burn::module::Module;
+use indicatif::{ProgressBar, ProgressStyle};
+use stalefusion_data::Dataset;
+use stalefusion_detector::{InputLayout, io};
+use stalefusion_run::model::{FINAL_MODEL_DIR, device};
+use stalefusion_run::{DetectorTask, RunConfig, sources};
+use stalefusion_train::Trainer;
+
+/// Train a detector. Everything is in the run config (data, sample assembly and augmentation,
+/// model preset, optimizer, steps, seed); simulated datasets that do not exist yet are
+/// simulated first. Checkpoints go to `<out>/checkpoints/`, one metrics line per logged step
+/// to `<out>/metrics.jsonl`, the final model to `<out>/model/`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run config (TOML), e.g. configs/train/tiny.toml.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Output directory [default: out/runs/<name>].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue a stopped run from its last checkpoint in --out (same curve as an
+    /// uninterrupted run).
+    #[arg(long)]
+    pub resume: bool,
+    /// Stop after this many steps of this invocation, as if killed (resume with --resume).
+    #[arg(long)]
+    pub stop_after: Option<u64>,
+}
+
+/// The output directory of a run: `--out`, else `out/runs/<name>`.
+pub fn run_dir(out: Option<PathBuf>, cfg: &RunConfig) -> PathBuf {
+    out.unwrap_or_else(|| PathBuf::from("out/runs").join(cfg.name()))
+}
+
+/// A progress bar for simulating missing data.
+pub fn simulation_bar() -> ProgressBar {
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} simulating data [{bar:30}] {msg} ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let cfg = RunConfig::load(&args.config)?;
+    let out = run_dir(args.out, &cfg);
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+
+    let bar = simulation_bar();
+    let logs = sources::resolve(&cfg.data, &|done, total| {
+        bar.set_length((total * 10.0) as u64);
+        bar.set_position((done * 10.0) as u64);
+        bar.set_message(format!("{done:.0}/{total:.0} sim-s"));
+    })?;
+    bar.finish_and_clear();
+    for note in &logs.notes {
+        eprintln!("note: {note}");
+    }
+    let train =
+        Dataset::open(&logs.train, cfg.data.sample.clone()).context("opening the training logs")?;
+    for line in train.report() {
+        eprintln!("note: {line}");
+    }
+    let first = train
+        .sample_at(0, cfg.train.seed, 0)
+        .context("assembling a first sample")?;
+    let layout = InputLayout::from_sample_config(
+        &cfg.data.sample,
+        (first.image.width as usize, first.image.height as usize),
+    );
+    let model_cfg = cfg.model_config()?.resolve(&layout)?;
+
+    // The resolved configs, so that evaluation and inference need only the run directory.
+    let model_json = serde_json::to_string_pretty(&model_cfg)?;
+    std::fs::write(out.join(io::CONFIG_FILE), &model_json)
+        .with_context(|| format!("writing {}", out.join(io::CONFIG_FILE).display()))?;
+    std::fs::write(out.join("run.toml"), toml::to_string(&cfg)?)
+        .with_context(|| format!("writing {}", out.join("run.toml").display()))?;
+    std::fs::write(
+        out.join("logs.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "train": logs.train, "val": logs.val
+        }))?,
+    )?;
+
+    let device = device(&cfg.device)?.autodiff();
+    let model = model_cfg.init(&device);
+    let fingerprint = serde_json::to_string(&(&cfg.data, &model_json))?;
+    let samples = train.len();
+    let mut task = DetectorTask::new(
+        Arc::new(train),
+        cfg.loader(),
+        &model_cfg,
+        cfg.train.optim.backbone_lr_factor,
+        device,
+        fingerprint,
+    )?;
+    eprintln!(
+        "training {} ({} preset) on {samples} samples from {} logs, {} steps of {} samples \
+         ({} batches per epoch); validation: {} logs",
+        cfg.name(),
+        model_cfg.preset,
+        logs.train.len(),
+        cfg.train.steps,
+        cfg.data.batch_size,
+        task.batches_per_epoch(),
+        logs.val.len()
+    );
+    let mut trainer = Trainer::new(cfg.train.clone())
+        .resume(args.resume)
+        .show_progress(true);
+    if let Some(n) = args.stop_after {
+        trainer = trainer.kill_after(n);
+    }
+    let output = trainer.run(&mut task, model, &out)?;
+    let s = &output.summary;
+    if s.end_step >= s.total_steps {
+        let dir = out.join(FINAL_MODEL_DIR);
+        io::save(&output.model.valid(), &model_cfg, &dir)?;
+        println!(
+            "trained {} steps ({} this time) in {:.1} s, final loss {:.4}; model in {}",
+            s.end_step,
+            s.end_step - s.start_step,
+            s.wall_s,
+            s.final_loss.unwrap_or(f64::NAN),
+            dir.display()
+        );
+    } else {
+        println!(
+            "stopped after step {} of {}; continue with --resume",
+            s.end_step, s.total_steps
+        );
+    }
+    if task.failed_samples > 0 {
+        eprintln!(
+            "warning: {} samples failed to assemble and were left out of their batches",
+            task.failed_samples
+        );
+    }
+    Ok(())
+}

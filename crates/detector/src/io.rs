@@ -1,0 +1,112 @@
+//! Weight I/O: a model is a directory with `model.bpk` (burnpack weights) and `model.json`
+//! (the [`DetectorConfig`] it was built from), written atomically. Loading checks the config
+//! first, so a checkpoint of another preset is refused with both names instead of failing
+//! on a tensor shape.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use burn::store::{BurnpackStore, ModuleSnapshot};
+
+use crate::config::DetectorConfig;
+use crate::error::DetectorError;
+use crate::model::Detector;
+
+/// The weights file inside a model directory.
+pub const WEIGHTS_FILE: &str = "model.bpk";
+/// The config file inside a model directory.
+pub const CONFIG_FILE: &str = "model.json";
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> DetectorError {
+    DetectorError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// The detector's weights as burnpack bytes.
+pub fn to_bytes(model: &Detector) -> Result<Vec<u8>, DetectorError> {
+    let mut store = BurnpackStore::from_bytes(None);
+    model.save_into(&mut store).map_err(|e| DetectorError::Io {
+        path: PathBuf::from("<memory>"),
+        message: format!("{e:?}"),
+    })?;
+    let bytes = store.get_bytes().map_err(|e| DetectorError::Io {
+        path: PathBuf::from("<memory>"),
+        message: format!("{e:?}"),
+    })?;
+    Ok(bytes.to_vec())
+}
+
+/// Writes `model` and `cfg` into the directory `dir` (created; files replaced atomically).
+pub fn save(model: &Detector, cfg: &DetectorConfig, dir: &Path) -> Result<(), DetectorError> {
+    fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    let weights = to_bytes(model)?;
+    let json = serde_json::to_string_pretty(cfg).map_err(|e| io_err(dir, e))?;
+    for (name, bytes) in [(WEIGHTS_FILE, weights), (CONFIG_FILE, json.into_bytes())] {
+        let path = dir.join(name);
+        let tmp = dir.join(format!("{name}.tmp"));
+        fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
+        fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))?;
+    }
+    Ok(())
+}
+
+/// Reads the config saved in the model directory `dir`.
+pub fn load_config(dir: &Path) -> Result<DetectorConfig, DetectorError> {
+    let path = dir.join(CONFIG_FILE);
+    let text = fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| io_err(&path, format!("not a model config: {e}")))
+}
+
+/// Loads burnpack `bytes` into `model`; every tensor must be present and fit.
+pub fn load_bytes(
+    model: Detector,
+    bytes: Vec<u8>,
+    origin: &Path,
+) -> Result<Detector, DetectorError> {
+    let mut model = model;
+    let mut store = BurnpackStore::from_bytes(Some(burn::tensor::Bytes::from_bytes_vec(bytes)));
+    let result = model
+        .load_from(&mut store)
+        .map_err(|e| io_err(origin, format!("{e:?}")))?;
+    if !result.errors.is_empty() || !result.missing.is_empty() {
+        return Err(io_err(
+            origin,
+            format!(
+                "weights do not fit the model: {} errors (first: {:?}), {} missing (first: {:?})",
+                result.errors.len(),
+                result.errors.first(),
+                result.missing.len(),
+                result.missing.first().map(|m| &m.0)
+            ),
+        ));
+    }
+    Ok(model)
+}
+
+/// Loads the model in `dir` onto `device`. With `expected`, the saved config must equal it
+/// (else [`DetectorError::WrongModel`] naming both presets); without, the saved config is
+/// used. Returns the model and its config.
+pub fn load(
+    dir: &Path,
+    expected: Option<&DetectorConfig>,
+    device: &Device,
+) -> Result<(Detector, DetectorConfig), DetectorError> {
+    let saved = load_config(dir)?;
+    if let Some(expected) = expected
+        && let Some(difference) = saved.difference(expected)
+    {
+        return Err(DetectorError::WrongModel {
+            path: dir.to_path_buf(),
+            found: saved.preset.clone(),
+            expected: expected.preset.clone(),
+            difference,
+        });
+    }
+    let path = dir.join(WEIGHTS_FILE);
+    let bytes = fs::read(&path).map_err(|e| io_err(&path, e))?;
+    let model = load_bytes(saved.init(device), bytes, &path)?;
+    Ok((model, saved))
+}

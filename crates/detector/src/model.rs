@@ -1,0 +1,173 @@
+//! The detector (paper §2.3): per-modality backbones, dynamic fusion + FPN, the DINO head.
+//!
+//! ```text
+//! LiDAR pillars ─ PointPillar (PV) ─┐
+//! radar pillars ─ PointPillar (PV) ─┼─ modality dropout ─ dynamic fusion ─ FPN ─ DINO ─ class, 2D, 3D
+//! image ───────── YOLOX-PAFPN ──────┘   (s8 fused; s16, s32 from the image)
+//! ```
+
+use burn::prelude::*;
+use stalefusion_data::SampleBatch;
+use stalefusion_dino::{Criterion, DinoHead, DinoOutput, ImageTargets, Losses, postprocess};
+use stalefusion_fusion::{CameraFeatures, FusionInputs, FusionNeck, Modality, ModalityDropout};
+use stalefusion_geom::Detection;
+use stalefusion_pillars::PillarEncoder;
+use stalefusion_yolox::Yolox;
+
+use crate::config::DetectorConfig;
+use crate::error::DetectorError;
+use crate::targets::image_targets;
+
+impl DetectorConfig {
+    /// Builds the detector on `device`.
+    ///
+    /// # Panics
+    /// If [`validate`](Self::validate) fails (configs from [`crate::ModelConfig::resolve`]
+    /// are validated).
+    pub fn init(&self, device: &Device) -> Detector {
+        if let Err(err) = self.validate() {
+            panic!("{err}");
+        }
+        Detector {
+            lidar: self.lidar.init(device),
+            radar: self.radar.init(device),
+            backbone: self.backbone.init(device),
+            neck: self.neck.init(device),
+            head: self.head.init(device),
+        }
+    }
+
+    /// The training criterion of this config.
+    pub fn criterion(&self) -> Criterion {
+        self.criterion.init()
+    }
+
+    /// The training-time modality dropout of this config.
+    pub fn modality_dropout(&self) -> ModalityDropout {
+        self.dropout.init()
+    }
+}
+
+/// What a forward pass drops and denoises.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ForwardOptions<'a> {
+    /// Per-sample modality dropout (training): `Some(m)` zeroes modality `m` of that sample.
+    pub dropout: Option<&'a [Option<Modality>]>,
+    /// A modality dropped for every sample (inference; the paper's Exp. 3).
+    pub drop: Option<Modality>,
+    /// Ground truth for the denoising queries (training).
+    pub targets: Option<&'a [ImageTargets]>,
+    /// Seed of the denoising noise.
+    pub seed: u64,
+}
+
+/// The stalefusion detector; see the [module docs](self).
+#[derive(Module, Debug)]
+pub struct Detector {
+    /// LiDAR PointPillar encoder.
+    pub lidar: PillarEncoder,
+    /// Radar PointPillar encoder.
+    pub radar: PillarEncoder,
+    /// YOLOX-PAFPN image backbone.
+    pub backbone: Yolox,
+    /// Dynamic fusion + FPN.
+    pub neck: FusionNeck,
+    /// DINO head.
+    pub head: DinoHead,
+}
+
+impl Detector {
+    /// The backbones' outputs, before fusion (after any dropout in `opts`).
+    pub fn backbone_features(
+        &self,
+        batch: &SampleBatch,
+        opts: &ForwardOptions,
+    ) -> Result<FusionInputs, DetectorError> {
+        let (gh, gw) = self.lidar.grid();
+        if batch.grid != (gh, gw) {
+            return Err(DetectorError::Batch(format!(
+                "pillar grid {:?}, the model was built for {:?}",
+                batch.grid,
+                (gh, gw)
+            )));
+        }
+        let image = self.backbone.forward(batch.image.clone());
+        let mut inputs = FusionInputs {
+            lidar: self
+                .lidar
+                .forward(batch.lidar_points.clone(), batch.lidar_mask.clone()),
+            radar: self
+                .radar
+                .forward(batch.radar_points.clone(), batch.radar_mask.clone()),
+            camera: CameraFeatures {
+                s8: image.s8,
+                s16: image.s16,
+                s32: image.s32,
+            },
+        };
+        if let Some(choices) = opts.dropout {
+            inputs = inputs.drop_per_sample(choices);
+        }
+        if let Some(m) = opts.drop {
+            inputs = inputs.drop_modality(m);
+        }
+        Ok(inputs)
+    }
+
+    /// The full forward pass.
+    pub fn forward(
+        &self,
+        batch: &SampleBatch,
+        opts: &ForwardOptions,
+    ) -> Result<DinoOutput, DetectorError> {
+        let inputs = self.backbone_features(batch, opts)?;
+        let f = self.neck.forward(inputs);
+        Ok(self
+            .head
+            .forward(vec![f.s8, f.s16, f.s32], opts.targets, opts.seed))
+    }
+
+    /// One training forward pass and its losses: modality dropout drawn from `seed`,
+    /// denoising queries from the batch's targets.
+    pub fn loss(
+        &self,
+        batch: &SampleBatch,
+        criterion: &Criterion,
+        dropout: &ModalityDropout,
+        seed: u64,
+    ) -> Result<Losses, DetectorError> {
+        let targets = image_targets(batch)?;
+        let choices = dropout.sample_seeded(batch.batch_size(), seed);
+        let opts = ForwardOptions {
+            dropout: Some(&choices),
+            drop: None,
+            targets: Some(&targets),
+            seed: seed ^ 0x9e37_79b9_7f4a_7c15,
+        };
+        let out = self.forward(batch, &opts)?;
+        Ok(criterion.forward(&out, &targets))
+    }
+
+    /// Detections per image (pixels, camera frame), optionally with a modality dropped.
+    pub fn detect(
+        &self,
+        batch: &SampleBatch,
+        drop: Option<Modality>,
+        cfg: &DetectorConfig,
+    ) -> Result<Vec<Vec<Detection>>, DetectorError> {
+        let opts = ForwardOptions {
+            drop,
+            ..Default::default()
+        };
+        let out = self.forward(batch, &opts)?;
+        let (w, h) = batch.image_size;
+        Ok(postprocess(out.last(), &cfg.postprocess)
+            .into_iter()
+            .map(|dets| {
+                dets.iter()
+                    .filter_map(|d| stalefusion_dino::to_detection(d, (w, h)))
+                    .collect()
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,287 @@
+//! The assembled detector: every preset builds and runs, every parameter learns, a dropped
+//! camera contributes nothing, weights round-trip and refuse the wrong preset, and the FLOP
+//! count mirrors the model's layers.
+
+mod common;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use stalefusion_data::{SampleBatch, SampleConfig, to_tensors};
+use stalefusion_detector::{
+    DetectorConfig, DetectorError, ForwardOptions, InputLayout, ModelConfig, PRESETS, flops,
+    image_targets, io,
+};
+use stalefusion_fusion::Modality;
+use stalefusion_testkit::{params_without_gradient, uniform};
+
+fn layout() -> InputLayout {
+    InputLayout::from_sample_config(
+        &SampleConfig::default(),
+        (common::WIDTH as usize, common::HEIGHT as usize),
+    )
+}
+
+fn resolved(preset: &str) -> DetectorConfig {
+    ModelConfig::preset_or_file(preset)
+        .expect("preset")
+        .resolve(&layout())
+        .expect("resolve")
+}
+
+/// A batch of two simulated samples (one segment, shared by the tests of this file).
+fn simulated_batch(device: &Device) -> SampleBatch {
+    use std::sync::OnceLock;
+    static SAMPLES: OnceLock<(tempfile::TempDir, Vec<stalefusion_data::Sample>)> = OnceLock::new();
+    let (_, samples) = SAMPLES.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let ds = common::dataset(dir.path(), 5);
+        let samples = common::busiest_samples(&ds, 2);
+        (dir, samples)
+    });
+    to_tensors(samples, device).expect("batch")
+}
+
+#[test]
+fn every_preset_runs_and_has_the_documented_shapes() {
+    let device = Device::flex();
+    let batch = simulated_batch(&device);
+    for (name, _) in PRESETS {
+        let cfg = resolved(name);
+        let model = cfg.init(&device);
+        let out = model
+            .forward(&batch, &ForwardOptions::default())
+            .expect("forward");
+        let tokens: usize = flops::level_sizes(&cfg).iter().map(|(h, w)| h * w).sum();
+        let q = cfg.head.num_queries.min(tokens);
+        assert_eq!(out.layers.len(), cfg.head.dec_layers, "{name}");
+        for layer in &out.layers {
+            assert_eq!(layer.logits.dims(), [2, q, 3], "{name}");
+            assert_eq!(layer.boxes.dims(), [2, q, 4], "{name}");
+            let b3 = layer.boxes3d.as_ref().expect("3D head");
+            assert_eq!(b3.dims(), [2, q, stalefusion_dino::BOX3_ENCODED], "{name}");
+        }
+        assert_eq!(out.encoder.logits.dims(), [2, q, 3], "{name}");
+        assert!(out.dn.is_none(), "no denoising without targets");
+        let boxes: Vec<f32> = out
+            .last()
+            .boxes
+            .clone()
+            .into_data()
+            .try_to_vec()
+            .expect("f32");
+        assert!(boxes.iter().all(|v| (0.0..=1.0).contains(v)), "{name}");
+    }
+}
+
+#[test]
+fn every_parameter_gets_a_gradient_in_one_training_step() {
+    let device = Device::flex().autodiff();
+    let batch = simulated_batch(&device);
+    let cfg = resolved("tiny");
+    let mut model = cfg.init(&device);
+    // Probability 0: a dropped modality would (rightly) leave its encoder without gradient.
+    let dropout = stalefusion_fusion::ModalityDropoutConfig::new()
+        .with_prob(0.0)
+        .init();
+    let criterion = cfg.criterion();
+    // Deformable DETR and DINO zero-initialize the last layers of the sampling offsets,
+    // attention weights and box MLPs, which blocks the gradient of what lies before them
+    // until the first update; so one step first, then every parameter must learn.
+    let losses = model.loss(&batch, &criterion, &dropout, 3).expect("loss");
+    let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+    model = AdamWConfig::new().init().step(1e-3, model, grads);
+    let losses = model.loss(&batch, &criterion, &dropout, 4).expect("loss");
+    let grads = losses.total.backward();
+    let (seen, bad) = params_without_gradient(&model, &grads);
+    assert!(seen > 100, "visited {seen} parameters");
+    assert!(bad.is_empty(), "no gradient: {bad:?}");
+}
+
+#[test]
+fn a_dropped_camera_contributes_exactly_zero() {
+    let device = Device::flex();
+    let batch = simulated_batch(&device);
+    let cfg = resolved("tiny");
+    let model = cfg.init(&device);
+    let mut other = batch.clone();
+    other.image = uniform(batch.image.dims(), -2.0, 2.0, 9, &device);
+    let run = |b: &SampleBatch, drop| -> Vec<f32> {
+        let opts = ForwardOptions {
+            drop,
+            ..Default::default()
+        };
+        let out = model.forward(b, &opts).expect("forward");
+        let mut v: Vec<f32> = out
+            .last()
+            .logits
+            .clone()
+            .into_data()
+            .try_to_vec()
+            .expect("f32");
+        v.extend(
+            out.last()
+                .boxes
+                .clone()
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32"),
+        );
+        v
+    };
+    assert_eq!(
+        run(&batch, Some(Modality::Camera)),
+        run(&other, Some(Modality::Camera))
+    );
+    assert_ne!(run(&batch, None), run(&other, None), "the camera matters");
+    // The model still runs with LiDAR or radar dropped.
+    for m in [Modality::Lidar, Modality::Radar] {
+        assert!(run(&batch, Some(m)).iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn save_and_load_round_trip_bit_exactly_and_refuse_another_preset() {
+    let device = Device::flex();
+    let batch = simulated_batch(&device);
+    let cfg = resolved("tiny");
+    let model = cfg.init(&device);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("model");
+    io::save(&model, &cfg, &path).expect("save");
+    let (loaded, loaded_cfg) = io::load(&path, Some(&cfg), &device).expect("load");
+    assert_eq!(loaded_cfg.preset, "tiny");
+    // Every tensor (parameters and batch-norm statistics) bit for bit; the bytes themselves
+    // also hold the parameters' ids, which a loaded model keeps as its own.
+    let (a, b) = (tensor_bits(&loaded), tensor_bits(&model));
+    assert_eq!(a.len(), b.len());
+    assert!(a == b, "loaded tensors differ from the saved ones");
+    let logits = |m: &stalefusion_detector::Detector| -> Vec<f32> {
+        m.forward(&batch, &ForwardOptions::default())
+            .expect("forward")
+            .last()
+            .logits
+            .clone()
+            .into_data()
+            .try_to_vec()
+            .expect("f32")
+    };
+    assert_eq!(logits(&loaded), logits(&model));
+
+    let small = resolved("small");
+    match io::load(&path, Some(&small), &device) {
+        Err(DetectorError::WrongModel {
+            found, expected, ..
+        }) => assert_eq!((found.as_str(), expected.as_str()), ("tiny", "small")),
+        other => panic!("expected WrongModel, got {:?}", other.map(|_| ())),
+    }
+    let err = io::load(&path, Some(&small), &device).err().expect("error");
+    let message = err.to_string();
+    assert!(
+        message.contains("tiny") && message.contains("small") && message.contains("model"),
+        "{message}"
+    );
+    // Weights of another shape under a matching config file are refused, not half-loaded.
+    let other = small.init(&device);
+    std::fs::write(
+        path.join(io::WEIGHTS_FILE),
+        io::to_bytes(&other).expect("bytes"),
+    )
+    .expect("write");
+    assert!(io::load(&path, None, &device).is_err());
+}
+
+#[test]
+fn a_wrong_key_in_a_model_config_names_the_key_and_the_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("mine.toml");
+    let text = PRESETS[0].1.replace("num_heads = 4", "num_head = 4");
+    std::fs::write(&path, text).expect("write");
+    let err = ModelConfig::preset_or_file(path.to_str().expect("utf-8"))
+        .err()
+        .expect("error")
+        .to_string();
+    assert!(
+        err.contains("num_head") && err.contains("mine.toml"),
+        "{err}"
+    );
+    let unknown = ModelConfig::preset_or_file("huge").err().expect("error");
+    assert!(unknown.to_string().contains("tiny"), "{unknown}");
+}
+
+#[test]
+fn batch_targets_come_back_per_image() {
+    let device = Device::flex();
+    let batch = simulated_batch(&device);
+    let targets = image_targets(&batch).expect("targets");
+    assert_eq!(targets.len(), 2);
+    for (t, &n) in targets.iter().zip(&batch.num_targets) {
+        assert_eq!(t.len(), n);
+        for b in &t.boxes3d {
+            // sin² + cos² = 1 and the object is in front of the camera.
+            assert!((b[6] * b[6] + b[7] * b[7] - 1.0).abs() < 1e-4);
+            assert!(b[2] > 0.0);
+        }
+    }
+}
+
+/// The bits of every float tensor of `module`, in visiting order.
+fn tensor_bits<M: Module>(module: &M) -> Vec<Vec<u32>> {
+    struct Bits(Vec<Vec<u32>>);
+    impl ModuleVisitor for Bits {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let v: Vec<f32> = param.val().into_data().try_to_vec().expect("f32");
+            self.0.push(v.iter().map(|x| x.to_bits()).collect());
+        }
+    }
+    let mut bits = Bits(Vec::new());
+    module.visit(&mut bits);
+    bits.0
+}
+
+/// Sums the elements of the parameters of a rank.
+fn weights_of_rank<M: Module>(module: &M, rank: usize) -> f64 {
+    struct Sum(f64, usize);
+    impl ModuleVisitor for Sum {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if D == self.1 {
+                self.0 += param.val().shape().num_elements() as f64;
+            }
+        }
+    }
+    let mut sum = Sum(0.0, rank);
+    module.visit(&mut sum);
+    sum.0
+}
+
+#[test]
+fn the_flop_count_mirrors_the_layers_of_every_preset() {
+    let device = Device::flex();
+    for (name, _) in PRESETS {
+        let cfg = resolved(name);
+        let model = cfg.init(&device);
+        let report = flops::count(&cfg);
+        assert_eq!(
+            report.backbone.weights,
+            weights_of_rank(&model.backbone, 4),
+            "{name}: backbone convolution kernels"
+        );
+        assert_eq!(
+            report.neck.weights,
+            weights_of_rank(&model.neck, 4),
+            "{name}: neck convolution kernels"
+        );
+        assert_eq!(
+            report.lidar.weights,
+            weights_of_rank(&model.lidar, 2),
+            "{name}: LiDAR PFN"
+        );
+        assert!(report.total().gflops() > 0.0);
+    }
+    // A hand count: the first PFN layer of the tiny LiDAR encoder is a D_L x 16 matrix
+    // applied once per pillar slot.
+    let cfg = resolved("tiny");
+    let (h, w) = layout().grid();
+    let d = layout().lidar_features;
+    assert_eq!(flops::count(&cfg).lidar.macs, (d * 16 * h * w) as f64);
+}

@@ -1,0 +1,90 @@
+//! The tiny model overfits a fixed batch of two simulated samples: the loss falls by at least
+//! 90 % and the decoded detections find every object with the right class and 2D IoU > 0.7.
+
+mod common;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use stalefusion_data::to_tensors;
+use stalefusion_detector::{InputLayout, ModelConfig};
+
+#[test]
+fn tiny_model_overfits_two_simulated_samples() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = common::dataset(dir.path(), 11);
+    let samples = common::busiest_samples(&ds, 2);
+    let device = Device::flex().autodiff();
+    let batch = to_tensors(&samples, &device).expect("batch");
+
+    let mut model_cfg = ModelConfig::preset_or_file("tiny").expect("preset");
+    // Dropout is a regularizer; overfitting is about the rest of the model.
+    model_cfg.modality_dropout = 0.0;
+    let layout = InputLayout::from_sample_config(
+        ds.config(),
+        (common::WIDTH as usize, common::HEIGHT as usize),
+    );
+    let cfg = model_cfg.resolve(&layout).expect("resolve");
+    let mut model = cfg.init(&device);
+    let criterion = cfg.criterion();
+    let dropout = cfg.modality_dropout();
+    let mut optim = AdamWConfig::new().with_weight_decay(1e-4).init();
+
+    const MAX_STEPS: u64 = 400;
+    let mut first = None;
+    let mut last = f32::INFINITY;
+    let mut steps = 0;
+    for step in 0..MAX_STEPS {
+        let losses = model
+            .loss(&batch, &criterion, &dropout, step)
+            .expect("loss");
+        let value: f32 = losses.total.clone().into_scalar::<f32>();
+        assert!(value.is_finite(), "loss at step {step} is {value}");
+        first.get_or_insert(value);
+        last = value;
+        steps = step + 1;
+        let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+        // Linear warm-up, then cosine decay to a tenth.
+        let peak = 3e-3;
+        let lr = if step < 20 {
+            peak * (step + 1) as f64 / 20.0
+        } else {
+            let p = (step - 20) as f64 / (MAX_STEPS - 20) as f64;
+            peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
+        };
+        if step % 50 == 0 {
+            eprintln!("step {step}: loss {value:.3}, lr {lr:.2e}");
+        }
+        model = optim.step(lr, model, grads);
+        if step >= 100 && value < 0.05 * first.unwrap_or(f32::INFINITY) {
+            break;
+        }
+    }
+    let first = first.unwrap_or(f32::NAN);
+    eprintln!("loss {first:.3} -> {last:.3} in {steps} steps");
+    assert!(
+        last <= 0.1 * first,
+        "loss fell only from {first} to {last} in {steps} steps"
+    );
+
+    // Inference (running batch-norm statistics off; no denoising) on the same batch.
+    let eval_model = model.valid();
+    let eval_batch = to_tensors(&samples, &Device::flex()).expect("batch");
+    let detections = eval_model.detect(&eval_batch, None, &cfg).expect("detect");
+    for (sample, dets) in samples.iter().zip(&detections) {
+        for target in sample.targets.iter().filter(|t| !t.ignore) {
+            let best = dets
+                .iter()
+                .filter(|d| d.class == target.class)
+                .map(|d| d.box2.iou(&target.box2))
+                .fold(0.0, f64::max);
+            assert!(
+                best > 0.7,
+                "{:?} at {:?}: best IoU of a same-class detection {best:.2} among {} detections",
+                target.class,
+                target.box2,
+                dets.len()
+            );
+        }
+    }
+}

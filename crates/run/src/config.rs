@@ -1,0 +1,312 @@
+//! A training run described by one TOML file: data sources and their train/validation split,
+//! sample assembly (mode, augmentation), the model preset with overrides, the trainer and
+//! the evaluation sets.
+//!
+//! ```toml
+//! name = "augmented"
+//!
+//! [data]
+//! val_every = 5                    # every 5th log (sorted by path) is validation
+//! batch_size = 4
+//! [[data.sim]]                     # simulated data: generated on first use
+//! config = "configs/sim/default.toml"
+//! dir = "out/sim/default"
+//! [data.sample.mode]               # how training samples are assembled
+//! kind = "augmented"
+//! p_s = 0.5
+//! t_j = 0.1
+//!
+//! [model]
+//! preset = "small"                 # tiny | small | paper | path to a model TOML
+//! [model.override.head]            # any key of the preset, replaced
+//! num_queries = 50
+//!
+//! [train]                          # the trainer (steps, checkpoints, optimizer, seed)
+//! steps = 2000
+//! seed = 1
+//!
+//! [eval]
+//! sets = ["synchronized", "camera-stale-100ms"]
+//! ```
+//!
+//! Relative paths are taken from the current directory (run the commands from the
+//! repository root, as the README does).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use stalefusion_data::{LoaderConfig, Mode, SampleConfig};
+use stalefusion_detector::ModelConfig;
+use stalefusion_eval::MatchCriterion;
+use stalefusion_fusion::Modality;
+
+use stalefusion_train::TrainerConfig;
+
+use crate::error::RunError;
+
+/// A simulated data source: the simulator config and the directory of its logs (simulated
+/// there first if it holds no logs yet).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSource {
+    /// Simulator config (TOML).
+    pub config: PathBuf,
+    /// Where the logs are (or will be) written.
+    pub dir: PathBuf,
+    /// Override of the config's number of segments.
+    #[serde(default)]
+    pub segments: Option<usize>,
+}
+
+/// The `[data]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// Simulated sources.
+    #[serde(default)]
+    pub sim: Vec<SimSource>,
+    /// Directories (or files) of recorded logs.
+    #[serde(default)]
+    pub logs: Vec<PathBuf>,
+    /// Every `val_every`-th log (sorted by path, counting from 1) is a validation log; the
+    /// rest train. With one log only, it is used for both (and a warning says so).
+    #[serde(default = "default_val_every")]
+    pub val_every: usize,
+    /// Assembly of training samples (mode, augmentation, dt feature, pillars, ignore rule).
+    #[serde(default)]
+    pub sample: SampleConfig,
+    /// Samples per training step.
+    #[serde(default = "default_batch_size")]
+    pub batch_size: usize,
+    /// Loader threads assembling samples ahead of training.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+}
+
+fn default_val_every() -> usize {
+    5
+}
+fn default_batch_size() -> usize {
+    4
+}
+fn default_workers() -> usize {
+    2
+}
+fn default_device() -> String {
+    "flex".into()
+}
+
+/// The `[model]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// A built-in preset (`tiny`, `small`, `paper`) or a path to a model TOML.
+    pub preset: String,
+    /// Keys replacing the preset's (same layout as the model TOML).
+    #[serde(default, rename = "override")]
+    pub overrides: toml::Table,
+}
+
+/// The `[eval]` table: what `stalefusion eval` measures by default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSection {
+    /// Validation sets by name (see [`EvalSet::parse`]).
+    #[serde(default = "default_sets")]
+    pub sets: Vec<String>,
+    /// The matching rule.
+    #[serde(default)]
+    pub criterion: MatchCriterion,
+    /// Score threshold of precision, recall and F1.
+    #[serde(default = "default_threshold")]
+    pub score_threshold: f32,
+    /// At most this many samples per set, evenly spread over the validation logs.
+    #[serde(default = "default_max_samples")]
+    pub max_samples: usize,
+    /// Samples per forward pass.
+    #[serde(default = "default_eval_batch")]
+    pub batch_size: usize,
+}
+
+fn default_sets() -> Vec<String> {
+    [
+        "synchronized",
+        "camera-stale-100ms",
+        "lidar-stale-100ms",
+        "radar-stale-100ms",
+        "camera-dropout",
+        "on-vehicle",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+fn default_threshold() -> f32 {
+    0.3
+}
+fn default_max_samples() -> usize {
+    400
+}
+fn default_eval_batch() -> usize {
+    4
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        Self {
+            sets: default_sets(),
+            criterion: MatchCriterion::default(),
+            score_threshold: default_threshold(),
+            max_samples: default_max_samples(),
+            batch_size: default_eval_batch(),
+        }
+    }
+}
+
+/// A whole run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// The model's name in tables (default: the config file's stem).
+    #[serde(default)]
+    pub name: Option<String>,
+    /// The backend: `flex` (the default CPU backend); `ndarray`, `wgpu` and `cuda` need a
+    /// build with that feature.
+    #[serde(default = "default_device")]
+    pub device: String,
+    /// Data.
+    pub data: DataSection,
+    /// Model.
+    pub model: ModelSection,
+    /// The trainer: steps, checkpoints, seed, optimizer.
+    pub train: TrainerConfig,
+    /// Evaluation.
+    #[serde(default)]
+    pub eval: EvalSection,
+}
+
+/// Replaces the keys of `base` found in `over`, recursively through tables.
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+impl RunConfig {
+    /// Reads a run TOML; unknown keys are errors naming the key, the line and the file.
+    pub fn load(path: &Path) -> Result<Self, RunError> {
+        let mut cfg: RunConfig =
+            stalefusion_config::load(path).map_err(|e| RunError::Config(e.to_string()))?;
+        if cfg.name.is_none() {
+            cfg.name = path.file_stem().map(|s| s.to_string_lossy().into_owned());
+        }
+        cfg.validate()
+            .map_err(|m| RunError::Config(format!("{}: {m}", path.display())))?;
+        Ok(cfg)
+    }
+
+    /// The model's name in tables.
+    pub fn name(&self) -> &str {
+        self.name.as_deref().unwrap_or("model")
+    }
+
+    /// Checks values the types cannot.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.data.sim.is_empty() && self.data.logs.is_empty() {
+            return Err("data: give at least one [[data.sim]] source or a data.logs path".into());
+        }
+        if self.data.val_every < 2 {
+            return Err(format!(
+                "data.val_every must be >= 2 (1 would leave nothing to train on), got {}",
+                self.data.val_every
+            ));
+        }
+        self.data
+            .sample
+            .validate()
+            .map_err(|m| format!("data.sample.{m}"))?;
+        if self.data.batch_size == 0 {
+            return Err("data.batch_size must be >= 1".into());
+        }
+        self.train.validate().map_err(|m| format!("train.{m}"))?;
+        for set in &self.eval.sets {
+            EvalSet::parse(set).map_err(|m| format!("eval.sets: {m}"))?;
+        }
+        if self.eval.batch_size == 0 {
+            return Err("eval.batch_size must be >= 1".into());
+        }
+        Ok(())
+    }
+
+    /// The model description: the preset with `[model.override]` applied.
+    pub fn model_config(&self) -> Result<ModelConfig, RunError> {
+        let base = ModelConfig::preset_or_file(&self.model.preset)
+            .map_err(|e| RunError::Config(e.to_string()))?;
+        if self.model.overrides.is_empty() {
+            return Ok(base);
+        }
+        let mut table = toml::Table::try_from(&base)
+            .map_err(|e| RunError::Config(format!("model preset: {e}")))?;
+        merge(&mut table, &self.model.overrides);
+        let text = toml::to_string(&table)
+            .map_err(|e| RunError::Config(format!("model override: {e}")))?;
+        stalefusion_config::from_str(&text, Path::new("[model.override]"))
+            .map_err(|e| RunError::Config(e.to_string()))
+    }
+
+    /// Loader settings for training.
+    pub fn loader(&self) -> LoaderConfig {
+        LoaderConfig {
+            batch_size: self.data.batch_size,
+            shuffle: true,
+            seed: self.train.seed,
+            workers: self.data.workers,
+            drop_last: true,
+            ..LoaderConfig::default()
+        }
+    }
+}
+
+/// A validation set: an assembly mode and, at inference, a dropped modality.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalSet {
+    /// The set's name as written in configs and tables.
+    pub name: String,
+    /// How its samples are assembled.
+    pub mode: Mode,
+    /// The modality dropped at inference (`<modality>-dropout` sets).
+    pub drop: Option<Modality>,
+}
+
+impl EvalSet {
+    /// Parses a set name: `synchronized`, `camera-stale-<ms>ms`, `lidar-stale-<ms>ms`,
+    /// `radar-stale-<ms>ms`, `on-vehicle`, or `camera-dropout` / `lidar-dropout` /
+    /// `radar-dropout` (synchronized samples, that modality dropped at inference).
+    pub fn parse(name: &str) -> Result<Self, String> {
+        let drop = match name {
+            "camera-dropout" => Some(Modality::Camera),
+            "lidar-dropout" => Some(Modality::Lidar),
+            "radar-dropout" => Some(Modality::Radar),
+            _ => None,
+        };
+        let mode = if drop.is_some() {
+            Mode::Synchronized
+        } else {
+            Mode::from_name(name, &Mode::Synchronized)?
+        };
+        if matches!(mode, Mode::Augmented { .. }) {
+            return Err(format!(
+                "{name:?} is a training mode, not an evaluation set"
+            ));
+        }
+        Ok(Self {
+            name: name.to_string(),
+            mode,
+            drop,
+        })
+    }
+}

@@ -1,0 +1,130 @@
+//! Evaluation of a detector on named validation sets: each set assembles the validation logs
+//! in its mode (and may drop a modality at inference), the detections are matched to the
+//! ground truth, and precision / recall / F1 / AP come out per class.
+
+use std::path::PathBuf;
+
+use burn::prelude::*;
+use rayon::prelude::*;
+use stalefusion_data::{Dataset, Sample, SampleConfig, to_tensors};
+use stalefusion_detector::{Detector, DetectorConfig};
+use stalefusion_eval::{EvalResult, Evaluator, GroundTruth, MatchCriterion};
+
+use crate::config::EvalSet;
+use crate::error::RunError;
+
+/// What to evaluate and how.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// The sets.
+    pub sets: Vec<EvalSet>,
+    /// The matching rule.
+    pub criterion: MatchCriterion,
+    /// Score threshold of precision, recall and F1.
+    pub score_threshold: f32,
+    /// At most this many samples per set, evenly spread.
+    pub max_samples: usize,
+    /// Samples per forward pass.
+    pub batch_size: usize,
+    /// The assembly config (its mode is replaced by each set's).
+    pub sample: SampleConfig,
+}
+
+/// The result of one set.
+#[derive(Debug, Clone)]
+pub struct SetResult {
+    /// The set's name.
+    pub set: String,
+    /// Per-class metrics.
+    pub result: EvalResult,
+    /// Samples evaluated.
+    pub samples: usize,
+    /// Samples that failed to assemble (damaged messages), left out.
+    pub failed: usize,
+}
+
+/// The ground truth of a sample for evaluation.
+pub fn ground_truth(sample: &Sample) -> Vec<GroundTruth> {
+    sample
+        .targets
+        .iter()
+        .map(|t| GroundTruth {
+            class: t.class,
+            box2: t.box2,
+            box3: t.box3,
+            ignore: t.ignore,
+        })
+        .collect()
+}
+
+/// `n` indices evenly spread over `0..len` (all of them when `len <= n`).
+pub fn spread(len: usize, n: usize) -> Vec<usize> {
+    if len <= n {
+        return (0..len).collect();
+    }
+    (0..n).map(|i| i * len / n).collect()
+}
+
+/// Evaluates `model` (on a plain, non-autodiff device) on every set of `opts` over
+/// `val_logs`; `progress(set, done, total)` is called after every batch.
+pub fn evaluate(
+    model: &Detector,
+    cfg: &DetectorConfig,
+    val_logs: &[PathBuf],
+    opts: &EvalOptions,
+    device: &Device,
+    progress: &dyn Fn(&str, usize, usize),
+) -> Result<Vec<SetResult>, RunError> {
+    let mut out = Vec::with_capacity(opts.sets.len());
+    for set in &opts.sets {
+        let sample_cfg = SampleConfig {
+            mode: set.mode,
+            ..opts.sample.clone()
+        };
+        let ds = Dataset::open(val_logs, sample_cfg)
+            .map_err(|e| RunError::Data(format!("set {}: {e}", set.name)))?;
+        let indices = spread(ds.len(), opts.max_samples);
+        let mut evaluator = Evaluator::new(opts.criterion.clone())?;
+        let mut failed = 0;
+        let mut done = 0;
+        for chunk in indices.chunks(opts.batch_size.max(1)) {
+            let samples: Vec<Result<Sample, String>> = chunk
+                .par_iter()
+                .map(|&i| ds.sample_at(i, 0, 0).map_err(|e| e.to_string()))
+                .collect();
+            let samples: Vec<Sample> = samples
+                .into_iter()
+                .filter_map(|s| s.map_err(|_| failed += 1).ok())
+                .collect();
+            done += chunk.len();
+            if samples.is_empty() {
+                continue;
+            }
+            let batch = to_tensors(&samples, device).map_err(|e| RunError::Data(e.to_string()))?;
+            let detections = model.detect(&batch, set.drop, cfg)?;
+            for (sample, dets) in samples.iter().zip(&detections) {
+                evaluator.add_frame(dets, &ground_truth(sample));
+            }
+            progress(&set.name, done, indices.len());
+        }
+        out.push(SetResult {
+            set: set.name.clone(),
+            result: evaluator.finish(opts.score_threshold),
+            samples: evaluator.frames(),
+            failed,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spread_is_even_and_complete_when_small() {
+        assert_eq!(spread(10, 4), vec![0, 2, 5, 7]);
+        assert_eq!(spread(3, 4), vec![0, 1, 2]);
+        assert!(spread(0, 4).is_empty());
+    }
+}

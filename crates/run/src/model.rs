@@ -1,0 +1,86 @@
+//! Finding and loading a trained model: a model directory (`model.json` + `model.bpk`, as
+//! `stalefusion train` writes at the end), a trainer checkpoint (`state.json`; the config is
+//! the run's `model.json` two levels up), or a run directory (its final model, else its
+//! latest checkpoint).
+
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use stalefusion_detector::{Detector, DetectorConfig, io};
+
+use crate::error::RunError;
+
+/// The final model's directory inside a run directory.
+pub const FINAL_MODEL_DIR: &str = "model";
+
+/// What a `--checkpoint` path points at.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelSource {
+    /// A model directory written by [`io::save`].
+    Model(PathBuf),
+    /// A trainer checkpoint and the run's model config file.
+    Checkpoint {
+        /// The checkpoint directory.
+        dir: PathBuf,
+        /// The run's `model.json`.
+        config: PathBuf,
+    },
+}
+
+/// Works out what `path` is (see the [module docs](self)).
+pub fn locate(path: &Path) -> Result<ModelSource, RunError> {
+    if path.join(io::CONFIG_FILE).is_file() && path.join(io::WEIGHTS_FILE).is_file() {
+        return Ok(ModelSource::Model(path.to_path_buf()));
+    }
+    if path.join("state.json").is_file() {
+        let run = path.parent().and_then(Path::parent).ok_or_else(|| {
+            RunError::Config(format!(
+                "{}: a checkpoint outside a run directory",
+                path.display()
+            ))
+        })?;
+        return Ok(ModelSource::Checkpoint {
+            dir: path.to_path_buf(),
+            config: run.join(io::CONFIG_FILE),
+        });
+    }
+    let final_model = path.join(FINAL_MODEL_DIR);
+    if final_model.join(io::CONFIG_FILE).is_file() {
+        return Ok(ModelSource::Model(final_model));
+    }
+    if let Some(latest) = stalefusion_train::checkpoint::latest(path) {
+        return locate(&latest);
+    }
+    Err(RunError::Config(format!(
+        "{}: neither a model directory ({} + {}), a checkpoint (state.json) nor a run \
+         directory with a model or checkpoints",
+        path.display(),
+        io::CONFIG_FILE,
+        io::WEIGHTS_FILE
+    )))
+}
+
+/// Loads the model at `path` (see [`locate`]) onto `device`.
+pub fn load(path: &Path, device: &Device) -> Result<(Detector, DetectorConfig), RunError> {
+    match locate(path)? {
+        ModelSource::Model(dir) => Ok(io::load(&dir, None, device)?),
+        ModelSource::Checkpoint { dir, config } => {
+            let cfg = io::load_config(config.parent().unwrap_or(Path::new(".")))?;
+            let model = stalefusion_train::checkpoint::load_model(&dir, cfg.init(device))?;
+            Ok((model, cfg))
+        }
+    }
+}
+
+/// The backend named in a run config (`device = "flex"`), as a plain device.
+pub fn device(name: &str) -> Result<Device, RunError> {
+    match name {
+        "flex" => Ok(Device::flex()),
+        "ndarray" | "wgpu" | "cuda" => Err(RunError::Config(format!(
+            "device {name:?} is not in this build; rebuild with `--features {name}` or use \"flex\""
+        ))),
+        other => Err(RunError::Config(format!(
+            "unknown device {other:?}: expected \"flex\", \"ndarray\", \"wgpu\" or \"cuda\""
+        ))),
+    }
+}
