@@ -394,7 +394,10 @@ mod tests {
         );
         assert!(Mode::from_name("radar-stale-xms", &sync).is_err());
         let err = Mode::from_name("sync", &sync).unwrap_err();
-        assert!(err.contains("\"sync\"") && err.contains("synchronized"), "{err}");
+        assert!(
+            err.contains("\"sync\"") && err.contains("synchronized"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -94,7 +94,13 @@ fn batches_are_the_same_for_any_number_of_workers() {
         };
         let rest: Vec<(usize, Vec<usize>, Vec<u64>)> = Loader::starting_at(ds.clone(), cfg, 0, 3)
             .expect("loader")
-            .map(|b| (b.index, b.indices, b.samples.iter().map(|s| s.digest()).collect()))
+            .map(|b| {
+                (
+                    b.index,
+                    b.indices,
+                    b.samples.iter().map(|s| s.digest()).collect(),
+                )
+            })
             .collect();
         assert_eq!(rest, a[3..].to_vec(), "workers {workers}");
     }

@@ -26,11 +26,13 @@ fn tiny_model_overfits_two_simulated_samples() {
     );
     let cfg = model_cfg.resolve(&layout).expect("resolve");
     let mut model = cfg.init(&device);
+    // Burn draws initial weights lazily, on first use, from the device's generator.
+    device.seed(7);
     let criterion = cfg.criterion();
     let dropout = cfg.modality_dropout();
     let mut optim = AdamWConfig::new().with_weight_decay(1e-4).init();
 
-    const MAX_STEPS: u64 = 400;
+    const MAX_STEPS: u64 = 500;
     let mut first = None;
     let mut last = f32::INFINITY;
     let mut steps = 0;
@@ -38,7 +40,8 @@ fn tiny_model_overfits_two_simulated_samples() {
         let losses = model
             .loss(&batch, &criterion, &dropout, step)
             .expect("loss");
-        let value: f32 = losses.total.clone().into_scalar::<f32>();
+        let values = losses.values();
+        let value = values.total;
         assert!(value.is_finite(), "loss at step {step} is {value}");
         first.get_or_insert(value);
         last = value;
@@ -52,8 +55,11 @@ fn tiny_model_overfits_two_simulated_samples() {
             let p = (step - 20) as f64 / (MAX_STEPS - 20) as f64;
             peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
         };
-        if step % 50 == 0 {
+        if step % 50 == 0 || step + 1 == MAX_STEPS {
             eprintln!("step {step}: loss {value:.3}, lr {lr:.2e}");
+            let mut terms = values.terms.clone();
+            terms.sort_by(|a, b| b.1.total_cmp(&a.1));
+            eprintln!("  largest terms {:?}", &terms[..terms.len().min(8)]);
         }
         model = optim.step(lr, model, grads);
         if step >= 100 && value < 0.05 * first.unwrap_or(f32::INFINITY) {

@@ -80,7 +80,9 @@ pub struct DinoOutput {
 impl DinoOutput {
     /// The final prediction (the last decoder layer).
     pub fn last(&self) -> &HeadOutput {
-        self.layers.last().expect("a DINO head has at least one decoder layer")
+        self.layers
+            .last()
+            .expect("a DINO head has at least one decoder layer")
     }
 }
 

@@ -694,7 +694,11 @@ pub fn decode_labels(update: &SceneUpdate, publish_time: Nanos) -> Result<LabelS
 /// Encodes one camera image's 3D detections as a `foxglove.SceneUpdate` in the camera frame
 /// `cam_<camera>`: a delete-all at `t` (the image's capture time `T_C`), then one entity per
 /// detection (id = its rank, one cube, metadata `class`, `score`, `vx`, `vy`, `vz`).
-pub fn encode_detections_3d(t: Nanos, camera: &str, detections: &[Detection]) -> Result<SceneUpdate> {
+pub fn encode_detections_3d(
+    t: Nanos,
+    camera: &str,
+    detections: &[Detection],
+) -> Result<SceneUpdate> {
     let ts = timestamp(t)?;
     let entities = detections
         .iter()
@@ -796,8 +800,7 @@ pub fn decode_detections_3d(update: &SceneUpdate) -> Result<Vec<Detection>> {
             let center = decode_translation(pose.and_then(|p| p.position.as_ref()))?;
             let rotation = decode_rotation(pose.and_then(|p| p.orientation.as_ref()))?;
             let size = decode_translation(cube.size.as_ref())?;
-            let velocity =
-                Vector3::new(meta_f64(e, "vx")?, meta_f64(e, "vy")?, meta_f64(e, "vz")?);
+            let velocity = Vector3::new(meta_f64(e, "vx")?, meta_f64(e, "vy")?, meta_f64(e, "vz")?);
             Ok(Detection {
                 class,
                 score,
@@ -841,7 +844,10 @@ mod tests {
         assert_eq!(back[0].box3.velocity, d.box3.velocity);
         let ann = encode_detections_2d(5_000_000_000, &[d]).unwrap();
         let corners: Vec<(f64, f64)> = ann.points[0].points.iter().map(|p| (p.x, p.y)).collect();
-        assert_eq!(corners, [(10.0, 20.0), (50.0, 20.0), (50.0, 80.0), (10.0, 80.0)]);
+        assert_eq!(
+            corners,
+            [(10.0, 20.0), (50.0, 20.0), (50.0, 80.0), (10.0, 80.0)]
+        );
         assert_eq!(ann.texts[0].text, "Cyc 0.75");
     }
 

@@ -295,8 +295,8 @@ impl LogWriter {
         let topic2 = names::annotations_topic(camera);
         let scene = codec::encode_detections_3d(t, camera, detections)
             .map_err(|e| self.encode_err(&topic3, e))?;
-        let image = codec::encode_detections_2d(t, detections)
-            .map_err(|e| self.encode_err(&topic2, e))?;
+        let image =
+            codec::encode_detections_2d(t, detections).map_err(|e| self.encode_err(&topic2, e))?;
         self.write_message(&topic3, &scene, t, log_time)?;
         self.write_message(&topic2, &image, t, log_time)
     }

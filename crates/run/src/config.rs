@@ -184,6 +184,36 @@ pub struct RunConfig {
     pub eval: EvalSection,
 }
 
+/// Sets `dotted.key` in `table`, creating tables on the way; a number selects an array
+/// element (`data.sim.0.segments`).
+fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<(), String> {
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err("empty key".into());
+    }
+    let mut at = table
+        .entry(parts[0].to_string())
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    for part in &parts[1..] {
+        at = match at {
+            toml::Value::Table(t) => t
+                .entry(part.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new())),
+            toml::Value::Array(a) => {
+                let i: usize = part
+                    .parse()
+                    .map_err(|_| format!("{part:?} is not an index of an array"))?;
+                let len = a.len();
+                a.get_mut(i)
+                    .ok_or_else(|| format!("index {i} is out of range (the array has {len})"))?
+            }
+            _ => return Err(format!("cannot set {part:?} inside a value")),
+        };
+    }
+    *at = value;
+    Ok(())
+}
+
 /// Replaces the keys of `base` found in `over`, recursively through tables.
 fn merge(base: &mut toml::Table, over: &toml::Table) {
     for (k, v) in over {
@@ -206,6 +236,35 @@ impl RunConfig {
         }
         cfg.validate()
             .map_err(|m| RunError::Config(format!("{}: {m}", path.display())))?;
+        Ok(cfg)
+    }
+
+    /// [`load`](Self::load), then `overrides` applied: `(dotted.key, TOML value)` pairs such
+    /// as `("data.sample.mode.p_s", "0.05")` or `("name", "\"ps-0.05\"")` (a bare word that
+    /// is not a TOML value is taken as a string).
+    pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Result<Self, RunError> {
+        let cfg = Self::load(path)?;
+        if overrides.is_empty() {
+            return Ok(cfg);
+        }
+        let mut table = toml::Table::try_from(&cfg)
+            .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+        for (key, value) in overrides {
+            let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.clone()));
+            set_dotted(&mut table, key, parsed).map_err(|m| {
+                RunError::Config(format!("{}: --set {key}={value}: {m}", path.display()))
+            })?;
+        }
+        let origin = PathBuf::from(format!("{} (with --set)", path.display()));
+        let text = toml::to_string(&table)
+            .map_err(|e| RunError::Config(format!("{}: {e}", origin.display())))?;
+        let cfg: RunConfig = stalefusion_config::from_str(&text, &origin)
+            .map_err(|e| RunError::Config(e.to_string()))?;
+        cfg.validate()
+            .map_err(|m| RunError::Config(format!("{}: {m}", origin.display())))?;
         Ok(cfg)
     }
 
@@ -308,5 +367,85 @@ impl EvalSet {
             mode,
             drop,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const RUN: &str = r#"
+name = "t"
+[data]
+[[data.sim]]
+config = "configs/sim/tiny.toml"
+dir = "out/sim/tiny"
+[data.sample.mode]
+kind = "augmented"
+p_s = 0.0125
+[model]
+preset = "tiny"
+[model.override.head]
+num_queries = 12
+[train]
+steps = 10
+"#;
+
+    fn write(text: &str) -> (tempfile::TempDir, PathBuf) {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("run.toml");
+        std::fs::write(&path, text).expect("write");
+        (dir, path)
+    }
+
+    #[test]
+    fn a_run_config_loads_with_overrides_and_model_overrides() {
+        let (_dir, path) = write(RUN);
+        let cfg = RunConfig::load_with(
+            &path,
+            &[
+                ("data.sample.mode.p_s".into(), "0.2".into()),
+                ("name".into(), "ps-0.2".into()),
+                ("train.steps".into(), "30".into()),
+                ("data.sim.0.segments".into(), "3".into()),
+            ],
+        )
+        .expect("load");
+        assert_eq!(cfg.name(), "ps-0.2");
+        assert_eq!(cfg.train.steps, 30);
+        assert_eq!(cfg.data.sim[0].segments, Some(3));
+        assert!(matches!(cfg.data.sample.mode, Mode::Augmented { p_s, .. } if p_s == 0.2));
+        let model = cfg.model_config().expect("model");
+        assert_eq!(model.head.num_queries, 12);
+        assert_eq!(model.preset, "tiny");
+    }
+
+    #[test]
+    fn wrong_keys_name_the_key_and_the_file() {
+        let (_dir, path) = write(&RUN.replace("steps = 10", "step = 10"));
+        let err = RunConfig::load(&path).unwrap_err().to_string();
+        assert!(err.contains("step") && err.contains("run.toml"), "{err}");
+        let (_dir, path) = write(&RUN.replace("num_queries = 12", "num_query = 12"));
+        let cfg = RunConfig::load(&path).expect("load");
+        let err = cfg.model_config().unwrap_err().to_string();
+        assert!(err.contains("num_query"), "{err}");
+        let (_dir, path) = write(RUN);
+        let err = RunConfig::load_with(&path, &[("data.batch".into(), "3".into())])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("batch") && err.contains("--set"), "{err}");
+    }
+
+    #[test]
+    fn set_names_parse_and_training_modes_are_not_sets() {
+        let s = EvalSet::parse("camera-dropout").expect("set");
+        assert_eq!(
+            (s.mode, s.drop),
+            (Mode::Synchronized, Some(Modality::Camera))
+        );
+        let s = EvalSet::parse("radar-stale-100ms").expect("set");
+        assert!(matches!(s.mode, Mode::Stale { radar_s, .. } if (radar_s - 0.1).abs() < 1e-12));
+        assert!(EvalSet::parse("augmented").is_err());
+        assert!(EvalSet::parse("camera-stale").is_err());
     }
 }

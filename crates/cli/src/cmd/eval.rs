@@ -54,6 +54,28 @@ pub struct Args {
     /// Staleness step of the curve, ms.
     #[arg(long, default_value_t = 50)]
     curve_step_ms: u32,
+    /// Override a config value, as `train --set` (use the same overrides as the training).
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = crate::cmd::train::parse_set)]
+    overrides: Vec<(String, String)>,
+}
+
+impl Args {
+    /// The defaults for the run in `run_dir` trained from `config`.
+    pub fn for_run(config: PathBuf, overrides: Vec<(String, String)>, run_dir: PathBuf) -> Self {
+        Self {
+            config,
+            checkpoint: Some(run_dir),
+            out: None,
+            sets: None,
+            iou: false,
+            score_threshold: None,
+            max_samples: None,
+            model_name: None,
+            staleness_curve: false,
+            curve_step_ms: 50,
+            overrides,
+        }
+    }
 }
 
 fn bar() -> ProgressBar {
@@ -74,7 +96,7 @@ pub fn records(results: &[SetResult], name: &str) -> Vec<EvalRecord> {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let cfg = RunConfig::load(&args.config)?;
+    let cfg = RunConfig::load_with(&args.config, &args.overrides)?;
     let run = run_dir(None, &cfg);
     let checkpoint = args.checkpoint.clone().unwrap_or_else(|| run.clone());
     let out = args

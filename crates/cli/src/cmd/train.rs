@@ -31,6 +31,20 @@ pub struct Args {
     /// Stop after this many steps of this invocation, as if killed (resume with --resume).
     #[arg(long)]
     pub stop_after: Option<u64>,
+    /// Override a config value: `--set data.sample.mode.p_s=0.05` (TOML values; repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_set)]
+    pub overrides: Vec<(String, String)>,
+    /// Evaluate the final model on the config's [eval] sets when training is done.
+    #[arg(long)]
+    pub eval: bool,
+}
+
+/// Parses `key=value` of `--set`.
+pub fn parse_set(s: &str) -> Result<(String, String), String> {
+    let (k, v) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?} is not KEY=VALUE"))?;
+    Ok((k.trim().to_string(), v.trim().to_string()))
 }
 
 /// The output directory of a run: `--out`, else `out/runs/<name>`.
@@ -49,8 +63,8 @@ pub fn simulation_bar() -> ProgressBar {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let cfg = RunConfig::load(&args.config)?;
-    let out = run_dir(args.out, &cfg);
+    let cfg = RunConfig::load_with(&args.config, &args.overrides)?;
+    let out = run_dir(args.out.clone(), &cfg);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
 
     let bar = simulation_bar();
@@ -143,6 +157,13 @@ pub fn run(args: Args) -> Result<()> {
             "warning: {} samples failed to assemble and were left out of their batches",
             task.failed_samples
         );
+    }
+    if args.eval && s.end_step >= s.total_steps {
+        crate::cmd::eval::run(crate::cmd::eval::Args::for_run(
+            args.config.clone(),
+            args.overrides.clone(),
+            out.clone(),
+        ))?;
     }
     Ok(())
 }

@@ -1,0 +1,237 @@
+//! The training, evaluation and inference commands end to end on a tiny simulated dataset:
+//! a `tiny` model trains a few steps, is killed and resumed (the resumed run's curve equals
+//! an uninterrupted run's), evaluates into the table with every set and class, and runs on a
+//! log as on the vehicle. Shapes, files and ranges, not accuracy.
+
+use serde_json::Value;
+use stalefusion_logs::LogReader;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+const BIN: &str = env!("CARGO_BIN_EXE_stalefusion");
+const SETS: [&str; 6] = [
+    "synchronized",
+    "camera-stale-100ms",
+    "lidar-stale-100ms",
+    "radar-stale-100ms",
+    "camera-dropout",
+    "on-vehicle",
+];
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .env("CI", "true")
+        .output()
+        .expect("the stalefusion binary runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "stalefusion {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().expect("utf-8 path")
+}
+
+struct Setup {
+    dir: tempfile::TempDir,
+    config: PathBuf,
+}
+
+/// A run config over two simulated 1.5 s segments (one trains, one validates).
+fn setup() -> &'static Setup {
+    static SETUP: OnceLock<Setup> = OnceLock::new();
+    SETUP.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let sim = dir.path().join("sim.toml");
+        std::fs::write(
+            &sim,
+            "seed = 5\nsegments = 2\nduration_s = 1.5\n[latency]\nprofile = \"busy\"\n",
+        )
+        .expect("write");
+        let config = dir.path().join("smoke.toml");
+        std::fs::write(
+            &config,
+            format!(
+                r#"name = "smoke"
+[data]
+val_every = 2
+batch_size = 2
+workers = 1
+[[data.sim]]
+config = "{sim}"
+dir = "{logs}"
+[data.sample.mode]
+kind = "augmented"
+p_s = 0.5
+[model]
+preset = "tiny"
+[model.override.head]
+num_queries = 16
+[train]
+steps = 6
+checkpoint_every = 3
+log_every = 1
+seed = 3
+[train.optim.schedule]
+lr = 1e-3
+warmup_steps = 2
+[eval]
+max_samples = 6
+"#,
+                sim = p(&sim),
+                logs = p(&dir.path().join("logs")),
+            ),
+        )
+        .expect("write");
+        Setup { dir, config }
+    })
+}
+
+fn losses(run_dir: &Path) -> Vec<(u64, u64)> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(|l| {
+            let v: Value = serde_json::from_str(l).expect("json line");
+            let loss = v["loss"].as_f64().expect("loss");
+            assert!(loss.is_finite() && loss > 0.0, "{l}");
+            (v["step"].as_u64().expect("step"), loss.to_bits())
+        })
+        .collect()
+}
+
+#[test]
+fn train_resume_eval_and_infer() {
+    let s = setup();
+    let cfg = p(&s.config);
+    // Killed after 4 steps (one checkpoint at 3), then resumed.
+    let run_a = s.dir.path().join("run_a");
+    let out = ok(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&run_a),
+        "--stop-after",
+        "4",
+    ]);
+    assert!(out.contains("--resume"), "{out}");
+    assert!(run_a.join("checkpoints").is_dir());
+    ok(&["train", "--config", cfg, "--out", p(&run_a), "--resume"]);
+    assert!(run_a.join("model/model.bpk").is_file());
+    // Uninterrupted.
+    let run_b = s.dir.path().join("run_b");
+    ok(&["train", "--config", cfg, "--out", p(&run_b)]);
+    let (a, b) = (losses(&run_a), losses(&run_b));
+    assert_eq!(a.len(), 6);
+    assert_eq!(a, b, "a resumed run follows the uninterrupted curve");
+
+    // A fresh run into a used directory is refused, naming --resume.
+    let refused = run(&["train", "--config", cfg, "--out", p(&run_b)]);
+    assert!(!refused.status.success());
+
+    // Evaluation: every set and class, values in range.
+    let eval_dir = s.dir.path().join("eval");
+    let table = ok(&[
+        "eval",
+        "--config",
+        cfg,
+        "--checkpoint",
+        p(&run_a),
+        "--out",
+        p(&eval_dir),
+    ]);
+    for set in SETS {
+        assert!(table.contains(set), "{set} missing from\n{table}");
+    }
+    let records: Value = serde_json::from_str(
+        &std::fs::read_to_string(eval_dir.join("metrics.json")).expect("json"),
+    )
+    .expect("metrics.json");
+    let records = records.as_array().expect("an array of records");
+    assert_eq!(records.len(), SETS.len() * 3);
+    for r in records {
+        for key in ["precision", "recall", "f1", "ap"] {
+            let v = r[key].as_f64().expect(key);
+            assert!((0.0..=1.0).contains(&v), "{key} = {v} in {r}");
+        }
+        assert!(r["n_gt"].as_u64().is_some());
+    }
+    assert!(eval_dir.join("table.md").is_file() && eval_dir.join("metrics.csv").is_file());
+    // A checkpoint directory loads too.
+    let step3 = run_a.join("checkpoints/step_00000003");
+    ok(&[
+        "eval",
+        "--config",
+        cfg,
+        "--checkpoint",
+        p(&step3),
+        "--out",
+        p(&s.dir.path().join("eval3")),
+        "--sets",
+        "synchronized",
+        "--iou",
+    ]);
+
+    // Inference on a validation log as on the vehicle.
+    let log = s.dir.path().join("logs/segment_0001.mcap");
+    let det = s.dir.path().join("det.mcap");
+    let png = s.dir.path().join("png");
+    let report = ok(&[
+        "infer",
+        "--checkpoint",
+        p(&run_a),
+        "--log",
+        p(&log),
+        "--out",
+        p(&det),
+        "--max-frames",
+        "4",
+        "--png-dir",
+        p(&png),
+    ]);
+    assert!(report.contains("latency"), "{report}");
+    let reader = LogReader::open(&det).expect("detections log");
+    let topics: Vec<String> = reader.topics().iter().map(|t| t.topic.clone()).collect();
+    assert!(
+        topics.iter().any(|t| t.ends_with("/detections"))
+            && topics.iter().any(|t| t.ends_with("/annotations")),
+        "{topics:?}"
+    );
+    let frames = std::fs::read_to_string(format!("{}.frames.csv", p(&det))).expect("csv");
+    assert_eq!(frames.lines().count(), 1 + 4, "{frames}");
+    assert_eq!(std::fs::read_dir(&png).expect("png dir").count(), 4);
+}
+
+#[test]
+fn run_config_errors_name_the_key_and_the_file() {
+    let s = setup();
+    let bad = s.dir.path().join("bad.toml");
+    let text = std::fs::read_to_string(&s.config)
+        .expect("read")
+        .replace("batch_size", "batchsize");
+    std::fs::write(&bad, text).expect("write");
+    let out = run(&[
+        "train",
+        "--config",
+        p(&bad),
+        "--out",
+        p(&s.dir.path().join("bad")),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("batchsize") && err.contains("bad.toml"),
+        "{err}"
+    );
+}
