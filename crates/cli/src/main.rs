@@ -30,6 +30,8 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Run the detector over a log as on the vehicle and write the detections as a log.
     Infer(cmd::infer::Args),
+    /// Benchmarks of whole stages (model presets: latency, throughput, GFLOP/s).
+    Bench(cmd::bench::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -42,5 +44,6 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => cmd::train::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Infer(args) => cmd::infer::run(args),
+        Command::Bench(args) => cmd::bench::run(args),
     }
 }

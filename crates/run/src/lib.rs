@@ -4,6 +4,7 @@
 //! training task for the `train` crate's trainer; [`evaluate`] measures a model on named
 //! validation sets (the paper's table).
 
+pub mod bench;
 pub mod config;
 mod error;
 pub mod evaluate;

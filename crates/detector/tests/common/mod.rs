@@ -30,10 +30,15 @@ pub fn sim_config(seed: u64) -> SimConfig {
 
 /// Simulates one segment into `dir` and returns its dataset.
 pub fn dataset(dir: &std::path::Path, seed: u64) -> Dataset {
+    dataset_with(dir, seed, SampleConfig::default())
+}
+
+/// [`dataset`] assembled with `sample_cfg`.
+pub fn dataset_with(dir: &std::path::Path, seed: u64, sample_cfg: SampleConfig) -> Dataset {
     let cfg = sim_config(seed);
     let path = dir.join("segment.mcap");
     simulate_segment(&cfg, 0, &path, &|_| {}).expect("simulate");
-    Dataset::open(&[&path], SampleConfig::default()).expect("dataset")
+    Dataset::open(&[&path], sample_cfg).expect("dataset")
 }
 
 /// The `n` samples with the most non-ignored targets (ties: earlier first).

@@ -1,0 +1,120 @@
+//! `stalefusion bench`: whole-pipeline figures.
+
+use anyhow::{Context, Result};
+use stalefusion_data::SampleConfig;
+use stalefusion_run::bench::{ModelFigures, bench_samples, measure};
+use stalefusion_run::model::device;
+
+/// Benchmarks. Figures depend on the machine; quote medians and compare within one run.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Subcommand)]
+enum Command {
+    /// Per model preset: parameters, GFLOPs per frame, inference latency at batch 1, training
+    /// step time and throughput, achieved GFLOP/s; on real simulated samples.
+    Model(ModelArgs),
+}
+
+/// Measure model presets.
+#[derive(clap::Args)]
+pub struct ModelArgs {
+    /// Presets (or model TOML paths), comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "tiny,small")]
+    presets: Vec<String>,
+    /// Batch size of the training step.
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Timed repetitions (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    iters: usize,
+    /// Also measure inference without the per-point time-offset (dt) feature and report the
+    /// overhead of dt.
+    #[arg(long)]
+    dt_ablation: bool,
+    /// Backend.
+    #[arg(long, default_value = "flex")]
+    device: String,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    json: Option<std::path::PathBuf>,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    match args.command {
+        Command::Model(a) => model(a),
+    }
+}
+
+fn model(args: ModelArgs) -> Result<()> {
+    let device = device(&args.device)?;
+    let dir = tempfile::tempdir().context("temporary directory")?;
+    let mut figures: Vec<ModelFigures> = Vec::new();
+    let mut configs = vec![SampleConfig::default()];
+    if args.dt_ablation {
+        configs.push(SampleConfig {
+            dt_feature: false,
+            ..SampleConfig::default()
+        });
+    }
+    for cfg in &configs {
+        let samples = bench_samples(dir.path(), args.batch.max(1), cfg.clone())?;
+        for preset in &args.presets {
+            eprintln!("measuring {preset} (dt feature {}) ...", cfg.dt_feature);
+            figures.push(measure(
+                preset,
+                &samples,
+                cfg,
+                args.batch.max(1),
+                args.iters.max(1),
+                &device,
+            )?);
+        }
+    }
+    println!(
+        "| preset | image | dt | params (M) | GFLOPs/frame | inference, batch 1 (ms) | GFLOP/s | \
+         train step, batch {} (s) | samples/s | GFLOP/s |",
+        args.batch
+    );
+    println!("|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    for f in &figures {
+        println!(
+            "| {} | {}x{} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.3} | {:.2} | {:.1} |",
+            f.preset,
+            f.image.0,
+            f.image.1,
+            if f.dt_feature { "on" } else { "off" },
+            f.params as f64 / 1e6,
+            f.gflops,
+            f.infer_s * 1e3,
+            f.infer_gflops_per_s(),
+            f.train_step_s,
+            f.train_batch as f64 / f.train_step_s,
+            f.train_gflops_per_s(),
+        );
+    }
+    if args.dt_ablation {
+        for preset in &args.presets {
+            let with = figures.iter().find(|f| &f.preset == preset && f.dt_feature);
+            let without = figures
+                .iter()
+                .find(|f| &f.preset == preset && !f.dt_feature);
+            if let (Some(a), Some(b)) = (with, without) {
+                println!(
+                    "{preset}: dt feature inference overhead {:+.2} % ({:.1} vs {:.1} ms)",
+                    100.0 * (a.infer_s / b.infer_s - 1.0),
+                    a.infer_s * 1e3,
+                    b.infer_s * 1e3
+                );
+            }
+        }
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&figures)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

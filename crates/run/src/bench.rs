@@ -1,0 +1,151 @@
+//! Whole-model figures per preset: parameters, FLOPs per frame, inference latency at batch 1
+//! and the training step (forward, backward, AdamW) at a batch size, on real simulated
+//! samples. Timings are medians over repeated runs after a warm-up.
+
+use std::time::Instant;
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use stalefusion_data::{Dataset, Sample, SampleConfig, to_tensors};
+use stalefusion_detector::{InputLayout, ModelConfig, flops};
+use stalefusion_sim::config::SimConfig;
+use stalefusion_sim::segment::simulate_segment;
+
+use crate::error::RunError;
+
+/// What one preset measured.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ModelFigures {
+    /// Preset name.
+    pub preset: String,
+    /// Image size `(W, H)`.
+    pub image: (usize, usize),
+    /// Whether points carried the `dt` feature.
+    pub dt_feature: bool,
+    /// Trainable parameters.
+    pub params: usize,
+    /// GFLOPs of one frame's forward pass (dense pillars included).
+    pub gflops: f64,
+    /// Median forward time at batch 1 (inference, post-processing included), seconds.
+    pub infer_s: f64,
+    /// Batch size of the training step.
+    pub train_batch: usize,
+    /// Median training step (forward, losses, backward, AdamW) at `train_batch`, seconds.
+    pub train_step_s: f64,
+}
+
+impl ModelFigures {
+    /// Achieved GFLOP/s of inference.
+    pub fn infer_gflops_per_s(&self) -> f64 {
+        self.gflops / self.infer_s
+    }
+
+    /// Achieved GFLOP/s of training, counting backward as twice the forward (the usual
+    /// estimate).
+    pub fn train_gflops_per_s(&self) -> f64 {
+        3.0 * self.gflops * self.train_batch as f64 / self.train_step_s
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Simulates a short segment of the default rig into `dir` and returns `n` samples assembled
+/// with `cfg`, the busiest first.
+pub fn bench_samples(
+    dir: &std::path::Path,
+    n: usize,
+    cfg: SampleConfig,
+) -> Result<Vec<Sample>, RunError> {
+    let sim = SimConfig {
+        duration_s: 1.0,
+        segments: 1,
+        seed: 1,
+        ..SimConfig::default()
+    };
+    let path = dir.join("bench.mcap");
+    simulate_segment(&sim, 0, &path, &|_| {}).map_err(|e| RunError::Data(e.to_string()))?;
+    let ds = Dataset::open(&[&path], cfg).map_err(|e| RunError::Data(e.to_string()))?;
+    let mut samples: Vec<Sample> = (0..ds.len())
+        .filter_map(|i| ds.sample_at(i, 0, 0).ok())
+        .collect();
+    samples.sort_by_key(|s| std::cmp::Reverse(s.targets.len()));
+    samples.truncate(n);
+    if samples.len() < n {
+        return Err(RunError::Data(format!(
+            "only {} bench samples",
+            samples.len()
+        )));
+    }
+    Ok(samples)
+}
+
+/// Measures `preset` on `samples` (the first one for inference, the first `train_batch` for
+/// the training step), `iters` timed repetitions each.
+pub fn measure(
+    preset: &str,
+    samples: &[Sample],
+    sample_cfg: &SampleConfig,
+    train_batch: usize,
+    iters: usize,
+    device: &Device,
+) -> Result<ModelFigures, RunError> {
+    let image = (
+        samples[0].image.width as usize,
+        samples[0].image.height as usize,
+    );
+    let layout = InputLayout::from_sample_config(sample_cfg, image);
+    let model_cfg = ModelConfig::preset_or_file(preset)?.resolve(&layout)?;
+    let report = flops::count_with_points(
+        &model_cfg,
+        sample_cfg.lidar_points_per_pillar,
+        sample_cfg.radar_points_per_pillar,
+    );
+    device.seed(1);
+    let model = model_cfg.init(device);
+    let params = stalefusion_yolox::trainable_params(&model);
+
+    let one = to_tensors(&samples[..1], device).map_err(|e| RunError::Data(e.to_string()))?;
+    let mut infer = Vec::with_capacity(iters);
+    for i in 0..iters + 1 {
+        let t = Instant::now();
+        let dets = model.detect(&one, None, &model_cfg)?;
+        std::hint::black_box(dets);
+        if i > 0 {
+            infer.push(t.elapsed().as_secs_f64());
+        }
+    }
+
+    let ad = device.clone().autodiff();
+    ad.seed(1);
+    let mut train_model = model_cfg.init(&ad);
+    let criterion = model_cfg.criterion();
+    let dropout = model_cfg.modality_dropout();
+    let batch =
+        to_tensors(&samples[..train_batch], &ad).map_err(|e| RunError::Data(e.to_string()))?;
+    let mut optim = AdamWConfig::new().init();
+    let mut train = Vec::with_capacity(iters);
+    for i in 0..iters + 1 {
+        let t = Instant::now();
+        let losses = train_model.loss(&batch, &criterion, &dropout, i as u64)?;
+        let grads = GradientsParams::from_grads(losses.total.backward(), &train_model);
+        train_model = optim.step(1e-4, train_model, grads);
+        // Wait for the step to finish (the backends may run asynchronously).
+        let _ = train_model.clone().valid();
+        if i > 0 {
+            train.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(ModelFigures {
+        preset: preset.to_string(),
+        image,
+        dt_feature: sample_cfg.dt_feature,
+        params,
+        gflops: report.total().gflops(),
+        infer_s: median(infer),
+        train_batch,
+        train_step_s: median(train),
+    })
+}
