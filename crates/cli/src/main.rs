@@ -32,6 +32,10 @@ enum Command {
     Infer(cmd::infer::Args),
     /// Benchmarks of whole stages (model presets: latency, throughput, GFLOP/s).
     Bench(cmd::bench::Args),
+    /// Combine the metrics.json of several evaluations into one table.
+    Table(cmd::report::TableArgs),
+    /// Summarize a P_S sweep: F1 normalized by the P_S = 0 model, table and figure.
+    SweepReport(cmd::report::SweepArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -45,5 +49,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(args) => cmd::eval::run(args),
         Command::Infer(args) => cmd::infer::run(args),
         Command::Bench(args) => cmd::bench::run(args),
+        Command::Table(args) => cmd::report::table(args),
+        Command::SweepReport(args) => cmd::report::sweep(args),
     }
 }

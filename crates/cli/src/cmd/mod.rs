@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod eval;
 pub mod infer;
 pub mod profile;
+pub mod report;
 pub mod show;
 pub mod simulate;
 pub mod train;

@@ -1,0 +1,173 @@
+//! `stalefusion table` and `stalefusion sweep-report`: combine evaluation results.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use stalefusion_data::Mode;
+use stalefusion_eval::{EvalRecord, markdown_table, read_json};
+use stalefusion_geom::Class;
+use stalefusion_run::RunConfig;
+use stalefusion_viz::curves::{LinePanel, Series, save_line_panels};
+
+/// Combine `metrics.json` files of several evaluations into one table (rows in the order
+/// given; `set=model` pairs select rows).
+#[derive(clap::Args)]
+pub struct TableArgs {
+    /// `metrics.json` files written by `stalefusion eval`.
+    #[arg(long, required = true, num_args = 1..)]
+    metrics: Vec<PathBuf>,
+    /// Keep only these rows, as `set:model` (e.g. `camera-dropout:baseline`) [default: all].
+    #[arg(long, value_delimiter = ',')]
+    rows: Option<Vec<String>>,
+    /// Write the table here too.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn table(args: TableArgs) -> Result<()> {
+    let mut records: Vec<EvalRecord> = Vec::new();
+    for m in &args.metrics {
+        records.extend(read_json(m)?);
+    }
+    if let Some(rows) = &args.rows {
+        let mut picked = Vec::new();
+        for row in rows {
+            let (set, model) = row
+                .split_once(':')
+                .with_context(|| format!("row {row:?} is not set:model"))?;
+            let found: Vec<EvalRecord> = records
+                .iter()
+                .filter(|r| r.set == set && r.model == model)
+                .cloned()
+                .collect();
+            if found.is_empty() {
+                bail!("no records for set {set:?} and model {model:?}");
+            }
+            picked.extend(found);
+        }
+        records = picked;
+    }
+    let text = markdown_table(&records);
+    println!("{text}");
+    if let Some(out) = &args.out {
+        std::fs::write(out, &text).with_context(|| format!("writing {}", out.display()))?;
+    }
+    Ok(())
+}
+
+/// Summarize a P_S sweep: each run's F1 per class normalized by the P_S = 0 run's, per set
+/// (the paper's Figure 4), as a Markdown table, CSV and PNG.
+#[derive(clap::Args)]
+pub struct SweepArgs {
+    /// Run directories (each with run.toml and eval/metrics.json).
+    #[arg(long, required = true, num_args = 1..)]
+    runs: Vec<PathBuf>,
+    /// Sets to plot, one panel each.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "synchronized,camera-stale-100ms"
+    )]
+    sets: Vec<String>,
+    /// Output directory for ps_sweep.md, ps_sweep.csv and ps_sweep.png.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// The stale-sample ratio a run trained with (0 for synchronized training).
+pub fn p_s_of(run: &Path) -> Result<f64> {
+    let path = run.join("run.toml");
+    let cfg: RunConfig = stalefusion_config::load(&path)?;
+    Ok(match cfg.data.sample.mode {
+        Mode::Augmented { p_s, .. } => p_s,
+        _ => 0.0,
+    })
+}
+
+pub fn sweep(args: SweepArgs) -> Result<()> {
+    let mut runs: Vec<(f64, Vec<EvalRecord>)> = Vec::new();
+    for run in &args.runs {
+        let metrics = run.join("eval/metrics.json");
+        if !metrics.is_file() {
+            eprintln!("note: {} has no evaluation yet, left out", run.display());
+            continue;
+        }
+        runs.push((p_s_of(run)?, read_json(&metrics)?));
+    }
+    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let Some((base_ps, base)) = runs.first().cloned() else {
+        bail!("no evaluated runs");
+    };
+    if base_ps != 0.0 {
+        bail!("the sweep needs a P_S = 0 run as the baseline (smallest P_S here: {base_ps})");
+    }
+    let f1 = |records: &[EvalRecord], set: &str, class: Class| {
+        records
+            .iter()
+            .find(|r| r.set == set && r.class == class)
+            .map(|r| r.f1)
+    };
+    let mut csv = String::from("p_s,set,class,f1,f1_baseline,f1_normalized\n");
+    let mut md = String::from("| P_S | set |");
+    for c in Class::ALL {
+        md.push_str(&format!(" F1 {0} | F1/F1(0) {0} |", c.name()));
+    }
+    md.push_str("\n|---:|:---|");
+    md.push_str(&"---:|---:|".repeat(Class::ALL.len()));
+    md.push('\n');
+    let mut panels = Vec::new();
+    for set in &args.sets {
+        let mut series: Vec<Series> = Class::ALL
+            .iter()
+            .map(|c| Series {
+                name: c.name().into(),
+                points: Vec::new(),
+            })
+            .collect();
+        for (p_s, records) in &runs {
+            md.push_str(&format!("| {p_s} | {set} |"));
+            for (i, class) in Class::ALL.iter().enumerate() {
+                let (v, b) = (f1(records, set, *class), f1(&base, set, *class));
+                let norm = match (v, b) {
+                    (Some(v), Some(b)) if b > 0.0 => v / b,
+                    _ => f64::NAN,
+                };
+                csv.push_str(&format!(
+                    "{p_s},{set},{},{},{},{norm}\n",
+                    class.name(),
+                    v.unwrap_or(f64::NAN),
+                    b.unwrap_or(f64::NAN)
+                ));
+                md.push_str(&format!(
+                    " {:.3} | {} |",
+                    v.unwrap_or(f64::NAN),
+                    if norm.is_finite() {
+                        format!("{norm:.3}")
+                    } else {
+                        "-".into()
+                    }
+                ));
+                series[i].points.push((*p_s, norm));
+            }
+            md.push('\n');
+        }
+        panels.push(LinePanel {
+            title: set.clone(),
+            x_label: "P_S".into(),
+            y_label: "F1 / F1(P_S = 0)".into(),
+            series,
+            reference_y: Some(1.0),
+        });
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::write(args.out.join("ps_sweep.csv"), csv)?;
+    std::fs::write(args.out.join("ps_sweep.md"), &md)?;
+    print!("{md}");
+    match save_line_panels(&panels, &args.out.join("ps_sweep.png")) {
+        Ok(()) => println!("figure: {}", args.out.join("ps_sweep.png").display()),
+        // All baselines at F1 = 0 leave nothing to normalize by.
+        Err(e) => eprintln!("warning: no figure ({e})"),
+    }
+    Ok(())
+}

@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# The paper's Table 1 on the simulated benchmark: a baseline (trained on synchronized data,
+# P_S = 0) and an augmented model (stale-sensor augmentation, P_S = 1.25 %, t_J = 0.1 s),
+# both `small` presets with the dt feature, evaluated on the synchronized and the
+# camera-stale-100ms sets, the baseline also with the camera dropped at inference (Exp. 3),
+# plus LiDAR-stale and radar-stale rows. Writes docs/results.md with the table, the commands,
+# the seeds and the wall time.
+#
+#   scripts/reproduce_table.sh [--bin <stalefusion>] [--curves] [-- --set train.steps=300 ...]
+#
+# Resumable: each model resumes from its last checkpoint; finished evaluations are kept.
+# Budget: about 3 hours on a 2-core CPU with the configs as shipped.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+bin=()
+curves=()
+extra=()
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --bin) bin=("$2"); shift 2 ;;
+        --curves) curves=(--staleness-curve); shift ;;
+        --) shift; extra=("$@"); break ;;
+        -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+        *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
+    esac
+done
+if [[ ${#bin[@]} -eq 0 ]]; then
+    cargo build --quiet --release -p stalefusion-cli
+    bin=(target/release/stalefusion)
+fi
+
+start=$(date +%s)
+train() {
+    local cfg="$1" dir="$2"
+    if [[ -d "$dir/model" && -f "$dir/model/model.json" ]]; then
+        echo "$dir: trained, kept" >&2
+        return
+    fi
+    local resume=()
+    [[ -d "$dir/checkpoints" ]] && resume=(--resume)
+    "${bin[@]}" train --config "$cfg" --out "$dir" "${resume[@]}" "${extra[@]}"
+}
+evaluate() {
+    local cfg="$1" dir="$2" sets="$3"
+    if [[ -f "$dir/eval/metrics.json" ]]; then
+        echo "$dir/eval: evaluated, kept" >&2
+        return
+    fi
+    "${bin[@]}" eval --config "$cfg" --checkpoint "$dir" --out "$dir/eval" --sets "$sets" \
+        "${curves[@]}" "${extra[@]}"
+}
+
+base_cfg=configs/train/small-baseline.toml
+aug_cfg=configs/train/small-augmented.toml
+base=out/runs/baseline
+aug=out/runs/augmented
+train "$base_cfg" "$base"
+train "$aug_cfg" "$aug"
+evaluate "$base_cfg" "$base" synchronized,camera-stale-100ms,camera-dropout,lidar-stale-100ms,radar-stale-100ms
+evaluate "$aug_cfg" "$aug" synchronized,camera-stale-100ms,lidar-stale-100ms,radar-stale-100ms
+table=$("${bin[@]}" table --metrics "$base/eval/metrics.json" "$aug/eval/metrics.json" --rows \
+    synchronized:baseline,synchronized:augmented,camera-stale-100ms:baseline,camera-stale-100ms:augmented,camera-dropout:baseline,lidar-stale-100ms:baseline,lidar-stale-100ms:augmented,radar-stale-100ms:baseline,radar-stale-100ms:augmented)
+wall=$(( $(date +%s) - start ))
+train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(round(r[-1]['wall_s']))" "$1/metrics.jsonl" 2>/dev/null || echo "?"; }
+{
+    echo "# Results: Table 1 on the simulated benchmark"
+    echo
+    echo "Written by \`scripts/reproduce_table.sh\` on $(date -u +%Y-%m-%d) ($(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs))."
+    echo
+    echo "Rows as in the paper: 1a/1b synchronized (baseline / augmented), 2a/2b camera stale by"
+    echo "100 ms, 3 the baseline with the camera dropped at inference; then LiDAR- and radar-stale"
+    echo "sets. Both models: \`small\` preset, dt feature on, seed 1 (\`[train] seed\`), simulated"
+    echo "data \`configs/sim/default.toml\` (its seed), every 5th log for validation."
+    echo
+    echo "$table"
+    echo
+    echo "Commands:"
+    echo
+    echo '```sh'
+    echo "scripts/reproduce_table.sh ${extra[*]:-}"
+    echo "# which runs"
+    echo "stalefusion train --config $base_cfg --out $base ${extra[*]:-}"
+    echo "stalefusion train --config $aug_cfg --out $aug ${extra[*]:-}"
+    echo "stalefusion eval --config $base_cfg --checkpoint $base --sets synchronized,camera-stale-100ms,camera-dropout,lidar-stale-100ms,radar-stale-100ms"
+    echo "stalefusion eval --config $aug_cfg --checkpoint $aug --sets synchronized,camera-stale-100ms,lidar-stale-100ms,radar-stale-100ms"
+    echo '```'
+    echo
+    echo "Training wall time: baseline $(train_s "$base") s, augmented $(train_s "$aug") s; this invocation $wall s."
+} > docs/results.md
+echo "$table"
+echo "wall time of this invocation: $wall s; written to docs/results.md"
