@@ -318,7 +318,7 @@ impl ModelConfig {
     /// Resolves this description for inputs of `layout` into the config that builds the
     /// model; every part is validated.
     pub fn resolve(&self, layout: &InputLayout) -> Result<DetectorConfig, DetectorError> {
-        if layout.image_width % 32 != 0 || layout.image_height % 32 != 0 {
+        if !layout.image_width.is_multiple_of(32) || !layout.image_height.is_multiple_of(32) {
             return Err(DetectorError::Invalid(format!(
                 "the image is {} x {} pixels; the backbone needs multiples of 32",
                 layout.image_width, layout.image_height

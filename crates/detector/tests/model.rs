@@ -175,7 +175,7 @@ fn save_and_load_round_trip_bit_exactly_and_refuse_another_preset() {
         }) => assert_eq!((found.as_str(), expected.as_str()), ("tiny", "small")),
         other => panic!("expected WrongModel, got {:?}", other.map(|_| ())),
     }
-    let err = io::load(&path, Some(&small), &device).err().expect("error");
+    let err = io::load(&path, Some(&small), &device).expect_err("error");
     let message = err.to_string();
     assert!(
         message.contains("tiny") && message.contains("small") && message.contains("model"),
@@ -198,14 +198,13 @@ fn a_wrong_key_in_a_model_config_names_the_key_and_the_file() {
     let text = PRESETS[0].1.replace("num_heads = 4", "num_head = 4");
     std::fs::write(&path, text).expect("write");
     let err = ModelConfig::preset_or_file(path.to_str().expect("utf-8"))
-        .err()
-        .expect("error")
+        .expect_err("error")
         .to_string();
     assert!(
         err.contains("num_head") && err.contains("mine.toml"),
         "{err}"
     );
-    let unknown = ModelConfig::preset_or_file("huge").err().expect("error");
+    let unknown = ModelConfig::preset_or_file("huge").expect_err("error");
     assert!(unknown.to_string().contains("tiny"), "{unknown}");
 }
 

@@ -26,6 +26,8 @@ pub struct ModelFigures {
     pub params: usize,
     /// GFLOPs of one frame's forward pass (dense pillars included).
     pub gflops: f64,
+    /// GFLOPs per part: LiDAR encoder, radar encoder, image backbone, fusion neck, head.
+    pub gflops_parts: [f64; 5],
     /// Median forward time at batch 1 (inference, post-processing included), seconds.
     pub infer_s: f64,
     /// Batch size of the training step.
@@ -144,6 +146,13 @@ pub fn measure(
         dt_feature: sample_cfg.dt_feature,
         params,
         gflops: report.total().gflops(),
+        gflops_parts: [
+            report.lidar.gflops(),
+            report.radar.gflops(),
+            report.backbone.gflops(),
+            report.neck.gflops(),
+            report.head.gflops(),
+        ],
         infer_s: median(infer),
         train_batch,
         train_step_s: median(train),

@@ -84,7 +84,7 @@ pub fn evaluate(
         let ds = Dataset::open(val_logs, sample_cfg)
             .map_err(|e| RunError::Data(format!("set {}: {e}", set.name)))?;
         let indices = spread(ds.len(), opts.max_samples);
-        let mut evaluator = Evaluator::new(opts.criterion.clone())?;
+        let mut evaluator = Evaluator::new(opts.criterion)?;
         let mut failed = 0;
         let mut done = 0;
         for chunk in indices.chunks(opts.batch_size.max(1)) {

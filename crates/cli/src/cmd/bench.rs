@@ -96,6 +96,14 @@ fn model(args: ModelArgs) -> Result<()> {
             f.train_gflops_per_s(),
         );
     }
+    for f in figures.iter().filter(|f| f.dt_feature) {
+        let [l, r, b, n, h] = f.gflops_parts;
+        println!(
+            "{}: GFLOPs per frame by part: LiDAR {l:.3}, radar {r:.3}, image backbone {b:.3}, \
+             fusion neck {n:.3}, DINO head {h:.3}",
+            f.preset
+        );
+    }
     if args.dt_ablation {
         for preset in &args.presets {
             let with = figures.iter().find(|f| &f.preset == preset && f.dt_feature);

@@ -127,7 +127,7 @@ pub fn run(args: Args) -> Result<()> {
         criterion: if args.iou {
             MatchCriterion::iou2d()
         } else {
-            cfg.eval.criterion.clone()
+            cfg.eval.criterion
         },
         score_threshold: args.score_threshold.unwrap_or(cfg.eval.score_threshold),
         max_samples: args.max_samples.unwrap_or(cfg.eval.max_samples),
