@@ -168,6 +168,31 @@ fn train_resume_eval_and_infer() {
         assert!(r["n_gt"].as_u64().is_some());
     }
     assert!(eval_dir.join("table.md").is_file() && eval_dir.join("metrics.csv").is_file());
+    // The staleness curve: F1 per class at -200, -100, 0, 100, 200 ms for each modality.
+    let curve_dir = s.dir.path().join("curve");
+    ok(&[
+        "eval",
+        "--config",
+        cfg,
+        "--checkpoint",
+        p(&run_a),
+        "--out",
+        p(&curve_dir),
+        "--sets",
+        "synchronized",
+        "--max-samples",
+        "2",
+        "--staleness-curve",
+        "--curve-step-ms",
+        "100",
+    ]);
+    let curve = std::fs::read_to_string(curve_dir.join("staleness_curve.csv")).expect("curve csv");
+    assert_eq!(curve.lines().count(), 1 + 3 * 5 * 3, "{curve}");
+    assert!(
+        curve.contains("camera,-200,Car,") && curve.contains("radar,200,Ped,"),
+        "{curve}"
+    );
+    assert!(curve_dir.join("staleness_curve.png").is_file());
     // A checkpoint directory loads too.
     let step3 = run_a.join("checkpoints/step_00000003");
     ok(&[
@@ -233,5 +258,94 @@ fn run_config_errors_name_the_key_and_the_file() {
     assert!(
         err.contains("batchsize") && err.contains("bad.toml"),
         "{err}"
+    );
+}
+
+/// A fake run directory trained with `p_s` whose evaluation has the given F1 per class
+/// (Car, Cyc, Ped) on the synchronized set.
+fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3]) -> PathBuf {
+    use stalefusion_eval::{EvalRecord, write_json};
+    use stalefusion_geom::Class;
+    let dir = root.join(name);
+    std::fs::create_dir_all(dir.join("eval")).expect("dir");
+    let mode = if p_s == 0.0 {
+        "kind = \"synchronized\"".to_string()
+    } else {
+        format!("kind = \"augmented\"\np_s = {p_s}")
+    };
+    std::fs::write(
+        dir.join("run.toml"),
+        format!(
+            "name = \"{name}\"\n[data]\nlogs = [\"x\"]\n[data.sample.mode]\n{mode}\n[model]\npreset = \"tiny\"\n[train]\nsteps = 1\n"
+        ),
+    )
+    .expect("write");
+    let records: Vec<EvalRecord> = Class::ALL
+        .iter()
+        .zip(f1)
+        .map(|(&class, f1)| EvalRecord {
+            set: "synchronized".into(),
+            model: name.into(),
+            class,
+            precision: f1,
+            recall: f1,
+            f1,
+            ap: f1,
+            tp: 1,
+            fp: 0,
+            r#fn: 0,
+            n_gt: 1,
+            score_threshold: 0.3,
+            criterion: "test".into(),
+        })
+        .collect();
+    write_json(&dir.join("eval/metrics.json"), &records).expect("json");
+    dir
+}
+
+#[test]
+fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let a = fake_run(dir.path(), "ps-0", 0.0, [0.5, 0.4, 0.2]);
+    let b = fake_run(dir.path(), "ps-0.1", 0.1, [0.55, 0.4, 0.3]);
+    let out = dir.path().join("sweep");
+    ok(&[
+        "sweep-report",
+        "--runs",
+        p(&b),
+        p(&a),
+        "--sets",
+        "synchronized",
+        "--out",
+        p(&out),
+    ]);
+    let csv = std::fs::read_to_string(out.join("ps_sweep.csv")).expect("csv");
+    // Car 0.55 / 0.5, Cyc 0.4 / 0.4, Ped 0.3 / 0.2.
+    for (class, norm) in [("Car", 1.1), ("Cyc", 1.0), ("Ped", 1.5)] {
+        let line = csv
+            .lines()
+            .find(|l| l.starts_with(&format!("0.1,synchronized,{class},")))
+            .expect("row");
+        let v: f64 = line
+            .rsplit(',')
+            .next()
+            .expect("value")
+            .parse()
+            .expect("number");
+        assert!((v - norm).abs() < 1e-9, "{line}");
+    }
+    assert!(out.join("ps_sweep.png").is_file() && out.join("ps_sweep.md").is_file());
+    // The combined table of both runs.
+    let table = ok(&[
+        "table",
+        "--metrics",
+        p(&a.join("eval/metrics.json")),
+        p(&b.join("eval/metrics.json")),
+        "--rows",
+        "synchronized:ps-0,synchronized:ps-0.1",
+    ]);
+    assert!(
+        table.contains("ps-0.1") && table.contains("55.0%"),
+        "{table}"
     );
 }

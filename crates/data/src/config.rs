@@ -28,7 +28,8 @@ pub enum Mode {
     Synchronized,
     /// Fixed per-modality staleness `t^s` (paper eq. 1), any combination: the camera frame
     /// closest to `T_C - camera_s`, the sweep closest to `T_L - lidar_s`, the radar buffer
-    /// ending at the newest scan captured at or before `T_R - radar_s`.
+    /// ending at the newest scan captured at or before `T_R - radar_s`. A negative value takes
+    /// newer data (that modality ahead of the others, i.e. the others stale relative to it).
     Stale {
         /// Camera staleness, seconds (0.1 = the frame one period older).
         #[serde(default)]
@@ -269,9 +270,16 @@ impl SampleConfig {
                 lidar_s,
                 radar_s,
             } => {
-                finite_nonneg("mode.camera_s", camera_s)?;
-                finite_nonneg("mode.lidar_s", lidar_s)?;
-                finite_nonneg("mode.radar_s", radar_s)?;
+                // Negative staleness: that modality newer than the others.
+                for (key, v) in [
+                    ("mode.camera_s", camera_s),
+                    ("mode.lidar_s", lidar_s),
+                    ("mode.radar_s", radar_s),
+                ] {
+                    if !v.is_finite() {
+                        return Err(format!("{key} must be finite, got {v}"));
+                    }
+                }
             }
             Mode::Augmented { p_s, t_j, .. } => {
                 if !(0.0..=1.0).contains(&p_s) {

@@ -288,6 +288,24 @@ fn stale_camera_is_one_frame_older_and_dt_shifts_by_a_period() {
     let rs = b.meta.staleness.radar_s.unwrap();
     assert!((rs - secs_between(ta, tb)).abs() < 1e-9);
     assert!(b.radar.dt.iter().all(|&d| d > 0.1));
+    // Negative camera staleness: the frame one period newer, so the LiDAR is the stale one
+    // relative to it (dt about +0.1 s).
+    let newer = open(
+        &path,
+        Mode::Stale {
+            camera_s: -0.1,
+            lidar_s: 0.0,
+            radar_s: 0.0,
+        },
+    );
+    let a = sample(&sync, 5, "front");
+    let b = sample(&newer, 5, "front");
+    assert_eq!(b.meta.t_c, a.meta.t_c + PERIOD);
+    assert_eq!(b.meta.lidar_t_l, a.meta.lidar_t_l);
+    assert!((b.meta.staleness.lidar_s.unwrap() - 0.1).abs() < 1e-9);
+    assert!(b.meta.staleness.camera_s.abs() < 1e-9);
+    let shift = mean(&b.lidar.dt) - mean(&a.lidar.dt);
+    assert!((shift - 0.1).abs() < 0.01, "dt shift {shift}");
 }
 
 #[test]

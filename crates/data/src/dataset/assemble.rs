@@ -148,7 +148,7 @@ impl Dataset {
             } => {
                 let s = sync()?;
                 let tol = meta.period_ns / 2;
-                choice.frame = if camera_s > 0.0 {
+                choice.frame = if camera_s != 0.0 {
                     let want = shift(s.publish_time, -camera_s);
                     closest_within(reader, &cam_topic, want, tol).ok_or_else(|| {
                         missing(format!("camera {}: no frame near {want} ns", cam.name))
@@ -156,7 +156,7 @@ impl Dataset {
                 } else {
                     s
                 };
-                let sweep = if lidar_s > 0.0 {
+                let sweep = if lidar_s != 0.0 {
                     let want = shift(t_l, -lidar_s);
                     let e = closest_within(reader, &lidar_topic, want, tol).ok_or_else(|| {
                         missing(format!("LiDAR {}: no sweep near {want} ns", primary.name))
