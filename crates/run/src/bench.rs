@@ -54,6 +54,46 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Loader throughput over the bench segment in `dir` (written by [`bench_samples`]): samples
+/// per second assembled and batched by `workers` threads, over `batches` batches of
+/// `batch_size`.
+pub fn loader_samples_per_s(
+    dir: &std::path::Path,
+    cfg: SampleConfig,
+    batch_size: usize,
+    workers: usize,
+    batches: usize,
+    device: &Device,
+) -> Result<f64, RunError> {
+    use std::sync::Arc;
+    let ds = Arc::new(
+        Dataset::open(&[dir.join("bench.mcap")], cfg).map_err(|e| RunError::Data(e.to_string()))?,
+    );
+    let loader_cfg = stalefusion_data::LoaderConfig {
+        batch_size,
+        workers,
+        ..stalefusion_data::LoaderConfig::default()
+    };
+    let t = Instant::now();
+    let mut n = 0usize;
+    let mut epoch = 0;
+    while n < batches * batch_size {
+        let loader = stalefusion_data::Loader::new(ds.clone(), loader_cfg.clone(), epoch)
+            .map_err(|e| RunError::Data(e.to_string()))?;
+        for b in loader {
+            let batch =
+                to_tensors(&b.samples, device).map_err(|e| RunError::Data(e.to_string()))?;
+            std::hint::black_box(batch);
+            n += b.samples.len();
+            if n >= batches * batch_size {
+                break;
+            }
+        }
+        epoch += 1;
+    }
+    Ok(n as f64 / t.elapsed().as_secs_f64())
+}
+
 /// Simulates a short segment of the default rig into `dir` and returns `n` samples assembled
 /// with `cfg`, the busiest first.
 pub fn bench_samples(

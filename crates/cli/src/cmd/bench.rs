@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use stalefusion_data::SampleConfig;
-use stalefusion_run::bench::{ModelFigures, bench_samples, measure};
+use stalefusion_run::bench::{ModelFigures, bench_samples, loader_samples_per_s, measure};
 use stalefusion_run::model::device;
 
 /// Benchmarks. Figures depend on the machine; quote medians and compare within one run.
@@ -119,6 +119,25 @@ fn model(args: ModelArgs) -> Result<()> {
                 );
             }
         }
+    }
+    // Training must never wait for data: the loader (2 workers, as the run configs) against
+    // the training consumption measured above.
+    let loader = loader_samples_per_s(
+        dir.path(),
+        SampleConfig::default(),
+        args.batch.max(1),
+        2,
+        20,
+        &device,
+    )?;
+    for f in figures.iter().filter(|f| f.dt_feature) {
+        let consumed = f.train_batch as f64 / f.train_step_s;
+        println!(
+            "{}: loader {loader:.1} samples/s (2 workers, batched to tensors) vs training {consumed:.2} \
+             samples/s: {:.0}x",
+            f.preset,
+            loader / consumed
+        );
     }
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&figures)?)
