@@ -136,6 +136,25 @@ fn train_resume_eval_and_infer() {
     assert_eq!(a.len(), 6);
     assert_eq!(a, b, "a resumed run follows the uninterrupted curve");
 
+    // Data parallel over a device list (the CPU device twice) trains and logs every step.
+    let run_dp = s.dir.path().join("run_dp");
+    let out = run(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&run_dp),
+        "--set",
+        r#"devices=["flex","flex"]"#,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("data parallel over 2 devices"));
+    assert_eq!(losses(&run_dp).len(), 6);
+
     // A fresh run into a used directory is refused, naming --resume.
     let refused = run(&["train", "--config", cfg, "--out", p(&run_b)]);
     assert!(!refused.status.success());

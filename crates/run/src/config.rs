@@ -173,6 +173,10 @@ pub struct RunConfig {
     /// build with that feature.
     #[serde(default = "default_device")]
     pub device: String,
+    /// Data-parallel training: the batch of every step is split over these devices (the
+    /// first holds the model), e.g. `["cuda:0", "cuda:1"]`; empty: `device` alone.
+    #[serde(default)]
+    pub devices: Vec<String>,
     /// Data.
     pub data: DataSection,
     /// Model.
@@ -291,6 +295,13 @@ impl RunConfig {
         if self.data.batch_size == 0 {
             return Err("data.batch_size must be >= 1".into());
         }
+        if self.devices.len() > self.data.batch_size {
+            return Err(format!(
+                "devices: {} devices but data.batch_size is {}; every device needs a sample",
+                self.devices.len(),
+                self.data.batch_size
+            ));
+        }
         self.train.validate().map_err(|m| format!("train.{m}"))?;
         for set in &self.eval.sets {
             EvalSet::parse(set).map_err(|m| format!("eval.sets: {m}"))?;
@@ -315,6 +326,18 @@ impl RunConfig {
             .map_err(|e| RunError::Config(format!("model override: {e}")))?;
         stalefusion_config::from_str(&text, Path::new("[model.override]"))
             .map_err(|e| RunError::Config(e.to_string()))
+    }
+
+    /// The training devices: `devices`, or `device` alone (plain devices; wrap with
+    /// `autodiff()` to train).
+    pub fn training_devices(&self) -> Result<Vec<burn::prelude::Device>, RunError> {
+        if self.devices.is_empty() {
+            return Ok(vec![crate::model::device(&self.device)?]);
+        }
+        self.devices
+            .iter()
+            .map(|d| crate::model::device(d))
+            .collect()
     }
 
     /// Loader settings for training.

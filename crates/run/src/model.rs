@@ -72,9 +72,12 @@ pub fn load(path: &Path, device: &Device) -> Result<(Detector, DetectorConfig), 
     }
 }
 
-/// The backend named in a run config (`device = "flex"`), as a plain device.
+/// The backend named in a run config (`device = "flex"`, `"cuda:1"`), as a plain device.
 pub fn device(name: &str) -> Result<Device, RunError> {
-    match name {
+    let base = name.split_once(':').map_or(name, |(b, _)| b);
+    match base {
+        // The CPU backend has one device; naming it twice is allowed (it exercises the
+        // data-parallel path).
         "flex" => Ok(Device::flex()),
         "ndarray" | "wgpu" | "cuda" => Err(RunError::Config(format!(
             "device {name:?} is not in this build; rebuild with `--features {name}` or use \"flex\""

@@ -1,6 +1,14 @@
 //! The detector as a [`TrainTask`]: batches from the training dataset in a seeded order
 //! (step `s` is batch `s mod n` of epoch `s / n`), the DINO losses, and two parameter groups
 //! (the image backbone at `backbone_lr_factor`, everything else at the full rate).
+//!
+//! Data parallel: with several devices, each step's batch is split into one contiguous chunk
+//! per device; every device runs a replica of the model (moved with `to_device`, which keeps
+//! the autodiff graph, so the gradients of all chunks land on the model's parameters) on its
+//! chunk, and the chunk losses are combined weighted by their share of the batch's objects.
+//! The DINO losses are sums over objects divided by the object count, so the combined loss
+//! equals the whole batch's up to batch-norm statistics (per chunk) and the layout of the
+//! denoising groups (per chunk).
 
 use std::sync::Arc;
 
@@ -24,6 +32,8 @@ pub struct DetectorTask {
     criterion: Criterion,
     dropout: ModalityDropout,
     device: Device,
+    /// Further devices for data-parallel steps (empty: one device).
+    replicas: Vec<Device>,
     backbone_lr_factor: f64,
     fingerprint: String,
     /// Samples that failed to assemble so far (damaged messages), for the summary.
@@ -57,10 +67,18 @@ impl DetectorTask {
             criterion: cfg.criterion(),
             dropout: cfg.modality_dropout(),
             device,
+            replicas: Vec::new(),
             backbone_lr_factor,
             fingerprint,
             failed_samples: 0,
         })
+    }
+
+    /// Splits every step's batch over the model's device and `devices` (autodiff devices),
+    /// see the [module docs](self).
+    pub fn with_data_parallel(mut self, devices: Vec<Device>) -> Self {
+        self.replicas = devices;
+        self
     }
 
     /// Batches per epoch (the last partial batch is left out).
@@ -111,6 +129,19 @@ impl TrainTask for DetectorTask {
 
     fn loss(&mut self, model: &Detector, info: StepInfo) -> Result<StepLoss, TrainError> {
         let samples = self.next_samples(info.step)?;
+        if !self.replicas.is_empty() {
+            let devices: Vec<Device> = std::iter::once(self.device.clone())
+                .chain(self.replicas.iter().cloned())
+                .collect();
+            return data_parallel_loss(
+                model,
+                &samples,
+                &devices,
+                &self.criterion,
+                &self.dropout,
+                info.seed_for(1),
+            );
+        }
         let batch =
             to_tensors(&samples, &self.device).map_err(|e| TrainError::task(e.to_string()))?;
         let losses = model
@@ -140,5 +171,88 @@ impl TrainTask for DetectorTask {
 
     fn fingerprint(&self) -> String {
         self.fingerprint.clone()
+    }
+}
+
+/// The loss of `samples` split over `devices` (the first is the model's), see the
+/// [module docs](self); `seed` drives dropout and denoising (mixed with the chunk index).
+pub fn data_parallel_loss(
+    model: &Detector,
+    samples: &[stalefusion_data::Sample],
+    devices: &[Device],
+    criterion: &Criterion,
+    dropout: &ModalityDropout,
+    seed: u64,
+) -> Result<StepLoss, TrainError> {
+    let Some(home) = devices.first() else {
+        return Err(TrainError::task("no device"));
+    };
+    let chunks = split_even(samples, devices.len());
+    let objects = |s: &[stalefusion_data::Sample]| {
+        s.iter()
+            .flat_map(|x| x.targets.iter())
+            .filter(|t| !t.ignore)
+            .count()
+            .max(1) as f64
+    };
+    let all = chunks.iter().map(|c| objects(c)).sum::<f64>();
+    let mut total: Option<Tensor<1>> = None;
+    let mut terms: Vec<(String, f32)> = Vec::new();
+    for (i, (chunk, device)) in chunks.iter().zip(devices).enumerate() {
+        let batch = to_tensors(chunk, device).map_err(|e| TrainError::task(e.to_string()))?;
+        let replica;
+        let m = if i == 0 {
+            model
+        } else {
+            // `to_device` keeps the autodiff graph: the replica's gradients reach `model`.
+            replica = model.clone().to_device(device);
+            &replica
+        };
+        let chunk_seed = seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let losses = m
+            .loss(&batch, criterion, dropout, chunk_seed)
+            .map_err(|e| TrainError::task(e.to_string()))?;
+        let w = objects(chunk) / all;
+        for (name, v) in losses.values().terms {
+            match terms.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, acc)) => *acc += (w as f32) * v,
+                None => terms.push((name, (w as f32) * v)),
+            }
+        }
+        let part = losses.total.mul_scalar(w).to_device(home);
+        total = Some(match total {
+            Some(t) => t + part,
+            None => part,
+        });
+    }
+    let total = total.ok_or_else(|| TrainError::task("an empty batch"))?;
+    Ok(StepLoss { total, terms })
+}
+
+/// `items` in `n` contiguous chunks whose sizes differ by at most one (the first ones larger).
+pub fn split_even<T>(items: &[T], n: usize) -> Vec<&[T]> {
+    let n = n.clamp(1, items.len().max(1));
+    let (q, r) = (items.len() / n, items.len() % n);
+    let mut out = Vec::with_capacity(n);
+    let mut start = 0;
+    for i in 0..n {
+        let len = q + usize::from(i < r);
+        out.push(&items[start..start + len]);
+        start += len;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_are_contiguous_and_even() {
+        let v: Vec<u32> = (0..7).collect();
+        let c = split_even(&v, 3);
+        assert_eq!(c, vec![&v[0..3], &v[3..5], &v[5..7]]);
+        assert_eq!(split_even(&v[..1], 4), vec![&v[0..1]]);
+        assert_eq!(split_even::<u32>(&[], 2).len(), 1);
     }
 }

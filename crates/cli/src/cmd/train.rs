@@ -8,7 +8,7 @@ use burn::module::Module;
 use indicatif::{ProgressBar, ProgressStyle};
 use stalefusion_data::Dataset;
 use stalefusion_detector::{InputLayout, io};
-use stalefusion_run::model::{FINAL_MODEL_DIR, device};
+use stalefusion_run::model::FINAL_MODEL_DIR;
 use stalefusion_run::{DetectorTask, RunConfig, sources};
 use stalefusion_train::Trainer;
 
@@ -104,7 +104,9 @@ pub fn run(args: Args) -> Result<()> {
         }))?,
     )?;
 
-    let device = device(&cfg.device)?.autodiff();
+    let mut devices = cfg.training_devices()?.into_iter().map(|d| d.autodiff());
+    let device = devices.next().context("no training device")?;
+    let replicas: Vec<_> = devices.collect();
     let model = model_cfg.init(&device);
     let fingerprint = serde_json::to_string(&(&cfg.data, &model_json))?;
     let samples = train.len();
@@ -115,7 +117,15 @@ pub fn run(args: Args) -> Result<()> {
         cfg.train.optim.backbone_lr_factor,
         device,
         fingerprint,
-    )?;
+    )?
+    .with_data_parallel(replicas.clone());
+    if !replicas.is_empty() {
+        eprintln!(
+            "data parallel over {} devices: {:?}",
+            replicas.len() + 1,
+            cfg.devices
+        );
+    }
     eprintln!(
         "training {} ({} preset) on {samples} samples from {} logs, {} steps of {} samples \
          ({} batches per epoch); validation: {} logs",
