@@ -7,10 +7,14 @@
 //!   any device) and as a fused Flex op with a hand-written backward;
 //! - [`boxes`]: box conversions, IoU and generalized IoU;
 //! - [`loss`]: sigmoid focal loss, L1 and GIoU box losses;
-//! - [`matcher`]: the Hungarian matcher (focal class cost + L1 + GIoU, optional 3D L1).
+//! - [`matcher`]: the Hungarian matcher (focal class cost + L1 + GIoU, optional 3D L1);
+//! - [`criterion`]: the training losses over every decoder layer, the encoder proposals and
+//!   the denoising groups; [`box3d`]: the encoding of the 3D targets;
+//! - [`postprocess`]: top-k detections and their conversion to `geom::Detection`;
+//! - [`output`]: the types the head returns and the criterion consumes.
 //!
-//! Depends on Burn, `lsap` (assignment), `rayon` (the fused kernel's threads) and `thiserror`;
-//! it never opens a file.
+//! Depends on Burn, `lsap` (assignment), `rayon` (the fused kernel's threads), `rand` (the
+//! denoising noise, seeded) and `thiserror`; it never opens a file.
 
 pub mod box3d;
 pub mod boxes;

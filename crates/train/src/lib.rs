@@ -3,7 +3,7 @@
 //! learning-rate schedules ([`schedule`]), bit-exact checkpoints and resume ([`checkpoint`]),
 //! the per-step metrics log ([`metrics`]) and a progress bar ([`progress`]).
 //!
-//! Knows nothing of the detector: the detector crate implements [`TrainTask`] (loss of a step's
+//! Knows nothing of the detector: the `run` crate implements [`TrainTask`] for it (loss of a step's
 //! batch, and how its parameters split into learning-rate groups). Depends on Burn and
 //! `stalefusion-config` only.
 //!
