@@ -79,6 +79,12 @@ pub fn device(name: &str) -> Result<Device, RunError> {
         // The CPU backend has one device; naming it twice is allowed (it exercises the
         // data-parallel path).
         "flex" => Ok(Device::flex()),
+        // Deprecated upstream in favour of flex; kept here for comparison figures.
+        #[cfg(feature = "ndarray")]
+        #[allow(deprecated)]
+        "ndarray" => Ok(Device::ndarray()),
+        // (`ndarray` is matched above when its feature is built.)
+        #[allow(unreachable_patterns)]
         "ndarray" | "wgpu" | "cuda" => Err(RunError::Config(format!(
             "device {name:?} is not in this build; rebuild with `--features {name}` or use \"flex\""
         ))),

@@ -18,7 +18,7 @@ use stalefusion_train::Trainer;
 /// to `<out>/metrics.jsonl`, the final model to `<out>/model/`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Run config (TOML), e.g. configs/train/tiny.toml.
+    /// Run config (TOML), e.g. configs/train/quickstart.toml.
     #[arg(long)]
     pub config: PathBuf,
     /// Output directory [default: out/runs/<name>].
