@@ -34,6 +34,12 @@ pub struct ModelFigures {
     pub train_batch: usize,
     /// Median training step (forward, losses, backward, AdamW) at `train_batch`, seconds.
     pub train_step_s: f64,
+    /// Median inference time per part at batch 1, seconds: LiDAR encoder, radar encoder,
+    /// image backbone, fusion neck, DINO head, post-processing.
+    pub infer_parts_s: [f64; 6],
+    /// Median training step per phase, seconds: forward + losses (matching included),
+    /// backward, optimizer.
+    pub train_parts_s: [f64; 3],
 }
 
 impl ModelFigures {
@@ -150,6 +156,46 @@ pub fn measure(
     let params = stalefusion_yolox::trainable_params(&model);
 
     let one = to_tensors(&samples[..1], device).map_err(|e| RunError::Data(e.to_string()))?;
+    // Per part (the CPU backends run eagerly, so wall time per call is the part's time).
+    let mut parts: Vec<[f64; 6]> = Vec::with_capacity(iters);
+    for i in 0..iters + 1 {
+        let mut t = Instant::now();
+        let mut lap = || {
+            let s = t.elapsed().as_secs_f64();
+            t = Instant::now();
+            s
+        };
+        let lidar = model
+            .lidar
+            .forward(one.lidar_points.clone(), one.lidar_mask.clone());
+        let a = lap();
+        let radar = model
+            .radar
+            .forward(one.radar_points.clone(), one.radar_mask.clone());
+        let b = lap();
+        let image = model.backbone.forward(one.image.clone());
+        let c = lap();
+        let f = model.neck.forward(stalefusion_fusion::FusionInputs {
+            lidar,
+            radar,
+            camera: stalefusion_fusion::CameraFeatures {
+                s8: image.s8,
+                s16: image.s16,
+                s32: image.s32,
+            },
+        });
+        let d = lap();
+        let out = model.head.forward(vec![f.s8, f.s16, f.s32], None, 0);
+        let e = lap();
+        let dets = stalefusion_dino::postprocess(out.last(), &model_cfg.postprocess);
+        std::hint::black_box(dets);
+        let g = lap();
+        if i > 0 {
+            parts.push([a, b, c, d, e, g]);
+        }
+    }
+    let part = |k: usize| median(parts.iter().map(|p| p[k]).collect());
+    let infer_parts_s = [part(0), part(1), part(2), part(3), part(4), part(5)];
     let mut infer = Vec::with_capacity(iters);
     for i in 0..iters + 1 {
         let t = Instant::now();
@@ -169,17 +215,26 @@ pub fn measure(
         to_tensors(&samples[..train_batch], &ad).map_err(|e| RunError::Data(e.to_string()))?;
     let mut optim = AdamWConfig::new().init();
     let mut train = Vec::with_capacity(iters);
+    let mut phases: Vec<[f64; 3]> = Vec::with_capacity(iters);
     for i in 0..iters + 1 {
         let t = Instant::now();
         let losses = train_model.loss(&batch, &criterion, &dropout, i as u64)?;
-        let grads = GradientsParams::from_grads(losses.total.backward(), &train_model);
+        let _ = losses.total.clone().into_scalar::<f32>();
+        let forward = t.elapsed().as_secs_f64();
+        let raw = losses.total.backward();
+        let backward = t.elapsed().as_secs_f64() - forward;
+        let grads = GradientsParams::from_grads(raw, &train_model);
         train_model = optim.step(1e-4, train_model, grads);
         // Wait for the step to finish (the backends may run asynchronously).
         let _ = train_model.clone().valid();
+        let total = t.elapsed().as_secs_f64();
         if i > 0 {
-            train.push(t.elapsed().as_secs_f64());
+            train.push(total);
+            phases.push([forward, backward, total - forward - backward]);
         }
     }
+    let phase = |k: usize| median(phases.iter().map(|p| p[k]).collect());
+    let train_parts_s = [phase(0), phase(1), phase(2)];
     Ok(ModelFigures {
         preset: preset.to_string(),
         image,
@@ -196,5 +251,7 @@ pub fn measure(
         infer_s: median(infer),
         train_batch,
         train_step_s: median(train),
+        infer_parts_s,
+        train_parts_s,
     })
 }

@@ -97,6 +97,18 @@ fn model(args: ModelArgs) -> Result<()> {
         );
     }
     for f in figures.iter().filter(|f| f.dt_feature) {
+        let ms = f.infer_parts_s.map(|s| s * 1e3);
+        println!(
+            "{}: inference by part (ms): LiDAR {:.1}, radar {:.1}, image backbone {:.1}, fusion neck \
+             {:.1}, DINO head {:.1}, post-processing {:.1}",
+            f.preset, ms[0], ms[1], ms[2], ms[3], ms[4], ms[5]
+        );
+        let [fw, bw, opt] = f.train_parts_s;
+        println!(
+            "{}: training step by phase (s): forward + losses {fw:.3}, backward {bw:.3}, optimizer \
+             {opt:.3}",
+            f.preset
+        );
         let [l, r, b, n, h] = f.gflops_parts;
         println!(
             "{}: GFLOPs per frame by part: LiDAR {l:.3}, radar {r:.3}, image backbone {b:.3}, \
