@@ -184,7 +184,9 @@ const TABLE_CLASSES: [Class; 3] = [Class::Cyc, Class::Car, Class::Ped];
 /// percentages with one decimal (`22.8%`). As in the paper, the highest value of each column
 /// is bold (all tied ones, compared as printed; only when there are two rows or more), and a
 /// set's name is written only on the first of its consecutive rows (the paper's merged cell).
-/// A missing class shows `-`; of duplicate (set, model, class) records the last one counts.
+/// A missing class shows `-`, as do undefined values (precision without any counted detection,
+/// recall and F1 without any object, F1 when neither exists); of duplicate (set, model, class)
+/// records the last one counts.
 /// A line under the table names the criteria and score thresholds of the records.
 pub fn markdown_table(records: &[EvalRecord]) -> String {
     // Rows in order of first appearance; values[row][metric * 3 + column].
@@ -204,8 +206,11 @@ pub fn markdown_table(records: &[EvalRecord]) -> String {
             .iter()
             .position(|&c| c == r.class)
             .expect("every class is a table column");
+        // Undefined values (no detections counted for precision; no objects for recall and
+        // F1) print as `-` rather than a misleading 0 %.
+        let defined = [r.tp + r.fp > 0, r.n_gt > 0, r.n_gt > 0 || r.tp + r.fp > 0];
         for (m, v) in [r.precision, r.recall, r.f1].into_iter().enumerate() {
-            values[row][m * 3 + col] = Some(v);
+            values[row][m * 3 + col] = defined[m].then_some(v);
         }
     }
     // Compare as printed: tenths of a percent.
@@ -373,6 +378,23 @@ mod tests {
             score_threshold: 0.3,
             criterion: "bev_center(car=2m;cyc=1m;ped=1m)".to_string(),
         }
+    }
+
+    #[test]
+    fn undefined_values_print_as_dashes() {
+        let mut none = rec("s", "m", Class::Cyc, 0.0, 0.0, 0.0);
+        (none.tp, none.fp, none.r#fn, none.n_gt) = (0, 0, 0, 0);
+        let mut only_fp = rec("s", "m", Class::Ped, 0.0, 0.0, 0.0);
+        (only_fp.tp, only_fp.fp, only_fp.r#fn, only_fp.n_gt) = (0, 3, 0, 0);
+        let car = rec("s", "m", Class::Car, 0.5, 0.5, 0.5);
+        let table = markdown_table(&[none, only_fp, car]);
+        let row = table.lines().nth(2).expect("row");
+        // Cyc, Car, Ped per metric: Cyc undefined everywhere; Ped has a precision of 0 and an
+        // F1 of 0 (false positives only) but no recall.
+        assert_eq!(
+            row,
+            "| s | m | - | 50.0% | 0.0% | - | 50.0% | - | - | 50.0% | 0.0% |"
+        );
     }
 
     /// Rows 1a, 1b and 2a of the paper's Table 1 (classes given in our Car, Cyc, Ped order).

@@ -5,8 +5,10 @@
 use std::path::PathBuf;
 
 use burn::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use stalefusion_data::{Dataset, Sample, SampleConfig, to_tensors};
+use stalefusion_data::{Dataset, Sample, SampleConfig, SampleKey, sample_seed, to_tensors};
 use stalefusion_detector::{Detector, DetectorConfig};
 use stalefusion_eval::{EvalResult, Evaluator, GroundTruth, MatchCriterion};
 
@@ -22,7 +24,8 @@ pub struct EvalOptions {
     pub criterion: MatchCriterion,
     /// Score threshold of precision, recall and F1.
     pub score_threshold: f32,
-    /// At most this many samples per set, evenly spread.
+    /// At most this many samples per set, evenly spread over the keys every set can
+    /// assemble (the same keys for all sets).
     pub max_samples: usize,
     /// Samples per forward pass.
     pub batch_size: usize,
@@ -75,7 +78,9 @@ pub fn evaluate(
     device: &Device,
     progress: &dyn Fn(&str, usize, usize),
 ) -> Result<Vec<SetResult>, RunError> {
-    let mut out = Vec::with_capacity(opts.sets.len());
+    // Every set evaluates the same (log, sweep, camera) keys: those all of its modes can
+    // assemble, evenly spread, so rows of the table differ only in the staleness.
+    let mut datasets = Vec::with_capacity(opts.sets.len());
     for set in &opts.sets {
         let sample_cfg = SampleConfig {
             mode: set.mode,
@@ -83,14 +88,34 @@ pub fn evaluate(
         };
         let ds = Dataset::open(val_logs, sample_cfg)
             .map_err(|e| RunError::Data(format!("set {}: {e}", set.name)))?;
-        let indices = spread(ds.len(), opts.max_samples);
+        datasets.push(ds);
+    }
+    let mut common: Vec<SampleKey> = datasets
+        .first()
+        .map(|d| d.keys().to_vec())
+        .unwrap_or_default();
+    for ds in &datasets[1.min(datasets.len())..] {
+        let keys: std::collections::HashSet<SampleKey> = ds.keys().iter().copied().collect();
+        common.retain(|k| keys.contains(k));
+    }
+    let keys: Vec<SampleKey> = spread(common.len(), opts.max_samples)
+        .into_iter()
+        .map(|i| common[i])
+        .collect();
+    let mut out = Vec::with_capacity(opts.sets.len());
+    for (set, ds) in opts.sets.iter().zip(&datasets) {
         let mut evaluator = Evaluator::new(opts.criterion)?;
         let mut failed = 0;
         let mut done = 0;
-        for chunk in indices.chunks(opts.batch_size.max(1)) {
+        for (c, chunk) in keys.chunks(opts.batch_size.max(1)).enumerate() {
+            let first = c * opts.batch_size.max(1);
             let samples: Vec<Result<Sample, String>> = chunk
                 .par_iter()
-                .map(|&i| ds.sample_at(i, 0, 0).map_err(|e| e.to_string()))
+                .enumerate()
+                .map(|(j, &key)| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(sample_seed(0, 0, first + j));
+                    ds.sample(key, &mut rng).map_err(|e| e.to_string())
+                })
                 .collect();
             let samples: Vec<Sample> = samples
                 .into_iter()
@@ -105,7 +130,7 @@ pub fn evaluate(
             for (sample, dets) in samples.iter().zip(&detections) {
                 evaluator.add_frame(dets, &ground_truth(sample));
             }
-            progress(&set.name, done, indices.len());
+            progress(&set.name, done, keys.len());
         }
         out.push(SetResult {
             set: set.name.clone(),
