@@ -8,6 +8,11 @@
 #
 #   scripts/reproduce_table.sh [--bin <stalefusion>] [--curves] [-- --set train.steps=300 ...]
 #
+# Options: --baseline-config / --augmented-config <run.toml> (defaults
+# configs/train/small-{baseline,augmented}.toml), --runs <dir> (default out/runs),
+# --results <file> (default docs/results.md); arguments after `--` are `--set` overrides
+# passed to every train and eval.
+#
 # Resumable: each model resumes from its last checkpoint; finished evaluations are kept.
 # Budget: about 3 hours on a 2-core CPU with the configs as shipped.
 set -euo pipefail
@@ -16,12 +21,20 @@ cd "$(dirname "$0")/.."
 bin=()
 curves=()
 extra=()
+base_cfg=configs/train/small-baseline.toml
+aug_cfg=configs/train/small-augmented.toml
+runs=out/runs
+results=docs/results.md
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --bin) bin=("$2"); shift 2 ;;
         --curves) curves=(--staleness-curve); shift ;;
+        --baseline-config) base_cfg="$2"; shift 2 ;;
+        --augmented-config) aug_cfg="$2"; shift 2 ;;
+        --runs) runs="$2"; shift 2 ;;
+        --results) results="$2"; shift 2 ;;
         --) shift; extra=("$@"); break ;;
-        -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -39,7 +52,8 @@ train() {
     fi
     local resume=()
     [[ -d "$dir/checkpoints" ]] && resume=(--resume)
-    "${bin[@]}" train --config "$cfg" --out "$dir" "${resume[@]}" "${extra[@]}"
+    "${bin[@]}" train --config "$cfg" --out "$dir" --set 'name="'"$(basename "$dir")"'"' \
+        "${resume[@]}" "${extra[@]}"
 }
 evaluate() {
     local cfg="$1" dir="$2" sets="$3"
@@ -48,13 +62,11 @@ evaluate() {
         return
     fi
     "${bin[@]}" eval --config "$cfg" --checkpoint "$dir" --out "$dir/eval" --sets "$sets" \
-        "${curves[@]}" "${extra[@]}"
+        --set 'name="'"$(basename "$dir")"'"' "${curves[@]}" "${extra[@]}"
 }
 
-base_cfg=configs/train/small-baseline.toml
-aug_cfg=configs/train/small-augmented.toml
-base=out/runs/baseline
-aug=out/runs/augmented
+base="$runs/baseline"
+aug="$runs/augmented"
 train "$base_cfg" "$base"
 train "$aug_cfg" "$aug"
 evaluate "$base_cfg" "$base" synchronized,camera-stale-100ms,camera-dropout,lidar-stale-100ms,radar-stale-100ms
@@ -87,6 +99,6 @@ train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv
     echo '```'
     echo
     echo "Training wall time: baseline $(train_s "$base") s, augmented $(train_s "$aug") s; this invocation $wall s."
-} > docs/results.md
+} > "$results"
 echo "$table"
-echo "wall time of this invocation: $wall s; written to docs/results.md"
+echo "wall time of this invocation: $wall s; written to $results"
