@@ -12,6 +12,7 @@ fn floats<const D: usize>(
 ) -> Result<Vec<f32>, DetectorError> {
     t.clone()
         .into_data()
+        .convert::<f32>()
         .try_to_vec::<f32>()
         .map_err(|e| DetectorError::Batch(format!("{what}: {e:?}")))
 }
@@ -31,12 +32,18 @@ pub fn image_targets(batch: &SampleBatch) -> Result<Vec<ImageTargets>, DetectorE
     let boxes2d = floats(&batch.boxes2d, "boxes2d")?;
     let boxes3d = floats(&batch.boxes3d, "boxes3d")?;
     let vel = floats(&batch.velocities, "velocities")?;
-    let ignore = batch
+    // Through an integer tensor: backends store booleans differently (GPU backends as u32).
+    let ignore: Vec<bool> = batch
         .ignore
         .clone()
+        .int()
         .into_data()
-        .try_to_vec::<bool>()
-        .map_err(|e| DetectorError::Batch(format!("ignore: {e:?}")))?;
+        .convert::<i64>()
+        .try_to_vec::<i64>()
+        .map_err(|e| DetectorError::Batch(format!("ignore: {e:?}")))?
+        .into_iter()
+        .map(|v| v != 0)
+        .collect();
     let b3 = stalefusion_data::BOX3_VALUES;
     let mut out = Vec::with_capacity(b);
     for (i, &n) in batch.num_targets.iter().enumerate().take(b) {

@@ -72,9 +72,20 @@ pub fn load(path: &Path, device: &Device) -> Result<(Detector, DetectorConfig), 
     }
 }
 
-/// The backend named in a run config (`device = "flex"`, `"cuda:1"`), as a plain device.
+/// The backend named in a run config, as a plain device: `flex` (the CPU backend),
+/// `ndarray`, `wgpu` (the default adapter), `wgpu:N` (discrete GPU N), `wgpu:cpu` (a software
+/// adapter such as Mesa's llvmpipe), `cuda` / `cuda:N`. Backends other than flex need a build
+/// with their feature.
 pub fn device(name: &str) -> Result<Device, RunError> {
-    let base = name.split_once(':').map_or(name, |(b, _)| b);
+    let (base, index) = name.split_once(':').map_or((name, None), |(b, i)| (b, Some(i)));
+    let parse_index = |i: Option<&str>| -> Result<usize, RunError> {
+        i.map_or(Ok(0), |i| {
+            i.parse()
+                .map_err(|_| RunError::Config(format!("device {name:?}: {i:?} is not an index")))
+        })
+    };
+    // Only the GPU backends take an index; without them these are unused.
+    let _ = (&parse_index, index);
     match base {
         // The CPU backend has one device; naming it twice is allowed (it exercises the
         // data-parallel path).
@@ -83,7 +94,15 @@ pub fn device(name: &str) -> Result<Device, RunError> {
         #[cfg(feature = "ndarray")]
         #[allow(deprecated)]
         "ndarray" => Ok(Device::ndarray()),
-        // (`ndarray` is matched above when its feature is built.)
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(Device::wgpu(match index {
+            None => burn::tensor::DeviceKind::DefaultDevice,
+            Some("cpu") => burn::tensor::DeviceKind::Cpu,
+            Some(_) => burn::tensor::DeviceKind::DiscreteGpu(parse_index(index)?),
+        })),
+        #[cfg(feature = "cuda")]
+        "cuda" => Ok(Device::cuda(parse_index(index)?)),
+        // (Backends built in are matched above.)
         #[allow(unreachable_patterns)]
         "ndarray" | "wgpu" | "cuda" => Err(RunError::Config(format!(
             "device {name:?} is not in this build; rebuild with `--features {name}` or use \"flex\""
