@@ -77,7 +77,9 @@ pub fn load(path: &Path, device: &Device) -> Result<(Detector, DetectorConfig), 
 /// adapter such as Mesa's llvmpipe), `cuda` / `cuda:N`. Backends other than flex need a build
 /// with their feature.
 pub fn device(name: &str) -> Result<Device, RunError> {
-    let (base, index) = name.split_once(':').map_or((name, None), |(b, i)| (b, Some(i)));
+    let (base, index) = name
+        .split_once(':')
+        .map_or((name, None), |(b, i)| (b, Some(i)));
     let parse_index = |i: Option<&str>| -> Result<usize, RunError> {
         i.map_or(Ok(0), |i| {
             i.parse()

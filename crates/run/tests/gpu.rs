@@ -26,10 +26,16 @@ fn tiny_forward_matches_flex_and_a_training_step_runs() {
     let path = dir.path().join("s.mcap");
     simulate_segment(&sim, 0, &path, &|_| {}).expect("simulate");
     let ds = Dataset::open(&[&path], SampleConfig::default()).expect("dataset");
-    let samples = vec![ds.sample_at(3, 0, 0).expect("sample"), ds.sample_at(5, 0, 0).expect("sample")];
+    let samples = vec![
+        ds.sample_at(3, 0, 0).expect("sample"),
+        ds.sample_at(5, 0, 0).expect("sample"),
+    ];
     let layout = InputLayout::from_sample_config(
         &SampleConfig::default(),
-        (samples[0].image.width as usize, samples[0].image.height as usize),
+        (
+            samples[0].image.width as usize,
+            samples[0].image.height as usize,
+        ),
     );
     let cfg = ModelConfig::preset_or_file("tiny")
         .expect("preset")
@@ -54,8 +60,15 @@ fn tiny_forward_matches_flex_and_a_training_step_runs() {
             .expect("f32")
     };
     let (a, b) = (logits(&reference, &cpu), logits(&on_gpu, &gpu));
-    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-    assert!(worst < 1e-2, "largest logit difference flex vs {name}: {worst}");
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst < 1e-2,
+        "largest logit difference flex vs {name}: {worst}"
+    );
 
     let train = gpu.clone().autodiff();
     let model = cfg.init(&train);
