@@ -573,6 +573,58 @@ fn kv(key: &str, value: String) -> KeyValuePair {
     }
 }
 
+/// One entity holding a box as a cube, with `metadata` followed by the velocity (`vx`, `vy`,
+/// `vz`).
+fn box_entity(
+    ts: Timestamp,
+    frame_id: String,
+    id: String,
+    b: &Box3,
+    color: Color,
+    mut metadata: Vec<KeyValuePair>,
+) -> SceneEntity {
+    metadata.extend([
+        kv("vx", b.velocity.x.to_string()),
+        kv("vy", b.velocity.y.to_string()),
+        kv("vz", b.velocity.z.to_string()),
+    ]);
+    SceneEntity {
+        timestamp: Some(ts),
+        frame_id,
+        id,
+        lifetime: None,
+        frame_locked: false,
+        metadata,
+        cubes: vec![CubePrimitive {
+            pose: Some(FxPose {
+                position: Some(fx_vector(&b.center.coords)),
+                orientation: Some(fx_quaternion(&b.rotation)),
+            }),
+            size: Some(fx_vector(&b.size)),
+            color: Some(color),
+        }],
+        ..Default::default()
+    }
+}
+
+/// The box of an entity written by [`box_entity`].
+fn entity_box(e: &SceneEntity) -> Result<Box3> {
+    let Some(cube) = e.cubes.first() else {
+        return layout(format!("entity {:?}: no cube primitive", e.id));
+    };
+    let pose = cube.pose.as_ref();
+    let center = decode_translation(pose.and_then(|p| p.position.as_ref()))?;
+    let rotation = decode_rotation(pose.and_then(|p| p.orientation.as_ref()))?;
+    let size = decode_translation(cube.size.as_ref())?;
+    let velocity = Vector3::new(meta_f64(e, "vx")?, meta_f64(e, "vy")?, meta_f64(e, "vz")?);
+    Ok(Box3 {
+        center: Point3::from(center),
+        size,
+        rotation,
+        velocity,
+    })
+}
+
 /// Encodes ground truth as a `foxglove.SceneUpdate`: a delete-all at the label time (so viewers
 /// show only the current objects) and one entity per object (id = track id, frame `world`, one
 /// cube, metadata `class`, `track_id`, `vx`, `vy`, `vz`). Floats are written with Rust's `{}`,
@@ -583,30 +635,17 @@ pub fn encode_labels(labels: &LabelSet) -> Result<SceneUpdate> {
         .objects
         .iter()
         .map(|l| {
-            let b = &l.box3;
-            SceneEntity {
-                timestamp: Some(ts),
-                frame_id: names::WORLD.to_string(),
-                id: l.track_id.to_string(),
-                lifetime: None,
-                frame_locked: false,
-                metadata: vec![
+            box_entity(
+                ts,
+                names::WORLD.to_string(),
+                l.track_id.to_string(),
+                &l.box3,
+                class_color(l.class),
+                vec![
                     kv("class", l.class.name().to_string()),
                     kv("track_id", l.track_id.to_string()),
-                    kv("vx", b.velocity.x.to_string()),
-                    kv("vy", b.velocity.y.to_string()),
-                    kv("vz", b.velocity.z.to_string()),
                 ],
-                cubes: vec![CubePrimitive {
-                    pose: Some(FxPose {
-                        position: Some(fx_vector(&b.center.coords)),
-                        orientation: Some(fx_quaternion(&b.rotation)),
-                    }),
-                    size: Some(fx_vector(&b.size)),
-                    color: Some(class_color(l.class)),
-                }],
-                ..Default::default()
-            }
+            )
         })
         .collect();
     Ok(SceneUpdate {
@@ -666,23 +705,10 @@ pub fn decode_labels(update: &SceneUpdate, publish_time: Nanos) -> Result<LabelS
                 e.id
             ));
         };
-        let Some(cube) = e.cubes.first() else {
-            return layout(format!("entity {:?}: no cube primitive", e.id));
-        };
-        let pose = cube.pose.as_ref();
-        let center = decode_translation(pose.and_then(|p| p.position.as_ref()))?;
-        let rotation = decode_rotation(pose.and_then(|p| p.orientation.as_ref()))?;
-        let size = decode_translation(cube.size.as_ref())?;
-        let velocity = Vector3::new(meta_f64(e, "vx")?, meta_f64(e, "vy")?, meta_f64(e, "vz")?);
         objects.push(Label {
             track_id,
             class,
-            box3: Box3 {
-                center: Point3::from(center),
-                size,
-                rotation,
-                velocity,
-            },
+            box3: entity_box(e)?,
         });
     }
     Ok(LabelSet { t, objects })
@@ -704,32 +730,19 @@ pub fn encode_detections_3d(
         .iter()
         .enumerate()
         .map(|(i, d)| {
-            let b = &d.box3;
             let mut color = class_color(d.class);
             color.a = 0.3 + 0.5 * d.score.clamp(0.0, 1.0) as f64;
-            SceneEntity {
-                timestamp: Some(ts),
-                frame_id: names::camera_frame(camera),
-                id: i.to_string(),
-                lifetime: None,
-                frame_locked: false,
-                metadata: vec![
+            box_entity(
+                ts,
+                names::camera_frame(camera),
+                i.to_string(),
+                &d.box3,
+                color,
+                vec![
                     kv("class", d.class.name().to_string()),
                     kv("score", d.score.to_string()),
-                    kv("vx", b.velocity.x.to_string()),
-                    kv("vy", b.velocity.y.to_string()),
-                    kv("vz", b.velocity.z.to_string()),
                 ],
-                cubes: vec![CubePrimitive {
-                    pose: Some(FxPose {
-                        position: Some(fx_vector(&b.center.coords)),
-                        orientation: Some(fx_quaternion(&b.rotation)),
-                    }),
-                    size: Some(fx_vector(&b.size)),
-                    color: Some(color),
-                }],
-                ..Default::default()
-            }
+            )
         })
         .collect();
     Ok(SceneUpdate {
@@ -793,24 +806,11 @@ pub fn decode_detections_3d(update: &SceneUpdate) -> Result<Vec<Detection>> {
                 return layout(format!("entity {:?}: unknown class {class_name:?}", e.id));
             };
             let score = meta_f64(e, "score")? as f32;
-            let Some(cube) = e.cubes.first() else {
-                return layout(format!("entity {:?}: no cube primitive", e.id));
-            };
-            let pose = cube.pose.as_ref();
-            let center = decode_translation(pose.and_then(|p| p.position.as_ref()))?;
-            let rotation = decode_rotation(pose.and_then(|p| p.orientation.as_ref()))?;
-            let size = decode_translation(cube.size.as_ref())?;
-            let velocity = Vector3::new(meta_f64(e, "vx")?, meta_f64(e, "vy")?, meta_f64(e, "vz")?);
             Ok(Detection {
                 class,
                 score,
                 box2: Box2::new(0.0, 0.0, 0.0, 0.0),
-                box3: Box3 {
-                    center: Point3::from(center),
-                    size,
-                    rotation,
-                    velocity,
-                },
+                box3: entity_box(e)?,
             })
         })
         .collect()
