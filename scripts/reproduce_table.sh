@@ -74,6 +74,11 @@ evaluate "$aug_cfg" "$aug" synchronized,camera-stale-100ms,lidar-stale-100ms,rad
 table=$("${bin[@]}" table --metrics "$base/eval/metrics.json" "$aug/eval/metrics.json" --rows \
     synchronized:baseline,synchronized:augmented,camera-stale-100ms:baseline,camera-stale-100ms:augmented,camera-dropout:baseline,lidar-stale-100ms:baseline,lidar-stale-100ms:augmented,radar-stale-100ms:baseline,radar-stale-100ms:augmented)
 wall=$(( $(date +%s) - start ))
+# A hand-written discussion after a `<!-- discussion -->` line of the old file is kept.
+discussion=""
+if [[ -f "$results" ]]; then
+    discussion=$(sed -n '/^<!-- discussion -->$/,$p' "$results")
+fi
 train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(round(r[-1]['wall_s']))" "$1/metrics.jsonl" 2>/dev/null || echo "?"; }
 {
     echo "# Results: Table 1 on the simulated benchmark"
@@ -99,6 +104,10 @@ train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv
     echo '```'
     echo
     echo "Training wall time: baseline $(train_s "$base") s, augmented $(train_s "$aug") s; this invocation $wall s."
+    if [[ -n "$discussion" ]]; then
+        echo
+        echo "$discussion"
+    fi
 } > "$results"
 echo "$table"
 echo "wall time of this invocation: $wall s; written to $results"
