@@ -607,6 +607,27 @@ fn box_entity(
     }
 }
 
+/// A scene update that deletes everything shown before `ts` and shows `entities`.
+fn replace_all(ts: Timestamp, entities: Vec<SceneEntity>) -> SceneUpdate {
+    SceneUpdate {
+        deletions: vec![SceneEntityDeletion {
+            timestamp: Some(ts),
+            r#type: scene_entity_deletion::Type::All as i32,
+            id: String::new(),
+        }],
+        entities,
+    }
+}
+
+/// The `class` metadata of an entity.
+fn entity_class(e: &SceneEntity) -> Result<Class> {
+    let name = meta(e, "class")?;
+    match Class::from_name(name) {
+        Some(class) => Ok(class),
+        None => layout(format!("entity {:?}: unknown class {name:?}", e.id)),
+    }
+}
+
 /// The box of an entity written by [`box_entity`].
 fn entity_box(e: &SceneEntity) -> Result<Box3> {
     let Some(cube) = e.cubes.first() else {
@@ -648,14 +669,7 @@ pub fn encode_labels(labels: &LabelSet) -> Result<SceneUpdate> {
             )
         })
         .collect();
-    Ok(SceneUpdate {
-        deletions: vec![SceneEntityDeletion {
-            timestamp: Some(ts),
-            r#type: scene_entity_deletion::Type::All as i32,
-            id: String::new(),
-        }],
-        entities,
-    })
+    Ok(replace_all(ts, entities))
 }
 
 fn meta<'a>(e: &'a SceneEntity, key: &str) -> Result<&'a str> {
@@ -694,10 +708,7 @@ pub fn decode_labels(update: &SceneUpdate, publish_time: Nanos) -> Result<LabelS
                 e.id, e.frame_id
             ));
         }
-        let class_name = meta(e, "class")?;
-        let Some(class) = Class::from_name(class_name) else {
-            return layout(format!("entity {:?}: unknown class {class_name:?}", e.id));
-        };
+        let class = entity_class(e)?;
         let track = meta(e, "track_id").unwrap_or(&e.id);
         let Ok(track_id) = track.trim().parse::<u64>() else {
             return layout(format!(
@@ -745,14 +756,7 @@ pub fn encode_detections_3d(
             )
         })
         .collect();
-    Ok(SceneUpdate {
-        deletions: vec![SceneEntityDeletion {
-            timestamp: Some(ts),
-            r#type: scene_entity_deletion::Type::All as i32,
-            id: String::new(),
-        }],
-        entities,
-    })
+    Ok(replace_all(ts, entities))
 }
 
 /// Encodes one camera image's 2D detections as `foxglove.ImageAnnotations`: a closed line
@@ -801,10 +805,7 @@ pub fn decode_detections_3d(update: &SceneUpdate) -> Result<Vec<Detection>> {
         .entities
         .iter()
         .map(|e| {
-            let class_name = meta(e, "class")?;
-            let Some(class) = Class::from_name(class_name) else {
-                return layout(format!("entity {:?}: unknown class {class_name:?}", e.id));
-            };
+            let class = entity_class(e)?;
             let score = meta_f64(e, "score")? as f32;
             Ok(Detection {
                 class,

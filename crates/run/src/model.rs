@@ -27,6 +27,21 @@ pub enum ModelSource {
     },
 }
 
+impl ModelSource {
+    /// The run directory the model belongs to: the parent of a run's final `model/`, the run
+    /// of a checkpoint; `None` for a model directory of its own.
+    pub fn run_dir(&self) -> Option<PathBuf> {
+        match self {
+            ModelSource::Model(dir) => dir
+                .file_name()
+                .is_some_and(|n| n == FINAL_MODEL_DIR)
+                .then(|| dir.parent().map(Path::to_path_buf))
+                .flatten(),
+            ModelSource::Checkpoint { config, .. } => config.parent().map(Path::to_path_buf),
+        }
+    }
+}
+
 /// Works out what `path` is (see the [module docs](self)).
 pub fn locate(path: &Path) -> Result<ModelSource, RunError> {
     if path.join(io::CONFIG_FILE).is_file() && path.join(io::WEIGHTS_FILE).is_file() {

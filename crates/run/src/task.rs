@@ -129,29 +129,18 @@ impl TrainTask for DetectorTask {
 
     fn loss(&mut self, model: &Detector, info: StepInfo) -> Result<StepLoss, TrainError> {
         let samples = self.next_samples(info.step)?;
-        if !self.replicas.is_empty() {
-            let devices: Vec<Device> = std::iter::once(self.device.clone())
-                .chain(self.replicas.iter().cloned())
-                .collect();
-            return data_parallel_loss(
-                model,
-                &samples,
-                &devices,
-                &self.criterion,
-                &self.dropout,
-                info.seed_for(1),
-            );
-        }
-        let batch =
-            to_tensors(&samples, &self.device).map_err(|e| TrainError::task(e.to_string()))?;
-        let losses = model
-            .loss(&batch, &self.criterion, &self.dropout, info.seed_for(1))
-            .map_err(|e| TrainError::task(e.to_string()))?;
-        let values = losses.values();
-        Ok(StepLoss {
-            total: losses.total,
-            terms: values.terms,
-        })
+        // One device is the one-chunk case (weight 1, no copies).
+        let devices: Vec<Device> = std::iter::once(self.device.clone())
+            .chain(self.replicas.iter().cloned())
+            .collect();
+        data_parallel_loss(
+            model,
+            &samples,
+            &devices,
+            &self.criterion,
+            &self.dropout,
+            info.seed_for(1),
+        )
     }
 
     fn param_groups(&self, model: &Detector, grads: Gradients) -> Vec<GradGroup> {

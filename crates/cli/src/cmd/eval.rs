@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use stalefusion_eval::{EvalRecord, MatchCriterion, markdown_table, write_csv, write_json};
 use stalefusion_geom::Class;
-use stalefusion_run::model::{device, load};
+use stalefusion_run::model::{device, load, locate};
 use stalefusion_run::{EvalOptions, EvalSet, RunConfig, SetResult, evaluate, sources};
 use stalefusion_viz::curves::{LinePanel, Series, save_line_panels};
 
@@ -99,10 +99,13 @@ pub fn run(args: Args) -> Result<()> {
     let cfg = RunConfig::load_with(&args.config, &args.overrides)?;
     let run = run_dir(None, &cfg);
     let checkpoint = args.checkpoint.clone().unwrap_or_else(|| run.clone());
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| checkpoint_run_dir(&checkpoint).join("eval"));
+    let out = args.out.clone().unwrap_or_else(|| {
+        locate(&checkpoint)
+            .ok()
+            .and_then(|source| source.run_dir())
+            .unwrap_or_else(|| checkpoint.clone())
+            .join("eval")
+    });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let device = device(&cfg.device)?;
     let (model, model_cfg) = load(&checkpoint, &device)
@@ -175,26 +178,6 @@ pub fn run(args: Args) -> Result<()> {
         )?;
     }
     Ok(())
-}
-
-/// The run directory a model path belongs to (for the default output directory).
-fn checkpoint_run_dir(path: &Path) -> PathBuf {
-    if path.join("state.json").is_file() {
-        // <run>/checkpoints/step_N
-        return path
-            .parent()
-            .and_then(Path::parent)
-            .map_or_else(|| path.to_path_buf(), Path::to_path_buf);
-    }
-    if path.join("model.json").is_file() && path.join("run.toml").is_file() {
-        return path.to_path_buf();
-    }
-    if path.join("model.bpk").is_file() {
-        return path
-            .parent()
-            .map_or_else(|| path.to_path_buf(), Path::to_path_buf);
-    }
-    path.to_path_buf()
 }
 
 #[allow(clippy::too_many_arguments)]
