@@ -40,6 +40,13 @@ pub struct ModelFigures {
     /// Median training step per phase, seconds: forward + losses (matching included),
     /// backward, optimizer.
     pub train_parts_s: [f64; 3],
+    /// Peak resident memory of the process while running inference, bytes (Linux only):
+    /// the high-water mark is reset before the inference runs, so it holds what the process
+    /// held then (the model, the samples) plus the peak of inference.
+    pub infer_peak_rss: Option<u64>,
+    /// Peak resident memory while training, bytes (Linux only), reset the same way before
+    /// the training model is built.
+    pub train_peak_rss: Option<u64>,
 }
 
 impl ModelFigures {
@@ -53,6 +60,31 @@ impl ModelFigures {
     pub fn train_gflops_per_s(&self) -> f64 {
         3.0 * self.gflops * self.train_batch as f64 / self.train_step_s
     }
+}
+
+/// Resets the process's resident-memory high-water mark to its current resident size, so a
+/// later [`peak_rss`] covers only what runs in between. Linux only; elsewhere a no-op.
+pub fn reset_peak_rss() {
+    // "5" clears the peak RSS (Documentation/filesystems/proc.rst, /proc/pid/clear_refs).
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// The process's resident-memory high-water mark in bytes (`VmHWM`), where the OS reports it.
+pub fn peak_rss() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    parse_vm_hwm(&status)
+}
+
+fn parse_vm_hwm(status: &str) -> Option<u64> {
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line
+        .trim_start_matches("VmHWM:")
+        .trim()
+        .strip_suffix("kB")?
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -156,6 +188,7 @@ pub fn measure(
     let params = stalefusion_yolox::trainable_params(&model);
 
     let one = to_tensors(&samples[..1], device).map_err(|e| RunError::Data(e.to_string()))?;
+    reset_peak_rss();
     // Per part (the CPU backends run eagerly, so wall time per call is the part's time).
     let mut parts: Vec<[f64; 6]> = Vec::with_capacity(iters);
     for i in 0..iters + 1 {
@@ -206,6 +239,9 @@ pub fn measure(
         }
     }
 
+    let infer_peak_rss = peak_rss();
+
+    reset_peak_rss();
     let ad = device.clone().autodiff();
     ad.seed(1);
     let mut train_model = model_cfg.init(&ad);
@@ -233,6 +269,7 @@ pub fn measure(
             phases.push([forward, backward, total - forward - backward]);
         }
     }
+    let train_peak_rss = peak_rss();
     let phase = |k: usize| median(phases.iter().map(|p| p[k]).collect());
     let train_parts_s = [phase(0), phase(1), phase(2)];
     Ok(ModelFigures {
@@ -253,5 +290,40 @@ pub fn measure(
         train_step_s: median(train),
         infer_parts_s,
         train_parts_s,
+        infer_peak_rss,
+        train_peak_rss,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vm_hwm_is_read_in_bytes() {
+        let status =
+            "Name:\tstalefusion\nVmPeak:\t  999 kB\nVmHWM:\t   12345 kB\nVmRSS:\t 100 kB\n";
+        assert_eq!(parse_vm_hwm(status), Some(12345 * 1024));
+        assert_eq!(parse_vm_hwm("VmRSS: 1 kB\n"), None);
+    }
+
+    #[test]
+    fn peak_rss_grows_with_a_touched_allocation_and_resets() {
+        if peak_rss().is_none() {
+            return; // not Linux
+        }
+        reset_peak_rss();
+        let before = peak_rss().unwrap_or(0);
+        let v = vec![1u8; 64 << 20];
+        std::hint::black_box(&v);
+        let during = peak_rss().unwrap_or(0);
+        assert!(during >= before + (60 << 20), "{before} -> {during}");
+        drop(v);
+        reset_peak_rss();
+        let after = peak_rss().unwrap_or(0);
+        assert!(
+            after + (32 << 20) < during,
+            "{during} -> {after} after reset"
+        );
+    }
 }
