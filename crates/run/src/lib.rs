@@ -5,6 +5,7 @@
 //! validation sets (the paper's table).
 
 pub mod bench;
+pub mod bench_layers;
 pub mod config;
 mod error;
 pub mod evaluate;

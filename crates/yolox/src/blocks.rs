@@ -64,9 +64,12 @@ pub struct BaseConv {
 
 impl BaseConv {
     /// Applies the block; see [`BaseConv`].
+    ///
+    /// The batch norm and the SiLU run as one fused op on Flex ([`crate::fused`]; same values,
+    /// gradients and running-statistic updates as `activation.forward(norm.forward(·))`, which
+    /// runs on every other backend). `activation` is always [`SiLU`], which has no state.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.activation
-            .forward(self.norm.forward(self.conv.forward(x)))
+        crate::fused::batch_norm_silu(&self.norm, self.conv.forward(x))
     }
 }
 

@@ -11,6 +11,7 @@ mod blocks;
 mod bottleneck;
 mod config;
 mod darknet;
+pub mod fused;
 mod pafpn;
 mod params;
 mod yolox;

@@ -17,6 +17,10 @@ enum Command {
     /// Per model preset: parameters, GFLOPs per frame, inference latency at batch 1, training
     /// step time and throughput, achieved GFLOP/s; on real simulated samples.
     Model(ModelArgs),
+    /// Per layer type (3x3 conv, batch norm, SiLU, deformable attention, the YOLOX backbone):
+    /// median times on fixed shapes, optionally side by side with the PyTorch twin's JSON
+    /// (`scripts/bench/torch_twin.sh`).
+    Layers(super::bench_layers::LayersArgs),
 }
 
 /// Measure model presets.
@@ -46,6 +50,7 @@ pub struct ModelArgs {
 pub fn run(args: Args) -> Result<()> {
     match args.command {
         Command::Model(a) => model(a),
+        Command::Layers(a) => super::bench_layers::run(a),
     }
 }
 
@@ -109,6 +114,15 @@ fn model(args: ModelArgs) -> Result<()> {
              {opt:.3}",
             f.preset
         );
+        if let (Some(i), Some(t)) = (f.infer_peak_rss, f.train_peak_rss) {
+            println!(
+                "{}: peak resident memory (MiB): inference {:.0}, training step (batch {}) {:.0}",
+                f.preset,
+                i as f64 / (1u64 << 20) as f64,
+                f.train_batch,
+                t as f64 / (1u64 << 20) as f64
+            );
+        }
         let [l, r, b, n, h] = f.gflops_parts;
         println!(
             "{}: GFLOPs per frame by part: LiDAR {l:.3}, radar {r:.3}, image backbone {b:.3}, \
