@@ -11,7 +11,8 @@ mod blocks;
 mod bottleneck;
 mod config;
 mod darknet;
-pub mod fused;
+/// The fused batch norm + activation of [`BaseConv`], re-exported from `stalefusion-kernels`.
+pub use stalefusion_kernels::norm_act as fused;
 mod pafpn;
 mod params;
 mod yolox;

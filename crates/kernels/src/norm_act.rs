@@ -1,4 +1,4 @@
-//! Batch norm + SiLU of [`BaseConv`](crate::BaseConv) fused into one op on Flex.
+//! Batch norm + SiLU of YOLOX's `BaseConv` fused into one op on Flex.
 //!
 //! Composed, the block after the convolution is a batch norm (in training: mean, centred
 //! square, variance, normalize, scale, shift — a handful of full-tensor ops, with copies for
@@ -42,7 +42,7 @@ use burn::prelude::*;
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-/// Which implementation [`batch_norm_silu`] (and so every [`BaseConv`](crate::BaseConv)) uses.
+/// Which implementation [`batch_norm_silu`] (and so every YOLOX `BaseConv`) uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormActPath {
     /// The fused Flex op where it applies, the composed ops elsewhere (the default).
@@ -743,7 +743,7 @@ pub(crate) mod kernel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::uniform;
+    use stalefusion_testkit::uniform;
     use burn::module::{Param, RunningState};
     use burn::nn::BatchNormConfig;
 

@@ -1,0 +1,5 @@
+//! Fused CPU kernels for the model crates: each runs as one op (with a hand-written backward
+//! under autodiff) where its inputs are `f32` tensors on Flex, and falls back to the composed
+//! Burn ops on every other backend, so results agree everywhere to float tolerance.
+
+pub mod norm_act;
