@@ -12,7 +12,8 @@
 //! al. 2017) takes the fused stride-8 map and the image backbone's stride-16/32 maps.
 //! [`ModalityDropout`] (CramNet, Hwang et al. 2022) zeroes one modality's backbone output.
 //!
-//! Depends only on `burn` and `rand`; the backbones that produce the inputs live in the
+//! Depends on `burn`, `rand` and, for the fused batch norm + ReLU of [`DynamicFusion`],
+//! `stalefusion-kernels`; the backbones that produce the inputs live in the
 //! `pillars` and `yolox` crates, and the detector crate wires them together.
 
 mod dropout;

@@ -1,24 +1,34 @@
-//! Batch norm + SiLU of YOLOX's `BaseConv` fused into one op on Flex.
+//! Batch norm + activation fused into one op on Flex: SiLU after YOLOX's `BaseConv`
+//! convolutions, ReLU after the PointPillars PFN's linear map and the dynamic fusion's
+//! convolution (and no activation, for free).
 //!
-//! Composed, the block after the convolution is a batch norm (in training: mean, centred
-//! square, variance, normalize, scale, shift — a handful of full-tensor ops, with copies for
-//! the channel-first reductions) and a SiLU (`x · sigmoid(x)`: two more), each a full pass
-//! over the activation, mostly single-threaded on Flex. Fused it is:
+//! Composed, the block is a batch norm (in training: mean, centred square, variance,
+//! normalize, scale, shift — a handful of full-tensor ops, with copies for the channel-first
+//! reductions) and the activation (SiLU: `x · sigmoid(x)`, two more), each a full pass over the
+//! activation, mostly single-threaded on Flex. Fused it is:
 //!
-//! - **training** (autodiff device, [`BatchNorm::training`] enabled): per channel, one pass for
-//!   the batch mean, one for the biased variance and one writing `silu(γ·x̂ + β)`; registered
-//!   with burn-autodiff as ONE graph node whose hand-written backward gives the gradients of
-//!   the input, `γ` and `β` in two passes. Running statistics are updated exactly as
+//! - **training** (autodiff device, [`BatchNorm::training`] enabled): the per-channel batch
+//!   mean and biased variance, then one pass writing `act(γ·x̂ + β)`; registered with
+//!   burn-autodiff as ONE graph node whose hand-written backward gives the gradients of the
+//!   input, `γ` and `β` in two passes. Running statistics are updated exactly as
 //!   [`BatchNorm::forward`] does.
-//! - **inference** (otherwise): `silu((x − μ)·γ/√(σ² + ε) + β)` with the running statistics,
-//!   in place over the convolution's output (one pass, no allocation).
+//! - **inference** (otherwise): `act((x − μ)·γ/√(σ² + ε) + β)` with the running statistics,
+//!   in place over the producer's output (one pass, no allocation).
 //!
-//! Work is split over channels with rayon (one channel's planes stay in L2 between its passes).
+//! Two memory layouts, both without a copy:
+//!
+//! - **planes** (`[B, C, S...]` with `Π S > 1`, e.g. a convolution's output): work is split
+//!   over channels with rayon (one channel's planes stay in L2 between its passes);
+//! - **rows** (`[R, C]`, or any `[B, C, 1...]`: the channel is the contiguous axis, e.g. the
+//!   PFN's point-wise batch norm over `[B·P·N, C]`): work is split over chunks of rows, each
+//!   giving per-channel partial sums (about the chunk's own mean, for the variance) that are
+//!   combined in a fixed order, so results do not depend on the thread count.
+//!
 //! The sigmoid uses a branch-free `exp` within a few ulp of `f32::exp`, so the loops vectorize;
 //! they are compiled for AVX-512F, AVX2 and the baseline, and the best one the CPU has runs.
 //! The fused op runs where the input, `γ` and `β` are `f32` Flex tensors (plain or under
 //! autodiff); on every other backend or dtype, and for frozen batch norms under autodiff,
-//! [`batch_norm_silu`] runs the composed Burn ops ([`batch_norm_silu_composed`]).
+//! [`batch_norm_act`] runs the composed Burn ops ([`batch_norm_act_composed`]).
 //!
 //! The path can be forced for benchmarking with [`set_norm_act_path`] or the environment
 //! variable `STALEFUSION_NORM_ACT` (`fused`, `composed` or `skip`), read once.
@@ -42,15 +52,40 @@ use burn::prelude::*;
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-/// Which implementation [`batch_norm_silu`] (and so every YOLOX `BaseConv`) uses.
+/// The activation that follows the batch norm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Activation {
+    /// `x · sigmoid(x)`, as [`SiLU`].
+    Silu,
+    /// `max(x, 0)` with NaN propagated, as Burn's `relu`; its gradient is zero where the
+    /// output is `≤ 0` (at 0 included) and passes through elsewhere (NaN included), as Burn's
+    /// `relu_backward`.
+    Relu,
+    /// None: the batch norm alone.
+    Identity,
+}
+
+impl Activation {
+    /// The activation by Burn's own ops (the composed reference).
+    pub fn forward<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        match self {
+            Activation::Silu => SiLU::new().forward(x),
+            Activation::Relu => burn::tensor::activation::relu(x),
+            Activation::Identity => x,
+        }
+    }
+}
+
+/// Which implementation [`batch_norm_act`] (and so every YOLOX `BaseConv`, PFN layer and
+/// dynamic fusion) uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormActPath {
     /// The fused Flex op where it applies, the composed ops elsewhere (the default).
     Fused,
     /// Always the composed Burn ops: the reference, and the "before" of benchmarks.
     Composed,
-    /// No batch norm and no activation at all: the convolution's output is returned as is.
-    /// For benchmarking only (measuring the convolutions alone); the results are wrong.
+    /// No batch norm and no activation at all: the input is returned as is.
+    /// For benchmarking only (measuring the rest alone); the results are wrong.
     Skip,
 }
 
@@ -101,36 +136,49 @@ pub fn norm_act_path() -> NormActPath {
     }
 }
 
-/// Forces the path of every [`batch_norm_silu`] in the process (a benchmarking switch).
+/// Forces the path of every [`batch_norm_act`] (and [`batch_norm_silu`]) in the process (a
+/// benchmarking switch).
 pub fn set_norm_act_path(path: NormActPath) {
     PATH.store(path.code(), Ordering::Relaxed);
 }
 
-/// `silu(batch_norm(x))` for `x: [B, C, ...]`, exactly as `SiLU::forward(norm.forward(x))`
+/// `act(batch_norm(x))` for `x: [B, C, ...]`, exactly as `act.forward(norm.forward(x))`
 /// (training behaviour, running-statistic updates and gradients included), by the fused op
 /// where it applies and the composed ops elsewhere; see the [module docs](self).
-pub fn batch_norm_silu<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
+pub fn batch_norm_act<const D: usize>(
+    norm: &BatchNorm,
+    x: Tensor<D>,
+    act: Activation,
+) -> Tensor<D> {
     match norm_act_path() {
-        NormActPath::Fused => try_batch_norm_silu_fused(norm, x)
-            .unwrap_or_else(|x| batch_norm_silu_composed(norm, *x)),
-        NormActPath::Composed => batch_norm_silu_composed(norm, x),
+        NormActPath::Fused => try_batch_norm_act_fused(norm, x, act)
+            .unwrap_or_else(|x| batch_norm_act_composed(norm, *x, act)),
+        NormActPath::Composed => batch_norm_act_composed(norm, x, act),
         NormActPath::Skip => x,
     }
 }
 
-/// The composed reference: Burn's [`BatchNorm::forward`] then [`SiLU::forward`].
-pub fn batch_norm_silu_composed<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
-    SiLU::new().forward(norm.forward(x))
+/// The composed reference: Burn's [`BatchNorm::forward`] then [`Activation::forward`].
+pub fn batch_norm_act_composed<const D: usize>(
+    norm: &BatchNorm,
+    x: Tensor<D>,
+    act: Activation,
+) -> Tensor<D> {
+    act.forward(norm.forward(x))
 }
 
 /// The fused op.
 ///
 /// # Panics
-/// If it does not apply (see [`try_batch_norm_silu_fused`]).
-pub fn batch_norm_silu_fused<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
-    try_batch_norm_silu_fused(norm, x).unwrap_or_else(|_| {
+/// If it does not apply (see [`try_batch_norm_act_fused`]).
+pub fn batch_norm_act_fused<const D: usize>(
+    norm: &BatchNorm,
+    x: Tensor<D>,
+    act: Activation,
+) -> Tensor<D> {
+    try_batch_norm_act_fused(norm, x, act).unwrap_or_else(|_| {
         panic!(
-            "batch_norm_silu_fused: needs f32 tensors on Flex \
+            "batch_norm_act_fused: needs f32 tensors on Flex \
              (and no frozen batch norm under autodiff)"
         )
     })
@@ -139,9 +187,10 @@ pub fn batch_norm_silu_fused<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> 
 /// The fused op, or the input back (boxed: it is large) when it does not apply: a tensor not
 /// on Flex, not `f32`, of rank < 2 or empty; autodiff contexts that disagree; or inference on
 /// an autodiff device (a frozen batch norm, whose `γ`/`β` may still need gradients).
-pub fn try_batch_norm_silu_fused<const D: usize>(
+pub fn try_batch_norm_act_fused<const D: usize>(
     norm: &BatchNorm,
     x: Tensor<D>,
+    act: Activation,
 ) -> Result<Tensor<D>, Box<Tensor<D>>> {
     let gamma = norm.gamma.val();
     let beta = norm.beta.val();
@@ -160,10 +209,37 @@ pub fn try_batch_norm_silu_fused<const D: usize>(
     // the layer is not frozen.
     let training = x.device().is_autodiff() && norm.training.is_enabled();
     if training {
-        train(norm, x, gamma, beta)
+        train(norm, x, gamma, beta, act)
     } else {
-        inference(norm, x, &gamma, &beta)
+        inference(norm, x, &gamma, &beta, act)
     }
+}
+
+/// `silu(batch_norm(x))`: [`batch_norm_act`] with [`Activation::Silu`].
+pub fn batch_norm_silu<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
+    batch_norm_act(norm, x, Activation::Silu)
+}
+
+/// [`batch_norm_act_composed`] with [`Activation::Silu`]: [`BatchNorm::forward`] then
+/// [`SiLU::forward`].
+pub fn batch_norm_silu_composed<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
+    batch_norm_act_composed(norm, x, Activation::Silu)
+}
+
+/// [`batch_norm_act_fused`] with [`Activation::Silu`].
+///
+/// # Panics
+/// If it does not apply (see [`try_batch_norm_act_fused`]).
+pub fn batch_norm_silu_fused<const D: usize>(norm: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
+    batch_norm_act_fused(norm, x, Activation::Silu)
+}
+
+/// [`try_batch_norm_act_fused`] with [`Activation::Silu`].
+pub fn try_batch_norm_silu_fused<const D: usize>(
+    norm: &BatchNorm,
+    x: Tensor<D>,
+) -> Result<Tensor<D>, Box<Tensor<D>>> {
+    try_batch_norm_act_fused(norm, x, Activation::Silu)
 }
 
 fn autodiff_context<const D: usize>(tensor: &Tensor<D>) -> DispatchAutodiffContext {
@@ -199,6 +275,7 @@ fn inference<const D: usize>(
     x: Tensor<D>,
     gamma: &Tensor<1>,
     beta: &Tensor<1>,
+    act: Activation,
 ) -> Result<Tensor<D>, Box<Tensor<D>>> {
     if !matches!(autodiff_context(&x), DispatchAutodiffContext::Disabled) {
         return Err(Box::new(x));
@@ -225,20 +302,20 @@ fn inference<const D: usize>(
     let (Some(affine), Some(flex)) = (per_channel(), as_flex(&x)) else {
         return Err(Box::new(x));
     };
-    // Drop the caller's handle so a fresh convolution output is uniquely owned: then the op
+    // Drop the caller's handle so a fresh producer output is uniquely owned: then the op
     // writes in place instead of allocating.
     drop(x);
     let shape = TensorMetadata::shape(&flex);
-    let [b, c, plane] = split_dims(shape.dims::<D>());
+    let dims = split_dims(shape.dims::<D>());
     let mut flex = owned_contiguous(flex);
     match flex.try_storage_mut::<f32>() {
-        Some(data) if data.len() == b * c * plane => {
-            kernel::affine_silu_in_place(data, c, plane, &affine)
+        Some(data) if data.len() == dims.iter().product::<usize>() => {
+            kernel::affine_act_in_place(data, dims, &affine, act)
         }
         _ => {
             let src = flex.to_contiguous();
             let mut data = slice(&src).to_vec();
-            kernel::affine_silu_in_place(&mut data, c, plane, &affine);
+            kernel::affine_act_in_place(&mut data, dims, &affine, act);
             flex = FlexTensor::from_data(TensorData::new(data, shape));
         }
     }
@@ -255,14 +332,14 @@ fn owned_contiguous(t: FlexTensor) -> FlexTensor {
     }
 }
 
-/// `[B, C, rest...]` as `[B, C, Π rest]`.
+/// `[B, C, rest...]` as `[B, C, Π rest]` (`Π rest = 1` for rank 2).
 fn split_dims<const D: usize>(dims: [usize; D]) -> [usize; 3] {
     [dims[0], dims[1], dims[2..].iter().product()]
 }
 
 fn slice(t: &FlexTensor) -> &[f32] {
     t.as_slice::<f32>()
-        .expect("batch_norm_silu: a contiguous f32 tensor")
+        .expect("batch_norm_act: a contiguous f32 tensor")
 }
 
 fn train<const D: usize>(
@@ -270,6 +347,7 @@ fn train<const D: usize>(
     x: Tensor<D>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
+    act: Activation,
 ) -> Result<Tensor<D>, Box<Tensor<D>>> {
     let mut strategy = None;
     for context in [
@@ -287,10 +365,10 @@ fn train<const D: usize>(
     let fused = match strategy {
         None => None,
         Some(GradientCheckpointingStrategy::Disabled) => {
-            train_autodiff::<D, NoCheckpointing>(&x, &gamma, &beta, norm.epsilon)
+            train_autodiff::<D, NoCheckpointing>(&x, &gamma, &beta, norm.epsilon, act)
         }
         Some(GradientCheckpointingStrategy::Balanced) => {
-            train_autodiff::<D, BalancedCheckpointing>(&x, &gamma, &beta, norm.epsilon)
+            train_autodiff::<D, BalancedCheckpointing>(&x, &gamma, &beta, norm.epsilon, act)
         }
     };
     let Some((out, stats)) = fused else {
@@ -323,6 +401,7 @@ fn train_autodiff<const D: usize, C>(
     gamma: &Tensor<1>,
     beta: &Tensor<1>,
     epsilon: f64,
+    act: Activation,
 ) -> Option<(Tensor<D>, kernel::BatchStats)>
 where
     C: CheckpointStrategy,
@@ -331,13 +410,17 @@ where
     let (x, x_node) = as_autodiff::<D, C>(x)?.into_parts();
     let (gamma, gamma_node) = as_autodiff::<1, C>(gamma)?.into_parts();
     let (beta, beta_node) = as_autodiff::<1, C>(beta)?.into_parts();
-    let (gamma, beta) = (values(&gamma)?, values(&beta)?);
+    let params = kernel::NormParams {
+        gamma: values(&gamma)?,
+        beta: values(&beta)?,
+        epsilon,
+        act,
+    };
     let shape = TensorMetadata::shape(&x);
-    let [b, c, plane] = split_dims(shape.dims::<D>());
     let x = x.to_contiguous();
-    let (out, stats) = kernel::train_forward(slice(&x), [b, c, plane], &gamma, &beta, epsilon);
+    let (out, stats) = kernel::train_forward(slice(&x), split_dims(shape.dims::<D>()), &params);
     let out = FlexTensor::from_data(TensorData::new(out, shape));
-    let out = match BatchNormSiluBackward
+    let out = match BatchNormActBackward
         .prepare::<C>([x_node, gamma_node, beta_node])
         .compute_bound()
         .stateful()
@@ -345,11 +428,8 @@ where
         OpsKind::Tracked(prep) => prep.finish(
             Saved {
                 x,
-                gamma,
-                beta,
-                mean: stats.mean.clone(),
-                var: stats.var.clone(),
-                epsilon,
+                params,
+                stats: stats.clone(),
             },
             out,
         ),
@@ -361,21 +441,20 @@ where
 /// The graph node of the fused training op; its backward gives the gradients of the input,
 /// `γ` and `β`.
 #[derive(Debug)]
-struct BatchNormSiluBackward;
+struct BatchNormActBackward;
 
 /// What the backward needs: the input (an O(1) clone of its Flex buffer), the affine
-/// parameters and the batch statistics; everything else is recomputed.
+/// parameters, the activation and the batch statistics; everything else (the ReLU mask
+/// included: it is the sign of the recomputed pre-activation, bit for bit the forward's) is
+/// recomputed.
 #[derive(Clone, Debug)]
 struct Saved {
     x: FlexTensor,
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
-    mean: Vec<f32>,
-    var: Vec<f32>,
-    epsilon: f64,
+    params: kernel::NormParams,
+    stats: kernel::BatchStats,
 }
 
-impl Backward<Flex, 3> for BatchNormSiluBackward {
+impl Backward<Flex, 3> for BatchNormActBackward {
     type State = Saved;
 
     fn backward(
@@ -388,19 +467,14 @@ impl Backward<Flex, 3> for BatchNormSiluBackward {
         let grad_out = grads.consume::<Flex>(&ops.node).to_contiguous();
         let s = ops.state;
         let shape = TensorMetadata::shape(&s.x);
-        let c = s.gamma.len();
+        let c = s.params.gamma.len();
         let plane = shape.num_elements() / (shape[0] * c);
         let g = kernel::train_backward(
             slice(&s.x),
             slice(&grad_out),
             [shape[0], c, plane],
-            &s.gamma,
-            &s.beta,
-            &kernel::BatchStats {
-                mean: s.mean,
-                var: s.var,
-            },
-            s.epsilon,
+            &s.params,
+            &s.stats,
         );
         if let Some(node) = x_node {
             grads.register::<Flex>(node.id, FlexTensor::from_data(TensorData::new(g.x, shape)));
@@ -418,7 +492,7 @@ impl Backward<Flex, 3> for BatchNormSiluBackward {
 }
 
 /// The kernels on plain row-major `f32` slices of `[B, C, P]` (`P`: the product of the
-/// spatial dimensions).
+/// spatial dimensions; `P = 1` is the rows layout `[B, C]`).
 pub(crate) mod kernel {
     use super::*;
 
@@ -427,6 +501,15 @@ pub(crate) mod kernel {
     pub(crate) struct BatchStats {
         pub mean: Vec<f32>,
         pub var: Vec<f32>,
+    }
+
+    /// The batch norm's affine parameters, `ε` and the activation, for the training kernels.
+    #[derive(Clone, Debug)]
+    pub(crate) struct NormParams {
+        pub gamma: Vec<f32>,
+        pub beta: Vec<f32>,
+        pub epsilon: f64,
+        pub act: Activation,
     }
 
     /// Per-channel `y = (x − mean)·scale + beta`.
@@ -453,6 +536,8 @@ pub(crate) mod kernel {
         ) -> Self {
             Self {
                 mean: mean.to_vec(),
+                // The same expression as `train_channel` and the backward kernels: the ReLU
+                // mask recomputed by the backward must be the forward's bit for bit.
                 scale: var
                     .iter()
                     .zip(gamma)
@@ -490,6 +575,75 @@ pub(crate) mod kernel {
     #[inline(always)]
     pub(crate) fn sigmoid(z: f32) -> f32 {
         1.0 / (1.0 + exp(-z))
+    }
+
+    /// An activation as the kernels see it: monomorphized into each loop, so the loops stay
+    /// branch-free and vectorize.
+    pub(crate) trait Act {
+        /// `act(z)`.
+        fn value(z: f32) -> f32;
+        /// `g · act'(z)`.
+        fn grad(g: f32, z: f32) -> f32;
+    }
+
+    pub(crate) struct SiluAct;
+    pub(crate) struct ReluAct;
+    pub(crate) struct IdentityAct;
+
+    impl Act for SiluAct {
+        #[inline(always)]
+        fn value(z: f32) -> f32 {
+            z * sigmoid(z)
+        }
+        #[inline(always)]
+        fn grad(g: f32, z: f32) -> f32 {
+            let s = sigmoid(z);
+            g * s * (1.0 + z * (1.0 - s))
+        }
+    }
+
+    impl Act for ReluAct {
+        // `z <= 0` is false for NaN: NaN propagates and keeps its gradient, as Flex's `relu`
+        // and `relu_backward` (which masks `output <= 0`, and `relu(z) <= 0` iff `z <= 0`).
+        #[inline(always)]
+        fn value(z: f32) -> f32 {
+            if z <= 0.0 { 0.0 } else { z }
+        }
+        #[inline(always)]
+        fn grad(g: f32, z: f32) -> f32 {
+            if z <= 0.0 { 0.0 } else { g }
+        }
+    }
+
+    impl Act for IdentityAct {
+        #[inline(always)]
+        fn value(z: f32) -> f32 {
+            z
+        }
+        #[inline(always)]
+        fn grad(g: f32, _z: f32) -> f32 {
+            g
+        }
+    }
+
+    /// `$body` with `$a` the kernel type of the activation `$act`.
+    macro_rules! with_act {
+        ($act:expr, $a:ident => $body:expr) => {
+            match $act {
+                Activation::Silu => {
+                    type $a = SiluAct;
+                    $body
+                }
+                Activation::Relu => {
+                    type $a = ReluAct;
+                    $body
+                }
+                Activation::Identity => {
+                    type $a = IdentityAct;
+                    $body
+                }
+            }
+        };
     }
 
     const LANES: usize = 8;
@@ -555,47 +709,53 @@ pub(crate) mod kernel {
         0
     }
 
-    /// Defines `fn $name` whose body is compiled three times — for AVX-512F, for AVX2 and for
-    /// the baseline target — and runs the best one the CPU has. The loops are written to
-    /// auto-vectorize; the x86-64 baseline only has 4-wide SSE2.
+    /// Defines `fn $name` (optionally generic over one activation) whose body is compiled
+    /// three times — for AVX-512F, for AVX2 and for the baseline target — and runs the best
+    /// one the CPU has. The loops are written to auto-vectorize; the x86-64 baseline only has
+    /// 4-wide SSE2.
     macro_rules! multiversioned {
-        ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        (
+            $(#[$meta:meta])*
+            fn $name:ident $(<$g:ident: $bound:ident>)? ($($arg:ident: $ty:ty),* $(,)?)
+            $(-> $ret:ty)? $body:block
+        ) => {
             $(#[$meta])*
-            fn $name($($arg: $ty),*) $(-> $ret)? {
+            fn $name $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
                 #[inline(always)]
-                fn generic($($arg: $ty),*) $(-> $ret)? $body
+                fn generic $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? $body
                 #[cfg(target_arch = "x86_64")]
                 {
                     let cap = isa_cap();
                     #[target_feature(enable = "avx512f")]
-                    fn avx512($($arg: $ty),*) $(-> $ret)? {
-                        generic($($arg),*)
+                    fn avx512 $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
+                        generic $(::<$g>)? ($($arg),*)
                     }
                     #[target_feature(enable = "avx2")]
-                    fn avx2($($arg: $ty),*) $(-> $ret)? {
-                        generic($($arg),*)
+                    fn avx2 $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
+                        generic $(::<$g>)? ($($arg),*)
                     }
                     if cap < 1 && std::arch::is_x86_feature_detected!("avx512f") {
                         // SAFETY: the CPU has AVX-512F, checked just above.
-                        return unsafe { avx512($($arg),*) };
+                        return unsafe { avx512 $(::<$g>)? ($($arg),*) };
                     }
                     if cap < 2 && std::arch::is_x86_feature_detected!("avx2") {
                         // SAFETY: the CPU has AVX2, checked just above.
-                        return unsafe { avx2($($arg),*) };
+                        return unsafe { avx2 $(::<$g>)? ($($arg),*) };
                     }
                 }
-                generic($($arg),*)
+                generic $(::<$g>)? ($($arg),*)
             }
         };
     }
 
+    // ---- Planes layout: one task per channel. ----
+
     multiversioned! {
-        /// One channel in place: `x ← silu((x − mean)·scale + beta)`.
-        fn infer_channel(planes: &mut [&mut [f32]], mean: f32, scale: f32, beta: f32) {
+        /// One channel in place: `x ← act((x − mean)·scale + beta)`.
+        fn infer_channel<A: Act>(planes: &mut [&mut [f32]], mean: f32, scale: f32, beta: f32) {
             for p in planes {
                 for v in p.iter_mut() {
-                    let z = (*v - mean) * scale + beta;
-                    *v = z * sigmoid(z);
+                    *v = A::value((*v - mean) * scale + beta);
                 }
             }
         }
@@ -604,8 +764,8 @@ pub(crate) mod kernel {
     multiversioned! {
         /// One channel of the training forward: its batch mean and biased variance (two passes,
         /// as the composed path: no cancellation when the mean is large against the spread),
-        /// then `silu(γ·(x − μ)/√(σ² + ε) + β)`.
-        fn train_channel(
+        /// then `act(γ·(x − μ)/√(σ² + ε) + β)`.
+        fn train_channel<A: Act>(
             xs: &[&[f32]],
             outs: &mut [&mut [f32]],
             gamma: f32,
@@ -622,8 +782,7 @@ pub(crate) mod kernel {
             let scale = gamma * inv_std(var, epsilon);
             for (xp, op) in xs.iter().zip(outs) {
                 for (o, &v) in op.iter_mut().zip(xp.iter()) {
-                    let z = (v - mean) * scale + beta;
-                    *o = z * sigmoid(z);
+                    *o = A::value((v - mean) * scale + beta);
                 }
             }
             (mean, var)
@@ -633,7 +792,7 @@ pub(crate) mod kernel {
     multiversioned! {
         /// One channel of the training backward (see [`train_backward`]): writes `dx` and
         /// returns `(dγ, dβ)`.
-        fn backward_channel(
+        fn backward_channel<A: Act>(
             xs: &[&[f32]],
             gs: &[&[f32]],
             dxs: &mut [&mut [f32]],
@@ -650,9 +809,7 @@ pub(crate) mod kernel {
             let (mut sum_dz, mut sum_dz_xhat) = (0.0f64, 0.0f64);
             for ((xp, gp), dp) in xs.iter().zip(gs).zip(dxs.iter_mut()) {
                 for ((d, &x), &g) in dp.iter_mut().zip(xp.iter()).zip(gp.iter()) {
-                    let z = (x - mean) * scale + beta;
-                    let s = sigmoid(z);
-                    *d = g * s * (1.0 + z * (1.0 - s));
+                    *d = A::grad(g, (x - mean) * scale + beta);
                 }
                 sum_dz += sum_map(dp, |d| d);
                 sum_dz_xhat += sum_zip(dp, xp, |d, x| d * ((x - mean) * inv_std));
@@ -670,31 +827,221 @@ pub(crate) mod kernel {
         }
     }
 
-    /// In place: `x ← silu((x − mean)·scale + beta)` per channel.
-    pub(crate) fn affine_silu_in_place(x: &mut [f32], c: usize, plane: usize, a: &Affine) {
-        planes_by_channel_mut(x, c, plane)
+    // ---- Rows layout `[R, C]`: one task per chunk of rows, vectorized across channels. ----
+
+    /// Rows per task: about 64 KiB of input (in L2 for a chunk's second look), and at most
+    /// [`BLOCK`] rows, as the f32 partial sums of the planes layout.
+    fn chunk_rows(c: usize) -> usize {
+        (16_384 / c).clamp(1, BLOCK)
+    }
+
+    /// One chunk's per-channel partial statistics.
+    struct ChunkStats {
+        rows: usize,
+        /// The chunk's own mean (f32, as used for the two sums below).
+        mean: Vec<f32>,
+        /// `Σ (x − mean)`: not quite 0, as `mean` is rounded; it keeps the combination exact.
+        dev: Vec<f32>,
+        /// `Σ (x − mean)²`.
+        m2: Vec<f32>,
+    }
+
+    multiversioned! {
+        /// A chunk of rows: per channel its mean, then the sums of deviations from it and of
+        /// their squares, in a second look at the chunk (in cache), as the two-pass variance.
+        fn rows_chunk_stats(x: &[f32], mean: &mut [f32], dev: &mut [f32], m2: &mut [f32]) {
+            let c = mean.len();
+            let rows = x.len() / c;
+            for row in x.chunks_exact(c) {
+                for (s, &v) in mean.iter_mut().zip(row) {
+                    *s += v;
+                }
+            }
+            let inv = 1.0 / rows as f32;
+            for m in mean.iter_mut() {
+                *m *= inv;
+            }
+            for row in x.chunks_exact(c) {
+                for (((d, q), &m), &v) in dev.iter_mut().zip(m2.iter_mut()).zip(mean.iter()).zip(row) {
+                    let e = v - m;
+                    *d += e;
+                    *q += e * e;
+                }
+            }
+        }
+    }
+
+    /// Batch mean and biased variance per channel of `x: [R, C]`: the chunks' partial
+    /// statistics combined in f64 and in chunk order (`Σ (x − μ)² = Σ_k [m2_k + 2·(m_k − μ)·dev_k
+    /// + n_k·(m_k − μ)²]`), so the result is the two-pass one and independent of scheduling.
+    fn rows_stats(x: &[f32], c: usize) -> BatchStats {
+        let chunks: Vec<ChunkStats> = x
+            .par_chunks(chunk_rows(c) * c)
+            .map(|chunk| {
+                let mut s = ChunkStats {
+                    rows: chunk.len() / c,
+                    mean: vec![0.0; c],
+                    dev: vec![0.0; c],
+                    m2: vec![0.0; c],
+                };
+                rows_chunk_stats(chunk, &mut s.mean, &mut s.dev, &mut s.m2);
+                s
+            })
+            .collect();
+        let n = (x.len() / c) as f64;
+        let mut mean = vec![0.0f64; c];
+        for s in &chunks {
+            for ((total, &m), &d) in mean.iter_mut().zip(&s.mean).zip(&s.dev) {
+                *total += s.rows as f64 * f64::from(m) + f64::from(d);
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut m2 = vec![0.0f64; c];
+        for s in &chunks {
+            for ch in 0..c {
+                let shift = f64::from(s.mean[ch]) - mean[ch];
+                m2[ch] += f64::from(s.m2[ch])
+                    + 2.0 * shift * f64::from(s.dev[ch])
+                    + s.rows as f64 * shift * shift;
+            }
+        }
+        BatchStats {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            var: m2.iter().map(|&q| (q / n).max(0.0) as f32).collect(),
+        }
+    }
+
+    multiversioned! {
+        /// Rows in place: `x ← act((x − mean)·scale + beta)` per channel.
+        fn rows_apply_in_place<A: Act>(x: &mut [f32], a: &Affine) {
+            let c = a.mean.len();
+            let (mean, scale, beta) = (&a.mean[..c], &a.scale[..c], &a.beta[..c]);
+            for row in x.chunks_exact_mut(c) {
+                for i in 0..c {
+                    row[i] = A::value((row[i] - mean[i]) * scale[i] + beta[i]);
+                }
+            }
+        }
+    }
+
+    multiversioned! {
+        /// Rows: `out ← act((x − mean)·scale + beta)` per channel.
+        fn rows_apply<A: Act>(x: &[f32], out: &mut [f32], a: &Affine) {
+            let c = a.mean.len();
+            let (mean, scale, beta) = (&a.mean[..c], &a.scale[..c], &a.beta[..c]);
+            for (o, row) in out.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+                for i in 0..c {
+                    o[i] = A::value((row[i] - mean[i]) * scale[i] + beta[i]);
+                }
+            }
+        }
+    }
+
+    /// Per-channel coefficients of the rows backward.
+    struct RowsBackward {
+        /// `z = (x − mean)·scale + beta`, as the forward.
+        affine: Affine,
+        /// `x̂ = (x − mean)·inv_std`.
+        inv_std: Vec<f32>,
+    }
+
+    multiversioned! {
+        /// A chunk of rows, pass 1 of the backward: `dz = g·act'(z)` into `dz`, and per channel
+        /// `Σ dz` and `Σ dz·x̂` added to `sums` (`[2C]`).
+        fn rows_backward_dz<A: Act>(
+            x: &[f32],
+            g: &[f32],
+            dz: &mut [f32],
+            k: &RowsBackward,
+            sums: &mut [f32],
+        ) {
+            let c = k.inv_std.len();
+            let a = &k.affine;
+            let (mean, scale, beta) = (&a.mean[..c], &a.scale[..c], &a.beta[..c]);
+            let inv_std = &k.inv_std[..c];
+            let (sum_dz, sum_dz_xhat) = sums.split_at_mut(c);
+            let (sum_dz, sum_dz_xhat) = (&mut sum_dz[..c], &mut sum_dz_xhat[..c]);
+            for ((xr, gr), dr) in x
+                .chunks_exact(c)
+                .zip(g.chunks_exact(c))
+                .zip(dz.chunks_exact_mut(c))
+            {
+                for i in 0..c {
+                    let centred = xr[i] - mean[i];
+                    let d = A::grad(gr[i], centred * scale[i] + beta[i]);
+                    dr[i] = d;
+                    sum_dz[i] += d;
+                    sum_dz_xhat[i] += d * (centred * inv_std[i]);
+                }
+            }
+        }
+    }
+
+    multiversioned! {
+        /// A chunk of rows, pass 2 of the backward: `dx = scale·(dz − mean(dz) − x̂·mean(dz·x̂))`
+        /// in place over `dz`; `means` is `[mean(dz); mean(dz·x̂)]` (`[2C]`).
+        fn rows_backward_dx(x: &[f32], dz: &mut [f32], k: &RowsBackward, means: &[f32]) {
+            let c = k.inv_std.len();
+            let (mean, scale) = (&k.affine.mean[..c], &k.affine.scale[..c]);
+            let inv_std = &k.inv_std[..c];
+            let (mean_dz, mean_dz_xhat) = (&means[..c], &means[c..2 * c]);
+            for (xr, dr) in x.chunks_exact(c).zip(dz.chunks_exact_mut(c)) {
+                for i in 0..c {
+                    let xhat = (xr[i] - mean[i]) * inv_std[i];
+                    dr[i] = scale[i] * (dr[i] - mean_dz[i] - xhat * mean_dz_xhat[i]);
+                }
+            }
+        }
+    }
+
+    // ---- Entry points: the layout is picked from the shape. ----
+
+    /// In place: `x ← act((x − mean)·scale + beta)` per channel of `x: [B, C, P]`.
+    pub(crate) fn affine_act_in_place(
+        x: &mut [f32],
+        [_, c, plane]: [usize; 3],
+        a: &Affine,
+        act: Activation,
+    ) {
+        if plane == 1 {
+            with_act!(act, A => x
+                .par_chunks_mut(chunk_rows(c) * c)
+                .for_each(|chunk| rows_apply_in_place::<A>(chunk, a)));
+        } else {
+            with_act!(act, A => planes_by_channel_mut(x, c, plane)
             .into_par_iter()
             .enumerate()
             .for_each(|(ch, mut planes)| {
-                infer_channel(&mut planes, a.mean[ch], a.scale[ch], a.beta[ch])
-            });
+                infer_channel::<A>(&mut planes, a.mean[ch], a.scale[ch], a.beta[ch])
+            }));
+        }
     }
 
-    /// Training forward: batch statistics per channel, then `silu(γ·(x − μ)/√(σ² + ε) + β)`.
+    /// Training forward: batch statistics per channel, then `act(γ·(x − μ)/√(σ² + ε) + β)`.
     pub(crate) fn train_forward(
         x: &[f32],
         [_, c, plane]: [usize; 3],
-        gamma: &[f32],
-        beta: &[f32],
-        epsilon: f64,
+        p: &NormParams,
     ) -> (Vec<f32>, BatchStats) {
         let mut out = vec![0.0f32; x.len()];
-        let stats: Vec<(f32, f32)> = planes_by_channel(x, c, plane)
+        if plane == 1 {
+            let stats = rows_stats(x, c);
+            let a = Affine::from_stats(&stats.mean, &stats.var, &p.gamma, &p.beta, p.epsilon);
+            let rows = chunk_rows(c) * c;
+            with_act!(p.act, A => out
+                .par_chunks_mut(rows)
+                .zip(x.par_chunks(rows))
+                .for_each(|(o, x)| rows_apply::<A>(x, o, &a)));
+            return (out, stats);
+        }
+        let stats: Vec<(f32, f32)> = with_act!(p.act, A => planes_by_channel(x, c, plane)
             .into_par_iter()
             .zip(planes_by_channel_mut(&mut out, c, plane))
             .enumerate()
-            .map(|(ch, (xs, mut outs))| train_channel(&xs, &mut outs, gamma[ch], beta[ch], epsilon))
-            .collect();
+            .map(|(ch, (xs, mut outs))| {
+                train_channel::<A>(&xs, &mut outs, p.gamma[ch], p.beta[ch], p.epsilon)
+            })
+            .collect());
         let (mean, var) = stats.into_iter().unzip();
         (out, BatchStats { mean, var })
     }
@@ -706,46 +1053,91 @@ pub(crate) mod kernel {
         pub beta: Vec<f32>,
     }
 
-    /// With `x̂ = (x − μ)/√(σ² + ε)`, `z = γ·x̂ + β` and `dz = g·s·(1 + z·(1 − s))`
-    /// (`s = sigmoid(z)`, the SiLU derivative): `dβ = Σ dz`, `dγ = Σ dz·x̂` and
-    /// `dx = γ/√(σ² + ε) · (dz − mean(dz) − x̂·mean(dz·x̂))` (Burn's `batch_norm_train_backward`).
+    /// With `x̂ = (x − μ)/√(σ² + ε)`, `z = γ·x̂ + β` and `dz = g·act'(z)` (SiLU:
+    /// `g·s·(1 + z·(1 − s))`, `s = sigmoid(z)`; ReLU: `g` where `z > 0`, else 0):
+    /// `dβ = Σ dz`, `dγ = Σ dz·x̂` and `dx = γ/√(σ² + ε) · (dz − mean(dz) − x̂·mean(dz·x̂))`
+    /// (Burn's `batch_norm_train_backward`).
     pub(crate) fn train_backward(
         x: &[f32],
         grad_out: &[f32],
         [_, c, plane]: [usize; 3],
-        gamma: &[f32],
-        beta: &[f32],
+        p: &NormParams,
         stats: &BatchStats,
-        epsilon: f64,
     ) -> TrainGrads {
+        if plane == 1 {
+            return rows_backward(x, grad_out, c, p, stats);
+        }
         let mut dx = vec![0.0f32; x.len()];
-        let sums: Vec<(f32, f32)> = planes_by_channel(x, c, plane)
+        let sums: Vec<(f32, f32)> = with_act!(p.act, A => planes_by_channel(x, c, plane)
             .into_par_iter()
             .zip(planes_by_channel(grad_out, c, plane))
             .zip(planes_by_channel_mut(&mut dx, c, plane))
             .enumerate()
             .map(|(ch, ((xs, gs), mut dxs))| {
-                backward_channel(
+                backward_channel::<A>(
                     &xs,
                     &gs,
                     &mut dxs,
                     [stats.mean[ch], stats.var[ch]],
-                    [gamma[ch], beta[ch]],
-                    epsilon,
+                    [p.gamma[ch], p.beta[ch]],
+                    p.epsilon,
                 )
             })
-            .collect();
+            .collect());
         let (gamma, beta) = sums.into_iter().unzip();
         TrainGrads { x: dx, gamma, beta }
+    }
+
+    /// [`train_backward`] for the rows layout: pass 1 per chunk (dz and its partial sums),
+    /// the sums combined in f64 and in chunk order, pass 2 per chunk (dx).
+    fn rows_backward(
+        x: &[f32],
+        grad_out: &[f32],
+        c: usize,
+        p: &NormParams,
+        stats: &BatchStats,
+    ) -> TrainGrads {
+        let k = RowsBackward {
+            affine: Affine::from_stats(&stats.mean, &stats.var, &p.gamma, &p.beta, p.epsilon),
+            inv_std: stats.var.iter().map(|&v| inv_std(v, p.epsilon)).collect(),
+        };
+        let rows = chunk_rows(c) * c;
+        let mut dx = vec![0.0f32; x.len()];
+        let partial: Vec<Vec<f32>> = with_act!(p.act, A => x
+            .par_chunks(rows)
+            .zip(grad_out.par_chunks(rows))
+            .zip(dx.par_chunks_mut(rows))
+            .map(|((x, g), dz)| {
+                let mut sums = vec![0.0f32; 2 * c];
+                rows_backward_dz::<A>(x, g, dz, &k, &mut sums);
+                sums
+            })
+            .collect());
+        let mut sums = vec![0.0f64; 2 * c];
+        for part in &partial {
+            for (total, &s) in sums.iter_mut().zip(part) {
+                *total += f64::from(s);
+            }
+        }
+        let n = (x.len() / c) as f64;
+        let means: Vec<f32> = sums.iter().map(|&s| (s / n) as f32).collect();
+        x.par_chunks(rows)
+            .zip(dx.par_chunks_mut(rows))
+            .for_each(|(x, dz)| rows_backward_dx(x, dz, &k, &means));
+        TrainGrads {
+            x: dx,
+            gamma: sums[c..].iter().map(|&s| s as f32).collect(),
+            beta: sums[..c].iter().map(|&s| s as f32).collect(),
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use stalefusion_testkit::uniform;
     use burn::module::{Param, RunningState};
     use burn::nn::BatchNormConfig;
+    use stalefusion_testkit::uniform;
 
     /// A batch norm on `device` with seeded `γ`, `β` and running statistics (each call builds
     /// its own running state: clones of one module would share it).
@@ -779,9 +1171,15 @@ mod tests {
         assert!(a.iter().any(|x| *x != 0.0), "{what}: all zero");
     }
 
-    /// Shapes with a plane that is not a multiple of the lane width, one over a block, and a
-    /// single-pixel one.
+    const ACTS: [Activation; 3] = [Activation::Silu, Activation::Relu, Activation::Identity];
+
+    /// Planes: a plane that is not a multiple of the lane width, one over a block, and a
+    /// single-pixel one (which takes the rows layout).
     const SHAPES: [[usize; 4]; 3] = [[3, 5, 5, 7], [2, 4, 40, 41], [4, 3, 1, 1]];
+
+    /// Rows `[R, C]` (the PFN's layout): several chunks with a channel count that is not a
+    /// multiple of the lane width, a ragged last chunk, and a single chunk.
+    const ROWS: [[usize; 2]; 3] = [[2500, 7], [1100, 32], [37, 16]];
 
     #[test]
     fn exp_is_within_a_few_ulp_of_std() {
@@ -800,76 +1198,120 @@ mod tests {
     }
 
     /// The AVX-512, AVX2 and baseline builds of the kernels agree (only the summation
-    /// order differs). Other tests running meanwhile may pick up the cap: every version is
-    /// correct, which is the point.
+    /// order differs), for every activation and both layouts. Other tests running meanwhile
+    /// may pick up the cap: every version is correct, which is the point.
     #[test]
     fn every_instruction_set_gives_the_same_result() {
         let device = Device::flex();
-        let data = |shape: [usize; 4], lo, hi, seed| {
-            uniform(shape, lo, hi, seed, &device)
+        let data = |len: usize, lo, hi, seed| {
+            uniform([len], lo, hi, seed, &device)
                 .into_data()
                 .try_into_vec::<f32>()
                 .expect("f32")
         };
-        let dims @ [b, c, h, w] = [3, 4, 13, 37];
-        let (x, g) = (data(dims, -2.0, 3.0, 1), data(dims, -1.0, 1.0, 2));
-        let gamma = data([1, 1, 1, c], 0.5, 1.5, 3);
-        let beta = data([1, 1, 1, c], -0.5, 0.5, 4);
-        let run = |cap: u8| {
-            kernel::ISA_CAP.store(cap, Ordering::Relaxed);
-            let shape = [b, c, h * w];
-            let (out, stats) = kernel::train_forward(&x, shape, &gamma, &beta, 1e-3);
-            let grads = kernel::train_backward(&x, &g, shape, &gamma, &beta, &stats, 1e-3);
-            let mut inferred = x.clone();
-            let affine = kernel::Affine::from_stats(&stats.mean, &stats.var, &gamma, &beta, 1e-3);
-            kernel::affine_silu_in_place(&mut inferred, c, h * w, &affine);
-            [
-                out,
-                inferred,
-                grads.x,
-                grads.gamma,
-                grads.beta,
-                stats.mean,
-                stats.var,
-            ]
-        };
-        let baseline = run(2);
-        for cap in [1, 0] {
-            for (i, (a, b)) in run(cap).into_iter().zip(&baseline).enumerate() {
-                let len = a.len();
-                assert_close(
-                    &format!("cap {cap}, output {i}"),
-                    TensorData::new(a, [len]),
-                    TensorData::new(b.clone(), [len]),
-                    1e-5,
-                );
+        for dims in [[3, 4, 13 * 37], [1300, 12, 1]] {
+            let [b, c, plane] = dims;
+            let len = b * c * plane;
+            let (x, g) = (data(len, -2.0, 3.0, 1), data(len, -1.0, 1.0, 2));
+            for act in ACTS {
+                let p = kernel::NormParams {
+                    gamma: data(c, 0.5, 1.5, 3),
+                    beta: data(c, -0.5, 0.5, 4),
+                    epsilon: 1e-3,
+                    act,
+                };
+                let run = |cap: u8| {
+                    kernel::ISA_CAP.store(cap, Ordering::Relaxed);
+                    let (out, stats) = kernel::train_forward(&x, dims, &p);
+                    let grads = kernel::train_backward(&x, &g, dims, &p, &stats);
+                    let mut inferred = x.clone();
+                    let affine = kernel::Affine::from_stats(
+                        &stats.mean,
+                        &stats.var,
+                        &p.gamma,
+                        &p.beta,
+                        p.epsilon,
+                    );
+                    kernel::affine_act_in_place(&mut inferred, dims, &affine, act);
+                    [
+                        out,
+                        inferred,
+                        grads.x,
+                        grads.gamma,
+                        grads.beta,
+                        stats.mean,
+                        stats.var,
+                    ]
+                };
+                let baseline = run(2);
+                for cap in [1, 0] {
+                    for (i, (a, b)) in run(cap).into_iter().zip(&baseline).enumerate() {
+                        let len = a.len();
+                        assert_close(
+                            &format!("{act:?} {dims:?} cap {cap}, output {i}"),
+                            TensorData::new(a, [len]),
+                            TensorData::new(b.clone(), [len]),
+                            1e-5,
+                        );
+                    }
+                }
             }
         }
         kernel::ISA_CAP.store(0, Ordering::Relaxed);
     }
 
-    #[test]
-    fn inference_matches_composed() {
+    fn check_inference<const D: usize>(shapes: &[[usize; D]], act: Activation) {
         let device = Device::flex();
-        for (i, shape) in SHAPES.into_iter().enumerate() {
+        for (i, &shape) in shapes.iter().enumerate() {
             let seed = 10 * i as u64;
             let norm = norm(shape[1], seed, &device);
             let x = uniform(shape, -3.0, 4.0, seed + 5, &device);
-            let fused = try_batch_norm_silu_fused(&norm, x.clone()).expect("fused applies");
-            let composed = batch_norm_silu_composed(&norm, x.clone());
-            assert_close("inference", fused.into_data(), composed.into_data(), 1e-5);
+            let fused = try_batch_norm_act_fused(&norm, x.clone(), act).expect("fused applies");
+            let composed = batch_norm_act_composed(&norm, x.clone(), act);
+            let what = format!("inference {act:?} {shape:?}");
+            assert_close(&what, fused.into_data(), composed.into_data(), 1e-5);
             // The caller's handle is still alive here: the op must not write into it.
             let before = x.to_data();
-            let _ = batch_norm_silu_fused(&norm, x.clone());
+            let _ = batch_norm_act_fused(&norm, x.clone(), act);
             assert_eq!(x.into_data(), before);
         }
+    }
+
+    #[test]
+    fn inference_matches_composed() {
+        for act in ACTS {
+            check_inference(&SHAPES, act);
+            check_inference(&ROWS, act);
+        }
+    }
+
+    /// The `batch_norm_silu*` wrappers are the SiLU case of `batch_norm_act*`.
+    #[test]
+    fn silu_wrappers_match_the_general_op() {
+        let device = Device::flex();
+        let norm = norm(5, 1, &device);
+        let x = uniform([3, 5, 5, 7], -3.0, 4.0, 2, &device);
+        let general = batch_norm_act_fused(&norm, x.clone(), Activation::Silu).into_data();
+        assert_eq!(batch_norm_silu_fused(&norm, x.clone()).into_data(), general);
+        assert_eq!(
+            try_batch_norm_silu_fused(&norm, x.clone())
+                .expect("fused applies")
+                .into_data(),
+            general
+        );
+        assert_close(
+            "silu composed",
+            batch_norm_silu_composed(&norm, x.clone()).into_data(),
+            batch_norm_act_composed(&norm, x, Activation::Silu).into_data(),
+            0.0,
+        );
     }
 
     /// Forward values, running statistics and the gradients of the input, `γ` and `β` under
     /// autodiff on `device`, for a weighted-sum loss and a plain sum (whose output gradient
     /// is a broadcast, not a contiguous buffer).
-    fn check_training(device: &Device) {
-        for (i, shape) in SHAPES.into_iter().enumerate() {
+    fn check_training<const D: usize>(device: &Device, shapes: &[[usize; D]], act: Activation) {
+        for (i, &shape) in shapes.iter().enumerate() {
             for weighted in [true, false] {
                 let seed = 100 + 10 * i as u64;
                 let x = uniform(shape, -2.0, 5.0, seed + 5, device);
@@ -878,9 +1320,9 @@ mod tests {
                     let norm = norm(shape[1], seed, device);
                     let x = x.clone().require_grad();
                     let out = if fused {
-                        try_batch_norm_silu_fused(&norm, x.clone()).expect("fused applies")
+                        try_batch_norm_act_fused(&norm, x.clone(), act).expect("fused applies")
                     } else {
-                        batch_norm_silu_composed(&norm, x.clone())
+                        batch_norm_act_composed(&norm, x.clone(), act)
                     };
                     let loss = if weighted {
                         (out.clone() * w.clone()).sum()
@@ -899,10 +1341,14 @@ mod tests {
                     )
                 };
                 let (f, c) = (run(true), run(false));
-                let what = |s: &str| format!("{s} {shape:?} weighted={weighted}");
+                let what = |s: &str| format!("{s} {act:?} {shape:?} weighted={weighted}");
                 assert_close(&what("forward"), f.0, c.0, 1e-5);
-                assert_close(&what("grad input"), f.1, c.1, 1e-4);
-                assert_close(&what("grad gamma"), f.2, c.2, 1e-4);
+                // With the identity and a plain sum, dx and dγ = Σ x̂ are zero up to rounding on
+                // either path: nothing to compare.
+                if weighted || act != Activation::Identity {
+                    assert_close(&what("grad input"), f.1, c.1, 1e-4);
+                    assert_close(&what("grad gamma"), f.2, c.2, 1e-4);
+                }
                 assert_close(&what("grad beta"), f.3, c.3, 1e-4);
                 assert_close(&what("running mean"), f.4, c.4, 1e-5);
                 assert_close(&what("running var"), f.5, c.5, 1e-5);
@@ -912,36 +1358,104 @@ mod tests {
 
     #[test]
     fn training_matches_composed_under_autodiff() {
-        check_training(&Device::flex().autodiff());
+        let device = Device::flex().autodiff();
+        for act in ACTS {
+            check_training(&device, &SHAPES, act);
+            check_training(&device, &ROWS, act);
+        }
     }
 
     #[test]
     fn training_matches_composed_with_checkpointing() {
-        check_training(&Device::flex().autodiff().gradient_checkpointing());
+        let device = Device::flex().autodiff().gradient_checkpointing();
+        for act in [Activation::Silu, Activation::Relu] {
+            check_training(&device, &SHAPES, act);
+            check_training(&device, &ROWS[1..], act);
+        }
     }
 
     #[test]
     fn repeated_training_steps_keep_running_stats_equal() {
         let device = Device::flex().autodiff();
+        let value = |s: &RunningState<Tensor<1>>| s.value_sync().into_data();
+        let check = |what: &str, fused: &BatchNorm, composed: &BatchNorm| {
+            assert_close(
+                &format!("{what} running mean"),
+                value(&fused.running_mean),
+                value(&composed.running_mean),
+                1e-5,
+            );
+            assert_close(
+                &format!("{what} running var"),
+                value(&fused.running_var),
+                value(&composed.running_var),
+                1e-5,
+            );
+        };
         let (fused, composed) = (norm(6, 7, &device), norm(6, 7, &device));
         for step in 0..3 {
             let x = uniform([2, 6, 9, 11], -1.0, 3.0, 50 + step, &device);
             let _ = batch_norm_silu_fused(&fused, x.clone());
             let _ = batch_norm_silu_composed(&composed, x);
         }
-        let value = |s: &RunningState<Tensor<1>>| s.value_sync().into_data();
-        assert_close(
-            "running mean",
-            value(&fused.running_mean),
-            value(&composed.running_mean),
-            1e-5,
-        );
-        assert_close(
-            "running var",
-            value(&fused.running_var),
-            value(&composed.running_var),
-            1e-5,
-        );
+        check("planes", &fused, &composed);
+        let (fused, composed) = (norm(6, 8, &device), norm(6, 8, &device));
+        for step in 0..3 {
+            // A large mean against the spread: the chunked variance must not cancel.
+            let x = uniform([3000, 6], 40.0, 44.0, 60 + step, &device);
+            let _ = batch_norm_act_fused(&fused, x.clone(), Activation::Relu);
+            let _ = batch_norm_act_composed(&composed, x, Activation::Relu);
+        }
+        check("rows", &fused, &composed);
+    }
+
+    /// Where the pre-activation is exactly 0 (`γ = β = 0` on one channel) the ReLU output and
+    /// its gradient are 0, on both paths; the other channels are unaffected.
+    #[test]
+    fn relu_gradient_at_zero_is_zero() {
+        let device = Device::flex().autodiff();
+        let zero_first = |t: Tensor<1>| {
+            let c = t.dims()[0];
+            let keep = Tensor::<1>::from_data(
+                TensorData::new((0..c).map(|i| f32::from(i > 0)).collect(), [c]),
+                &t.device(),
+            );
+            Param::from_tensor((t * keep).detach())
+        };
+        for shape in [[2, 4, 6, 5], [3, 4, 1, 1]] {
+            let x = uniform(shape, -1.0, 1.0, 70, &device);
+            let w = uniform(shape, -1.0, 1.0, 71, &device);
+            let run = |fused: bool| {
+                let mut norm = norm(4, 72, &device);
+                norm.gamma = zero_first(norm.gamma.val());
+                norm.beta = zero_first(norm.beta.val());
+                let x = x.clone().require_grad();
+                let out = if fused {
+                    batch_norm_act_fused(&norm, x.clone(), Activation::Relu)
+                } else {
+                    batch_norm_act_composed(&norm, x.clone(), Activation::Relu)
+                };
+                let grads = (out.clone() * w.clone()).sum().backward();
+                let first = |t: Tensor<4>| t.slice([0..shape[0], 0..1]).into_data();
+                let grad_x = x.grad(&grads).expect("input gradient");
+                let grad_beta = norm.beta.val().grad(&grads).expect("beta gradient");
+                (
+                    first(out),
+                    grad_x.clone().into_data(),
+                    grad_beta.clone().narrow(0, 0, 1).into_data(),
+                    grad_beta.into_data(),
+                )
+            };
+            let (f, c) = (run(true), run(false));
+            for (what, t) in [("output", &f.0), ("dβ", &f.2)] {
+                let values = t.try_to_vec::<f32>().expect("f32");
+                assert!(values.iter().all(|&v| v == 0.0), "{what}: {values:?}");
+            }
+            assert_eq!(f.0, c.0);
+            assert_eq!(f.2, c.2);
+            assert_close("grad input", f.1, c.1, 1e-4);
+            assert_close("grad beta", f.3, c.3, 1e-4);
+        }
     }
 
     /// A frozen batch norm on the autodiff device uses the running statistics and must pass
@@ -952,14 +1466,16 @@ mod tests {
         let mut frozen = norm(4, 3, &device);
         frozen.training = Param::from_bool(false);
         let x = uniform([2, 4, 3, 5], -1.0, 1.0, 4, &device);
-        assert!(try_batch_norm_silu_fused(&frozen, x.clone()).is_err());
-        let composed = batch_norm_silu_composed(&frozen, x.clone());
-        assert_close(
-            "frozen",
-            batch_norm_silu(&frozen, x).into_data(),
-            composed.into_data(),
-            0.0,
-        );
+        for act in ACTS {
+            assert!(try_batch_norm_act_fused(&frozen, x.clone(), act).is_err());
+            let composed = batch_norm_act_composed(&frozen, x.clone(), act);
+            assert_close(
+                "frozen",
+                batch_norm_act(&frozen, x.clone(), act).into_data(),
+                composed.into_data(),
+                0.0,
+            );
+        }
     }
 
     /// `f64` tensors (here on Flex) are not for the fused op; the dispatcher composes.

@@ -10,7 +10,8 @@
 //! `mask: [B, P, N]` (1 = real point, 0 = padding). The `data` crate's pillar binning produces
 //! exactly these padded per-cell arrays; this crate never sees raw point clouds.
 //!
-//! Depends only on `burn`.
+//! Depends on `burn` and, for the fused batch norm + ReLU of the PFN layers,
+//! `stalefusion-kernels`.
 
 mod encoder;
 mod error;

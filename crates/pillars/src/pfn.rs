@@ -2,6 +2,7 @@
 
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, Relu};
 use burn::prelude::*;
+use stalefusion_kernels::norm_act::{Activation, batch_norm_act};
 
 /// Value written into padded points before the max over a pillar, so they can never win
 /// against a real point (a PFN output is finite and far above it).
@@ -45,10 +46,16 @@ impl PfnLayerConfig {
 /// `[B, P, N, D_out]`. Padded points are zeroed *before* the linear map, so the batch-norm
 /// statistics never depend on what the padding holds (they do see the zeros; PointPillars does
 /// the same).
+///
+/// The batch norm and the ReLU run as one fused op on Flex
+/// ([`stalefusion_kernels::norm_act`]), on the linear map's `[B·P·N, D_out]` output as it is:
+/// the channel is its contiguous axis, which the op's rows layout reads without a transpose.
 #[derive(Module, Debug)]
 pub struct PfnLayer {
     linear: Linear,
     norm: BatchNorm,
+    /// Always ReLU, applied with `norm` by the fused op; kept as a field so the module's
+    /// record (and so saved models) is unchanged.
     activation: Relu,
 }
 
@@ -58,7 +65,7 @@ impl PfnLayer {
         let [b, p, n, d] = points.dims();
         let x = points * mask.unsqueeze_dim::<4>(3);
         let x = self.linear.forward(x.reshape([b * p * n, d]));
-        let x = self.activation.forward(self.norm.forward(x));
+        let x = batch_norm_act(&self.norm, x, Activation::Relu);
         let [_, c] = x.dims();
         x.reshape([b, p, n, c])
     }
@@ -79,4 +86,113 @@ pub fn masked_max(x: Tensor<4>, mask: Tensor<3>) -> Tensor<3> {
     pooled
         .mask_fill(empty.expand([b, p, 1, c]), 0.0)
         .reshape([b, p, c])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::uniform;
+
+    const SHAPE: [usize; 4] = [2, 6, 9, 5];
+    const OUT: usize = 12;
+
+    /// `max |a − b| ≤ tol · max(1, max |b|)`.
+    fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
+        assert_eq!(a.shape(), b.shape(), "{what}: shapes");
+        let a = a.try_to_vec::<f32>().expect("f32");
+        let b = b.try_to_vec::<f32>().expect("f32");
+        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= tol * scale, "{what}: max difference {worst}");
+    }
+
+    /// The layer as it was before the fused op: Burn's batch norm, then its ReLU.
+    fn composed(
+        layer: &PfnLayer,
+        norm: &BatchNorm,
+        points: Tensor<4>,
+        mask: Tensor<3>,
+    ) -> Tensor<4> {
+        let [b, p, n, d] = points.dims();
+        let x = points * mask.unsqueeze_dim::<4>(3);
+        let x = layer.linear.forward(x.reshape([b * p * n, d]));
+        let x = layer.activation.forward(norm.forward(x));
+        let [_, c] = x.dims();
+        x.reshape([b, p, n, c])
+    }
+
+    /// Training forward (output, gradients, running statistics), then inference with the
+    /// updated statistics, against the composed ops.
+    #[test]
+    fn fused_norm_relu_matches_the_composed_layer() {
+        let device = Device::flex().autodiff();
+        let cfg = PfnLayerConfig::new(SHAPE[3], OUT);
+        let layer = cfg.init(&device);
+        // A fresh batch norm is in the same state as the layer's (γ = 1, β = 0, default
+        // running statistics), with its own running state.
+        let norm = cfg.init(&device).norm;
+        let [b, p, n, _] = SHAPE;
+        let points = uniform(SHAPE, -1.0, 2.0, 1, &device);
+        let mask = uniform([b, p, n], 0.0, 1.0, 2, &device)
+            .greater_elem(0.3)
+            .float();
+        let w = uniform([b, p, n, OUT], -1.0, 1.0, 3, &device);
+
+        // The layer's `[B·P·N, D_out]` batch norm input takes the fused op (rows layout).
+        let probe = uniform([b * p * n, OUT], -1.0, 1.0, 9, &device).require_grad();
+        assert!(
+            stalefusion_kernels::norm_act::try_batch_norm_act_fused(
+                &cfg.init(&device).norm,
+                probe,
+                Activation::Relu
+            )
+            .is_ok()
+        );
+
+        let fused = layer.forward(points.clone(), mask.clone());
+        let reference = composed(&layer, &norm, points.clone(), mask.clone());
+        assert_close("train forward", fused.to_data(), reference.to_data(), 1e-5);
+        let fused_grads = (fused * w.clone()).sum().backward();
+        let reference_grads = (reference * w).sum().backward();
+        let weight = layer.linear.weight.val();
+        let weight_grad = |g| weight.grad(g).expect("a weight gradient").into_data();
+        assert_close(
+            "weight",
+            weight_grad(&fused_grads),
+            weight_grad(&reference_grads),
+            1e-4,
+        );
+        for (what, f, r) in [
+            ("gamma", &layer.norm.gamma, &norm.gamma),
+            ("beta", &layer.norm.beta, &norm.beta),
+        ] {
+            assert_close(
+                what,
+                f.val().grad(&fused_grads).unwrap().into_data(),
+                r.val().grad(&reference_grads).unwrap().into_data(),
+                1e-4,
+            );
+        }
+        let stats = |n: &BatchNorm| {
+            [
+                n.running_mean.value_sync().into_data(),
+                n.running_var.value_sync().into_data(),
+            ]
+        };
+        for (f, r) in stats(&layer.norm).into_iter().zip(stats(&norm)) {
+            assert_close("running statistics", f, r, 1e-5);
+        }
+
+        let (layer, norm) = (layer.valid(), norm.valid());
+        let inner = Device::flex();
+        let points = uniform(SHAPE, -1.0, 2.0, 4, &inner);
+        let mask = Tensor::from_data(mask.to_data(), &inner);
+        let fused = layer.forward(points.clone(), mask.clone());
+        let reference = composed(&layer, &norm, points, mask);
+        assert_close("inference", fused.into_data(), reference.into_data(), 1e-5);
+    }
 }
