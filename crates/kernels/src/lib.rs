@@ -2,4 +2,5 @@
 //! under autodiff) where its inputs are `f32` tensors on Flex, and falls back to the composed
 //! Burn ops on every other backend, so results agree everywhere to float tolerance.
 
+pub mod conv;
 pub mod norm_act;

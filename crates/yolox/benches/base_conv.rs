@@ -9,7 +9,10 @@
 //!   its backward alone, included in the others);
 //! - `backbone_*`: the `small` preset's backbone (YOLOX-Nano) at its image size, batch 4,
 //!   inference and forward + backward; `skip` drops batch norm and SiLU entirely (the
-//!   convolutions alone, wrong values) to show what the rest costs.
+//!   convolutions alone, wrong values) to show what the rest costs;
+//! - `backbone_fwd_bwd_conv/*`: the same forward + backward with the convolutions' composed
+//!   Burn backward (`composed`) or the fused node of `stalefusion_kernels::conv` (`fused`,
+//!   the default), batch norm + SiLU fused in both.
 //!
 //! `cargo bench -p stalefusion-yolox --bench base_conv`
 
@@ -23,6 +26,7 @@ use burn::nn::{BatchNorm, BatchNormConfig};
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use criterion::{BatchSize, BenchmarkId, Criterion, criterion_group, criterion_main};
+use stalefusion_kernels::conv::{ConvPath, set_conv_path};
 use stalefusion_yolox::YoloxPreset;
 use stalefusion_yolox::fused::{
     NormActPath, batch_norm_silu_composed, batch_norm_silu_fused, set_norm_act_path,
@@ -203,11 +207,35 @@ fn backbone(c: &mut Criterion) {
     group.finish();
 }
 
+fn backbone_conv(c: &mut Criterion) {
+    let mut group = new_group(c, "backbone_fwd_bwd_conv");
+    group.measurement_time(Duration::from_secs(20));
+    let device = Device::flex().autodiff();
+    let model = YoloxPreset::Nano.config().init(&device);
+    let image = Tensor::<4>::random(IMAGE, Distribution::Uniform(0.0, 1.0), &device);
+    set_norm_act_path(NormActPath::Fused);
+    for (name, path) in [("composed", ConvPath::Composed), ("fused", ConvPath::Fused)] {
+        group.bench_function(BenchmarkId::new(name, "nano"), |b| {
+            set_conv_path(path);
+            b.iter(|| {
+                let out = model.forward(image.clone());
+                let loss = out.s8.powi_scalar(2).mean()
+                    + out.s16.powi_scalar(2).mean()
+                    + out.s32.powi_scalar(2).mean();
+                black_box(loss.backward())
+            })
+        });
+    }
+    set_conv_path(ConvPath::Fused);
+    group.finish();
+}
+
 criterion_group!(
     benches,
     bn_silu_infer,
     base_conv_infer,
     bn_silu_train,
-    backbone
+    backbone,
+    backbone_conv
 );
 criterion_main!(benches);

@@ -68,8 +68,11 @@ impl BaseConv {
     /// The batch norm and the SiLU run as one fused op on Flex ([`crate::fused`]; same values,
     /// gradients and running-statistic updates as `activation.forward(norm.forward(·))`, which
     /// runs on every other backend). `activation` is always [`SiLU`], which has no state.
+    /// Under autodiff on Flex the convolution is one node with a hand-written backward
+    /// ([`stalefusion_kernels::conv`]; same values and gradients as `conv.forward(·)`).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        crate::fused::batch_norm_silu(&self.norm, self.conv.forward(x))
+        let y = stalefusion_kernels::conv::conv2d(&self.conv, x);
+        crate::fused::batch_norm_silu(&self.norm, y)
     }
 }
 

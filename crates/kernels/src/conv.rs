@@ -1,0 +1,1090 @@
+//! 2-D convolution with a hand-written backward on Flex.
+//!
+//! Under autodiff, Flex runs Burn's generic convolution backward: the weight gradient is a
+//! convolution of the batch-swapped input with the output gradient as its "kernel" (one per
+//! group, with a slice and a slice-assign each, for grouped convolutions), and the input
+//! gradient a transposed convolution (one tiny GEMM per batch and group for a depthwise one).
+//! Both are slow for the depthwise and 1x1 convolutions of YOLOX-Nano. [`conv2d`] registers
+//! ONE graph node instead, whose forward is Flex's own `conv2d` (so its values are those of
+//! the composed path, bit for bit) and whose backward computes
+//!
+//! - **depthwise** (`groups == C_in == C_out`): the weight and input gradients directly, one
+//!   `(batch, channel)` plane per rayon task; an input row is split into its `stride` phases
+//!   (`x[s·j + r]`) once, so every tap is a contiguous multiply-add over an output row that
+//!   vectorizes, for any stride, padding, dilation and kernel size;
+//! - **dense** (`groups == 1`): the weight gradient as `g[C_out, n] × colsᵀ[n, C_in·k_h·k_w]`
+//!   summed over tiles of output rows, `cols` the im2col of the tile (a view of the input for
+//!   a 1x1, stride-1, unpadded convolution), on Flex's matmul; the input gradient of such a
+//!   1x1 convolution is Flex's forward 1x1 convolution of `g` with `Wᵀ` (about twice as fast
+//!   as its transposed convolution), of the others Burn's (Flex's transposed convolution,
+//!   already faster than the forward there);
+//! - other group counts: Burn's backward;
+//! - the bias gradient (if any): a per-channel sum.
+//!
+//! Partial sums are added in a fixed order, so the gradients do not depend on the thread
+//! schedule.
+//!
+//! The loops are compiled for AVX-512F, AVX2 and the baseline, and the best one the CPU has
+//! runs. The fused node is used where the input, weight and bias are `f32` Flex tensors and
+//! at least one is on an autodiff device; everywhere else (other backends and dtypes, plain
+//! inference) [`conv2d`] runs [`Conv2d::forward`] unchanged.
+//!
+//! The path can be forced for benchmarking with [`set_conv_path`] or the environment variable
+//! `STALEFUSION_CONV` (`fused` or `composed`), read once.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::{
+    BalancedCheckpointing, CheckpointStrategy, NoCheckpointing,
+};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::ops::{FloatTensorOps, ModuleOps};
+use burn::backend::{
+    Autodiff, DispatchAutodiffContext, DispatchKindConversion, DispatchTensor, Flex,
+    GradientCheckpointingStrategy, TensorMetadata,
+};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::prelude::*;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{DType, Shape};
+use rayon::prelude::*;
+
+/// Which implementation [`conv2d`] (and so every YOLOX `BaseConv`) uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvPath {
+    /// The fused Flex node where it applies, [`Conv2d::forward`] elsewhere (the default).
+    Fused,
+    /// Always [`Conv2d::forward`]: the reference, and the "before" of benchmarks.
+    Composed,
+}
+
+/// 0: not read yet; otherwise a [`ConvPath::code`].
+static PATH: AtomicU8 = AtomicU8::new(0);
+
+impl ConvPath {
+    fn code(self) -> u8 {
+        match self {
+            ConvPath::Fused => 1,
+            ConvPath::Composed => 2,
+        }
+    }
+
+    fn from_env() -> Self {
+        match std::env::var("STALEFUSION_CONV") {
+            Err(_) => ConvPath::Fused,
+            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
+                "" | "fused" => ConvPath::Fused,
+                "composed" => ConvPath::Composed,
+                other => {
+                    // A benchmarking switch: say so rather than fail a run over a typo.
+                    eprintln!("STALEFUSION_CONV={other:?} is not fused or composed; using fused");
+                    ConvPath::Fused
+                }
+            },
+        }
+    }
+}
+
+/// The path in use: the last [`set_conv_path`], else `STALEFUSION_CONV` (`fused` or
+/// `composed`; read on first use), else [`ConvPath::Fused`].
+pub fn conv_path() -> ConvPath {
+    match PATH.load(Ordering::Relaxed) {
+        1 => ConvPath::Fused,
+        2 => ConvPath::Composed,
+        _ => {
+            let path = ConvPath::from_env();
+            // A concurrent `set_conv_path` wins over the environment.
+            let _ = PATH.compare_exchange(0, path.code(), Ordering::Relaxed, Ordering::Relaxed);
+            conv_path()
+        }
+    }
+}
+
+/// Forces the path of every [`conv2d`] in the process (a benchmarking switch).
+pub fn set_conv_path(path: ConvPath) {
+    PATH.store(path.code(), Ordering::Relaxed);
+}
+
+/// `conv.forward(x)`, with the same values and gradients, by the fused node where it applies
+/// and [`Conv2d::forward`] elsewhere; see the [module docs](self).
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    match conv_path() {
+        ConvPath::Fused => try_conv2d_fused(conv, x).unwrap_or_else(|x| conv2d_composed(conv, *x)),
+        ConvPath::Composed => conv2d_composed(conv, x),
+    }
+}
+
+/// The composed reference: Burn's [`Conv2d::forward`].
+pub fn conv2d_composed(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    conv.forward(x)
+}
+
+/// The fused node.
+///
+/// # Panics
+/// If it does not apply (see [`try_conv2d_fused`]).
+pub fn conv2d_fused(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    try_conv2d_fused(conv, x).unwrap_or_else(|_| {
+        panic!("conv2d_fused: needs f32 tensors on Flex, at least one on an autodiff device")
+    })
+}
+
+/// The fused node, or the input back (boxed: it is large) when it does not apply: a tensor
+/// not on Flex or not `f32`, an empty input, shapes that do not fit the module (left to
+/// [`Conv2d::forward`] to report), autodiff contexts that disagree, or no autodiff at all.
+pub fn try_conv2d_fused(conv: &Conv2d, x: Tensor<4>) -> Result<Tensor<4>, Box<Tensor<4>>> {
+    let weight = conv.weight.val();
+    let bias = conv.bias.as_ref().map(|b| b.val());
+    let [_, c_in, h, w] = x.dims();
+    let [c_out, c_in_per_group, _, _] = weight.dims();
+    let groups = conv.groups;
+    let supported = x.dims().iter().all(|&n| n > 0)
+        && groups > 0
+        && c_in_per_group * groups == c_in
+        && c_out % groups == 0
+        && weight.dims()[2..] == conv.kernel_size
+        && x.dtype() == DType::F32
+        && weight.dtype() == DType::F32
+        && bias
+            .as_ref()
+            .is_none_or(|b| b.dtype() == DType::F32 && b.dims() == [c_out]);
+    if !supported {
+        return Err(Box::new(x));
+    }
+    let padding = [(0, h), (1, w)]
+        .map(|(i, size)| padding_pair(&conv.padding, i, size, conv.kernel_size[i], conv.stride[i]));
+    let options = ConvOptions::new_with_padding(conv.stride, padding, conv.dilation, groups);
+    // An empty output (a kernel wider than the padded input) is left to Burn to handle.
+    let has_output = (0..2).all(|i| {
+        let (begin, end) = options.padding[i];
+        let span = conv.dilation[i] * (conv.kernel_size[i].max(1) - 1) + 1;
+        conv.stride[i] > 0 && [h, w][i] + begin + end >= span
+    });
+    if !has_output {
+        return Err(Box::new(x));
+    }
+    let mut strategy = None;
+    let contexts = [autodiff_context(&x), autodiff_context(&weight)];
+    for context in contexts
+        .into_iter()
+        .chain(bias.as_ref().map(autodiff_context))
+    {
+        if let DispatchAutodiffContext::Enabled(s) = context {
+            if strategy.is_some_and(|prev| prev != s) {
+                return Err(Box::new(x));
+            }
+            strategy = Some(s);
+        }
+    }
+    let out = match strategy {
+        // Inference: `Conv2d::forward` is already Flex's conv2d.
+        None => None,
+        Some(GradientCheckpointingStrategy::Disabled) => {
+            fused_autodiff::<NoCheckpointing>(&x, &weight, bias.as_ref(), options)
+        }
+        Some(GradientCheckpointingStrategy::Balanced) => {
+            fused_autodiff::<BalancedCheckpointing>(&x, &weight, bias.as_ref(), options)
+        }
+    };
+    out.ok_or_else(|| Box::new(x))
+}
+
+/// `(begin, end)` padding of axis `i` (0: height, 1: width) of an input of `size` pixels, as
+/// `Conv2d::forward` computes it (its helper is private to burn-nn): `Same` pads to
+/// `⌈size/stride⌉` outputs, the odd pixel at the end.
+fn padding_pair(
+    padding: &PaddingConfig2d,
+    i: usize,
+    size: usize,
+    kernel: usize,
+    stride: usize,
+) -> (usize, usize) {
+    match padding {
+        PaddingConfig2d::Valid => (0, 0),
+        PaddingConfig2d::Explicit(top, left, bottom, right) => {
+            [(*top, *bottom), (*left, *right)][i]
+        }
+        PaddingConfig2d::Same => {
+            let out = size.div_ceil(stride);
+            let total = (out.saturating_sub(1) * stride + kernel).saturating_sub(size);
+            (total / 2, total - total / 2)
+        }
+    }
+}
+
+fn autodiff_context<const D: usize>(tensor: &Tensor<D>) -> DispatchAutodiffContext {
+    tensor.clone().into_dispatch().autodiff
+}
+
+fn as_flex<const D: usize>(tensor: &Tensor<D>) -> Option<FlexTensor> {
+    tensor.clone().try_into_primitive::<Flex>().ok()
+}
+
+type AdTensor<C> = burn::backend::tensor::FloatTensor<Autodiff<Flex, C>>;
+
+/// The autodiff primitive of a tensor; a plain Flex tensor becomes an untracked constant.
+fn as_autodiff<const D: usize, C>(tensor: &Tensor<D>) -> Option<AdTensor<C>>
+where
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    tensor
+        .clone()
+        .try_into_primitive::<Autodiff<Flex, C>>()
+        .ok()
+        .or_else(|| as_flex(tensor).map(AdTensor::<C>::new))
+}
+
+fn fused_autodiff<C>(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: Option<&Tensor<1>>,
+    options: ConvOptions<2>,
+) -> Option<Tensor<4>>
+where
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let (x, x_node) = as_autodiff::<4, C>(x)?.into_parts();
+    let (weight, weight_node) = as_autodiff::<4, C>(weight)?.into_parts();
+    let out =
+        |bias: Option<FlexTensor>| Flex::conv2d(x.clone(), weight.clone(), bias, options.clone());
+    let saved = || Saved {
+        x: x.clone(),
+        weight: weight.clone(),
+        options: options.clone(),
+    };
+    let out = match bias {
+        None => match ConvBackward
+            .prepare::<C>([x_node, weight_node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish(saved(), out(None)),
+            OpsKind::UnTracked(prep) => prep.finish(out(None)),
+        },
+        Some(bias) => {
+            let (bias, bias_node) = as_autodiff::<1, C>(bias)?.into_parts();
+            match ConvBackward
+                .prepare::<C>([x_node, weight_node, bias_node])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(prep) => prep.finish(saved(), out(Some(bias))),
+                OpsKind::UnTracked(prep) => prep.finish(out(Some(bias))),
+            }
+        }
+    };
+    Some(Tensor::from_primitive::<Autodiff<Flex, C>>(out))
+}
+
+/// The graph node of the fused convolution (two parents without a bias, three with one).
+#[derive(Debug)]
+struct ConvBackward;
+
+/// What the backward needs: the input and the weight (O(1) clones of their Flex buffers).
+#[derive(Clone, Debug)]
+struct Saved {
+    x: FlexTensor,
+    weight: FlexTensor,
+    options: ConvOptions<2>,
+}
+
+impl Backward<Flex, 2> for ConvBackward {
+    type State = Saved;
+
+    fn backward(self, ops: Ops<Saved, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [x_node, weight_node] = ops.parents;
+        let grad_out = grads.consume::<Flex>(&ops.node);
+        let ids = [x_node, weight_node, None].map(|n| n.map(|n| n.id));
+        register_grads(ops.state, grad_out, ids, grads);
+    }
+}
+
+impl Backward<Flex, 3> for ConvBackward {
+    type State = Saved;
+
+    fn backward(self, ops: Ops<Saved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [x_node, weight_node, bias_node] = ops.parents;
+        let grad_out = grads.consume::<Flex>(&ops.node);
+        let ids = [x_node, weight_node, bias_node].map(|n| n.map(|n| n.id));
+        register_grads(ops.state, grad_out, ids, grads);
+    }
+}
+
+/// Computes and registers the gradients of the parents that need one (`[x, weight, bias]`).
+fn register_grads(
+    s: Saved,
+    grad_out: FlexTensor,
+    [x_id, weight_id, bias_id]: [Option<NodeId>; 3],
+    grads: &mut Gradients,
+) {
+    let grad_out = grad_out.to_contiguous();
+    let x_shape: [usize; 4] = TensorMetadata::shape(&s.x).dims();
+    let w_shape: [usize; 4] = TensorMetadata::shape(&s.weight).dims();
+    let g_shape: [usize; 4] = TensorMetadata::shape(&grad_out).dims();
+    let geo = Geometry::new(x_shape, w_shape, g_shape, &s.options);
+    let depthwise = s.options.groups == x_shape[1] && w_shape[0] == x_shape[1] && w_shape[1] == 1;
+    let pointwise = s.options.groups == 1 && geo.is_pointwise();
+    if let Some(id) = bias_id {
+        let gb = kernel::bias_grad(slice(&grad_out), &geo);
+        grads.register::<Flex>(id, FlexTensor::from_data(TensorData::new(gb, [geo.c_out])));
+    }
+    if let Some(id) = x_id {
+        let gx = if depthwise {
+            let weight = s.weight.to_contiguous();
+            let gx = kernel::depthwise_input_grad(slice(&grad_out), slice(&weight), &geo);
+            FlexTensor::from_data(TensorData::new(gx, x_shape))
+        } else if pointwise {
+            // `∂L/∂x = Wᵀ·g` per pixel: the forward 1x1 convolution of `g` with the transposed
+            // weight (Flex's GEMM fast path, ~2x its transposed convolution).
+            let weight_t = s.weight.transpose(0, 1).to_contiguous();
+            let options = ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
+            Flex::conv2d(grad_out.clone(), weight_t, None, options)
+        } else {
+            Flex::conv2d_x_backward(
+                s.x.clone(),
+                s.weight.clone(),
+                grad_out.clone(),
+                s.options.clone(),
+            )
+        };
+        grads.register::<Flex>(id, gx);
+    }
+    if let Some(id) = weight_id {
+        let gw = if depthwise {
+            let x = s.x.to_contiguous();
+            let gw = kernel::depthwise_weight_grad(slice(&x), slice(&grad_out), &geo);
+            FlexTensor::from_data(TensorData::new(gw, w_shape))
+        } else if s.options.groups == 1 {
+            let gw = dense_weight_grad(&s.x.to_contiguous(), &grad_out, &geo);
+            FlexTensor::from_data(TensorData::new(gw, w_shape))
+        } else {
+            Flex::conv2d_weight_backward(s.x, s.weight, grad_out, s.options)
+        };
+        grads.register::<Flex>(id, gw);
+    }
+}
+
+fn slice(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>()
+        .expect("conv2d: a contiguous f32 tensor")
+}
+
+/// One spatial axis of a convolution: `input = stride·output + kernel_index·dilation − pad`.
+#[derive(Clone, Copy, Debug)]
+struct Axis {
+    input: usize,
+    output: usize,
+    kernel: usize,
+    stride: usize,
+    dilation: usize,
+    pad: usize,
+}
+
+/// Where kernel tap `k` of an [`Axis`] reads: for outputs `o ∈ lo..hi` (the valid ones), input
+/// `stride·o + offset`, which is element `o − lo + src` of a buffer holding the input's
+/// `stride` phases (`x[stride·j + r]`) one after the other.
+#[derive(Clone, Copy, Debug)]
+struct Tap {
+    lo: usize,
+    hi: usize,
+    src: usize,
+    /// The input index read at `o = lo` (meaningless when `lo == hi`).
+    first: usize,
+}
+
+impl Tap {
+    fn len(&self) -> usize {
+        self.hi - self.lo
+    }
+}
+
+impl Axis {
+    /// `input − stride·output` for tap `k`: `k·dilation − pad`.
+    fn offset(&self, k: usize) -> isize {
+        (k * self.dilation) as isize - self.pad as isize
+    }
+
+    /// Elements of phase `r`: `⌈(input − r)/stride⌉`.
+    fn phase_len(&self, r: usize) -> usize {
+        self.input.saturating_sub(r).div_ceil(self.stride)
+    }
+
+    fn tap(&self, k: usize) -> Tap {
+        let (d, s) = (self.offset(k), self.stride as isize);
+        // `stride·o + d = stride·(o + shift) + phase`.
+        let (shift, phase) = (d.div_euclid(s), d.rem_euclid(s) as usize);
+        let lo = (-shift).max(0);
+        let hi = (self.phase_len(phase) as isize - shift)
+            .min(self.output as isize)
+            .max(lo);
+        let phase_start: usize = (0..phase).map(|r| self.phase_len(r)).sum();
+        Tap {
+            lo: lo as usize,
+            hi: hi as usize,
+            src: (phase_start as isize + lo + shift).max(0) as usize,
+            first: (s * lo + d).max(0) as usize,
+        }
+    }
+
+    /// The output index that tap `k` maps onto input `i`, if any.
+    fn output_of(&self, i: usize, k: usize) -> Option<usize> {
+        let t = i as isize - self.offset(k);
+        let s = self.stride as isize;
+        (t >= 0 && t % s == 0 && ((t / s) as usize) < self.output).then_some((t / s) as usize)
+    }
+}
+
+/// The shapes of a convolution's backward.
+#[derive(Clone, Debug)]
+struct Geometry {
+    batch: usize,
+    c_in: usize,
+    c_out: usize,
+    h: Axis,
+    w: Axis,
+    /// The taps of the width axis, by kernel column.
+    taps_w: Vec<Tap>,
+}
+
+impl Geometry {
+    fn new(x: [usize; 4], weight: [usize; 4], grad: [usize; 4], options: &ConvOptions<2>) -> Self {
+        let axis = |i: usize| Axis {
+            input: x[2 + i],
+            output: grad[2 + i],
+            kernel: weight[2 + i],
+            stride: options.stride[i],
+            dilation: options.dilation[i],
+            // Only the leading pad moves indices; the trailing one only sizes the output.
+            pad: options.padding_begin()[i],
+        };
+        let (h, w) = (axis(0), axis(1));
+        Self {
+            batch: x[0],
+            c_in: x[1],
+            c_out: weight[0],
+            taps_w: (0..w.kernel).map(|k| w.tap(k)).collect(),
+            h,
+            w,
+        }
+    }
+
+    fn in_plane(&self) -> usize {
+        self.h.input * self.w.input
+    }
+
+    fn out_plane(&self) -> usize {
+        self.h.output * self.w.output
+    }
+
+    fn taps(&self) -> usize {
+        self.h.kernel * self.w.kernel
+    }
+
+    /// A 1x1, stride-1, unpadded convolution: a matrix product per pixel.
+    fn is_pointwise(&self) -> bool {
+        [&self.h, &self.w]
+            .iter()
+            .all(|a| a.kernel == 1 && a.stride == 1 && a.pad == 0 && a.input == a.output)
+    }
+}
+
+/// Work per GEMM below which Flex runs it on one thread (its `PARALLEL_THRESHOLD`, 192³):
+/// the tiles are sized under it, and run in parallel here, rather than nesting parallelism.
+const GEMM_SERIAL_WORK: usize = 192 * 192 * 192 - 1;
+/// At most this many floats of im2col per tile (1 MiB: cache-sized, bounded memory).
+const TILE_FLOATS: usize = 1 << 18;
+
+/// `∂L/∂W` of a dense (`groups == 1`) convolution as `Σ_tiles g[C_out, n] × cols[n, K]` over
+/// tiles of output rows of one image, `K = C_in·k_h·k_w` and `cols` the tile's im2col.
+fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> Vec<f32> {
+    let (h, w) = (&geo.h, &geo.w);
+    let k = geo.c_in * geo.taps();
+    let wo = w.output;
+    // A 1x1, stride-1, unpadded convolution's im2col is the input itself.
+    let pointwise = geo.is_pointwise();
+    let by_work = GEMM_SERIAL_WORK / (geo.c_out * k).max(1);
+    let by_memory = if pointwise {
+        usize::MAX
+    } else {
+        TILE_FLOATS / k
+    };
+    let rows = (by_work.min(by_memory) / wo).clamp(1, h.output);
+    let tiles: Vec<(usize, usize)> = (0..geo.batch)
+        .flat_map(|b| (0..h.output).step_by(rows).map(move |oh| (b, oh)))
+        .collect();
+    let x_data = slice(x);
+    let parts: Vec<FlexTensor> = tiles
+        .into_par_iter()
+        .map(|(b, oh0)| {
+            let rows = rows.min(h.output - oh0);
+            let n = rows * wo;
+            // `g[b, :, oh0.., :]` as a `[C_out, n]` view.
+            let g = grad_out.clone().with_layout(Layout::new(
+                Shape::new([geo.c_out, n]),
+                vec![geo.out_plane() as isize, 1],
+                grad_out.layout().start_offset() + b * geo.c_out * geo.out_plane() + oh0 * wo,
+            ));
+            // `cols` as `[K, n]`, read transposed.
+            let cols = if pointwise {
+                x.clone().with_layout(Layout::new(
+                    Shape::new([geo.c_in, n]),
+                    vec![geo.in_plane() as isize, 1],
+                    x.layout().start_offset() + b * geo.c_in * geo.in_plane() + oh0 * wo,
+                ))
+            } else {
+                let image = &x_data[b * geo.c_in * geo.in_plane()..][..geo.c_in * geo.in_plane()];
+                let cols = kernel::im2col(image, geo, oh0, rows);
+                FlexTensor::from_data(TensorData::new(cols, [k, n]))
+            };
+            Flex::float_matmul(g, cols.transpose(0, 1))
+        })
+        .collect();
+    // Summed in tile order, so that the gradient does not depend on the thread schedule.
+    let mut sum = vec![0.0f32; geo.c_out * k];
+    for part in &parts {
+        sum.iter_mut().zip(slice(part)).for_each(|(a, b)| *a += b);
+    }
+    sum
+}
+
+/// The loops on plain row-major `f32` slices (`x: [B, C_in, H, W]`, `g: [B, C_out, H_o, W_o]`).
+mod kernel {
+    use super::*;
+
+    /// Caps the instruction set of the multiversioned kernels, so tests can run every
+    /// version: 0 the best the CPU has, 1 at most AVX2, 2 the baseline.
+    #[cfg(test)]
+    pub(super) static ISA_CAP: AtomicU8 = AtomicU8::new(0);
+
+    #[inline(always)]
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // only x86-64 has versions
+    fn isa_cap() -> u8 {
+        #[cfg(test)]
+        return ISA_CAP.load(Ordering::Relaxed);
+        #[cfg(not(test))]
+        0
+    }
+
+    /// Defines `fn $name` whose body is compiled three times — for AVX-512F, for AVX2 and for
+    /// the baseline target — and runs the best one the CPU has (the loops are written to
+    /// auto-vectorize; the x86-64 baseline only has 4-wide SSE2).
+    macro_rules! multiversioned {
+        ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+            $(#[$meta])*
+            fn $name($($arg: $ty),*) $(-> $ret)? {
+                #[inline(always)]
+                fn generic($($arg: $ty),*) $(-> $ret)? $body
+                #[cfg(target_arch = "x86_64")]
+                {
+                    let cap = isa_cap();
+                    #[target_feature(enable = "avx512f")]
+                    fn avx512($($arg: $ty),*) $(-> $ret)? {
+                        generic($($arg),*)
+                    }
+                    #[target_feature(enable = "avx2")]
+                    fn avx2($($arg: $ty),*) $(-> $ret)? {
+                        generic($($arg),*)
+                    }
+                    if cap < 1 && std::arch::is_x86_feature_detected!("avx512f") {
+                        // SAFETY: the CPU has AVX-512F, checked just above.
+                        return unsafe { avx512($($arg),*) };
+                    }
+                    if cap < 2 && std::arch::is_x86_feature_detected!("avx2") {
+                        // SAFETY: the CPU has AVX2, checked just above.
+                        return unsafe { avx2($($arg),*) };
+                    }
+                }
+                generic($($arg),*)
+            }
+        };
+    }
+
+    /// `row`'s `stride` phases one after the other (phase `r`: `row[stride·j + r]`).
+    #[inline(always)]
+    fn split_phases(row: &[f32], axis: &Axis, out: &mut [f32]) {
+        let mut at = 0;
+        for r in 0..axis.stride {
+            for v in row.iter().skip(r).step_by(axis.stride) {
+                out[at] = *v;
+                at += 1;
+            }
+        }
+    }
+
+    multiversioned! {
+        /// One `(batch, channel)` plane of the depthwise weight gradient: `acc[tap][o] +=
+        /// g[oh, o]·x[ih, stride·o + offset]`, per tap, over the plane (lanes along the output
+        /// row); returns the tap sums.
+        fn depthwise_weight_plane(
+            x: &[f32],
+            g: &[f32],
+            geo: &Geometry,
+            phases: &mut [f32],
+            acc: &mut [f32],
+        ) -> Vec<f64> {
+            let (h, w) = (&geo.h, &geo.w);
+            let (wi, wo) = (w.input, w.output);
+            acc.fill(0.0);
+            for ih in 0..h.input {
+                let row = &x[ih * wi..][..wi];
+                let row = if w.stride == 1 {
+                    row
+                } else {
+                    split_phases(row, w, phases);
+                    &phases[..wi]
+                };
+                for kh in 0..h.kernel {
+                    let Some(oh) = h.output_of(ih, kh) else { continue };
+                    let g_row = &g[oh * wo..][..wo];
+                    for (kw, tap) in geo.taps_w.iter().enumerate() {
+                        let n = tap.len();
+                        let src = &row[tap.src..][..n];
+                        let a = &mut acc[(kh * w.kernel + kw) * wo + tap.lo..][..n];
+                        for ((a, &gv), &xv) in a.iter_mut().zip(&g_row[tap.lo..tap.hi]).zip(src) {
+                            *a += gv * xv;
+                        }
+                    }
+                }
+            }
+            acc.chunks_exact(wo)
+                .map(|a| a.iter().map(|&v| f64::from(v)).sum())
+                .collect()
+        }
+    }
+
+    multiversioned! {
+        /// One `(batch, channel)` plane of the depthwise input gradient: each input row
+        /// gathers `w[tap]·g[oh, o]` into its phases (contiguous multiply-adds), which are then
+        /// interleaved into the row.
+        fn depthwise_input_plane(
+            g: &[f32],
+            weight: &[f32],
+            geo: &Geometry,
+            phases: &mut [f32],
+            dx: &mut [f32],
+        ) {
+            let (h, w) = (&geo.h, &geo.w);
+            let (wi, wo) = (w.input, w.output);
+            for (ih, dx_row) in dx.chunks_exact_mut(wi).enumerate() {
+                // Stride 1: the row is its only phase; accumulate in place.
+                let acc = if w.stride == 1 {
+                    &mut dx_row[..]
+                } else {
+                    phases[..wi].fill(0.0);
+                    &mut phases[..wi]
+                };
+                for kh in 0..h.kernel {
+                    let Some(oh) = h.output_of(ih, kh) else { continue };
+                    let g_row = &g[oh * wo..][..wo];
+                    for (kw, tap) in geo.taps_w.iter().enumerate() {
+                        let wv = weight[kh * w.kernel + kw];
+                        let n = tap.len();
+                        let dst = &mut acc[tap.src..][..n];
+                        for (d, &gv) in dst.iter_mut().zip(&g_row[tap.lo..tap.hi]) {
+                            *d += wv * gv;
+                        }
+                    }
+                }
+                if w.stride > 1 {
+                    let mut at = 0;
+                    for r in 0..w.stride {
+                        for d in dx_row.iter_mut().skip(r).step_by(w.stride) {
+                            *d = phases[at];
+                            at += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// `∂L/∂W` of a depthwise convolution, `[C, 1, k_h, k_w]` flattened: per `(batch,
+    /// channel)` plane in parallel, summed over the batch in `f64`.
+    pub(super) fn depthwise_weight_grad(x: &[f32], g: &[f32], geo: &Geometry) -> Vec<f32> {
+        let (c, taps) = (geo.c_in, geo.taps());
+        let scratch = || (vec![0.0f32; geo.w.input], vec![0.0f32; taps * geo.w.output]);
+        let parts: Vec<Vec<f64>> = x
+            .par_chunks_exact(geo.in_plane())
+            .zip(g.par_chunks_exact(geo.out_plane()))
+            .map_init(scratch, |(phases, acc), (xp, gp)| {
+                depthwise_weight_plane(xp, gp, geo, phases, acc)
+            })
+            .collect();
+        let mut sums = vec![0.0f64; c * taps];
+        for (i, part) in parts.iter().enumerate() {
+            let ch = i % c;
+            for (s, v) in sums[ch * taps..][..taps].iter_mut().zip(part) {
+                *s += v;
+            }
+        }
+        sums.into_iter().map(|v| v as f32).collect()
+    }
+
+    /// `∂L/∂x` of a depthwise convolution, `[B, C, H, W]` flattened, per plane in parallel.
+    pub(super) fn depthwise_input_grad(g: &[f32], weight: &[f32], geo: &Geometry) -> Vec<f32> {
+        let (c, taps) = (geo.c_in, geo.taps());
+        let mut dx = vec![0.0f32; geo.batch * c * geo.in_plane()];
+        dx.par_chunks_exact_mut(geo.in_plane())
+            .zip(g.par_chunks_exact(geo.out_plane()))
+            .enumerate()
+            .for_each_init(
+                || vec![0.0f32; geo.w.input],
+                |phases, (i, (dxp, gp))| {
+                    let wc = &weight[(i % c) * taps..][..taps];
+                    depthwise_input_plane(gp, wc, geo, phases, dxp)
+                },
+            );
+        dx
+    }
+
+    /// `∂L/∂bias`: per channel, the sum of the output gradient (`f64` over planes).
+    pub(super) fn bias_grad(g: &[f32], geo: &Geometry) -> Vec<f32> {
+        let c = geo.c_out;
+        let plane = geo.out_plane();
+        (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                (0..geo.batch)
+                    .map(|b| {
+                        let p = &g[(b * c + ch) * plane..][..plane];
+                        f64::from(p.iter().sum::<f32>())
+                    })
+                    .sum::<f64>() as f32
+            })
+            .collect()
+    }
+
+    /// The im2col of output rows `oh0..oh0 + rows` of one image `[C_in, H, W]`, as
+    /// `[C_in·k_h·k_w, rows·W_o]` (row `(ci·k_h + kh)·k_w + kw`, zero where it reads padding).
+    pub(super) fn im2col(image: &[f32], geo: &Geometry, oh0: usize, rows: usize) -> Vec<f32> {
+        let (h, w) = (&geo.h, &geo.w);
+        let (wi, wo) = (w.input, w.output);
+        let n = rows * wo;
+        let mut cols = vec![0.0f32; geo.c_in * geo.taps() * n];
+        for (i, dst) in cols.chunks_exact_mut(n).enumerate() {
+            let (ci, kh, kw) = (i / geo.taps(), (i / w.kernel) % h.kernel, i % w.kernel);
+            let tap = geo.taps_w[kw];
+            let plane = &image[ci * geo.in_plane()..][..geo.in_plane()];
+            for (t, seg) in dst.chunks_exact_mut(wo).enumerate() {
+                let ih = ((oh0 + t) * h.stride) as isize + h.offset(kh);
+                if ih < 0 || ih as usize >= h.input || tap.lo == tap.hi {
+                    continue;
+                }
+                let row = &plane[ih as usize * wi..][..wi];
+                let seg = &mut seg[tap.lo..tap.hi];
+                if w.stride == 1 {
+                    seg.copy_from_slice(&row[tap.first..][..seg.len()]);
+                } else {
+                    for (d, v) in seg
+                        .iter_mut()
+                        .zip(row[tap.first..].iter().step_by(w.stride))
+                    {
+                        *d = *v;
+                    }
+                }
+            }
+        }
+        cols
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::Param;
+    use burn::nn::conv::Conv2dConfig;
+    use stalefusion_testkit::uniform;
+
+    /// One test convolution: input shape, output channels, kernel, stride, padding, dilation,
+    /// groups, bias.
+    #[derive(Clone, Debug)]
+    struct Case {
+        x: [usize; 4],
+        c_out: usize,
+        kernel: [usize; 2],
+        stride: [usize; 2],
+        padding: PaddingConfig2d,
+        dilation: [usize; 2],
+        groups: usize,
+        bias: bool,
+    }
+
+    impl Case {
+        fn new(x: [usize; 4], c_out: usize, k: usize, stride: usize, groups: usize) -> Self {
+            let p = (k - 1) / 2;
+            Self {
+                x,
+                c_out,
+                kernel: [k, k],
+                stride: [stride, stride],
+                padding: PaddingConfig2d::Explicit(p, p, p, p),
+                dilation: [1, 1],
+                groups,
+                bias: false,
+            }
+        }
+
+        fn depthwise(x: [usize; 4], k: usize, stride: usize) -> Self {
+            Self::new(x, x[1], k, stride, x[1])
+        }
+
+        fn conv(&self, seed: u64, device: &Device) -> Conv2d {
+            let mut conv = Conv2dConfig::new([self.x[1], self.c_out], self.kernel)
+                .with_stride(self.stride)
+                .with_padding(self.padding.clone())
+                .with_dilation(self.dilation)
+                .with_groups(self.groups)
+                .with_bias(self.bias)
+                .init(device);
+            let shape = conv.weight.dims();
+            conv.weight = Param::from_tensor(uniform(shape, -1.0, 1.0, seed, device));
+            if self.bias {
+                conv.bias = Some(Param::from_tensor(uniform(
+                    [self.c_out],
+                    -1.0,
+                    1.0,
+                    seed + 1,
+                    device,
+                )));
+            }
+            conv
+        }
+    }
+
+    /// The YOLOX shapes (depthwise 3x3 stride 1 and 2, dense 1x1 and 3x3) at odd sizes, and
+    /// the other cases the kernels handle: 5x5, dilation, asymmetric `Same` padding, unequal
+    /// strides, bias, no padding, several im2col tiles, and a grouped convolution (Burn's
+    /// backward inside the node).
+    fn cases() -> Vec<Case> {
+        let mut cases = vec![
+            Case::depthwise([2, 5, 9, 13], 3, 1),
+            Case::depthwise([3, 4, 11, 14], 3, 2),
+            Case::depthwise([2, 3, 12, 17], 5, 2),
+            Case::new([2, 6, 7, 9], 5, 1, 1, 1),
+            Case::new([2, 5, 13, 11], 7, 3, 2, 1),
+            Case::new([1, 3, 10, 9], 4, 3, 1, 1),
+            Case::new([2, 4, 9, 8], 3, 1, 2, 1),
+            // Several tiles: of the im2col (3x3), and of the direct GEMM (1x1).
+            Case::new([2, 12, 40, 200], 16, 3, 1, 1),
+            Case::new([1, 64, 20, 200], 64, 1, 1, 1),
+            Case::new([2, 6, 9, 10], 4, 3, 1, 2),
+        ];
+        let mut dilated = Case::depthwise([2, 4, 13, 12], 3, 1);
+        dilated.dilation = [2, 3];
+        dilated.padding = PaddingConfig2d::Explicit(2, 3, 2, 3);
+        let mut same = Case::depthwise([2, 3, 10, 11], 3, 2);
+        same.padding = PaddingConfig2d::Same;
+        same.stride = [2, 1];
+        let mut dense_same = Case::new([2, 3, 10, 11], 5, 4, 2, 1);
+        dense_same.padding = PaddingConfig2d::Same;
+        let mut valid = Case::new([2, 3, 8, 9], 2, 3, 1, 1);
+        valid.padding = PaddingConfig2d::Valid;
+        let mut dw_bias = Case::depthwise([2, 4, 7, 9], 3, 2);
+        dw_bias.bias = true;
+        let mut dense_bias = Case::new([2, 3, 7, 6], 5, 3, 1, 1);
+        dense_bias.bias = true;
+        let mut pointwise_bias = Case::new([2, 5, 6, 7], 3, 1, 1, 1);
+        pointwise_bias.bias = true;
+        let mut pointwise_padded = Case::new([2, 5, 6, 7], 3, 1, 1, 1);
+        pointwise_padded.padding = PaddingConfig2d::Explicit(1, 0, 1, 2);
+        cases.extend([
+            dilated,
+            same,
+            dense_same,
+            valid,
+            dw_bias,
+            dense_bias,
+            pointwise_bias,
+            pointwise_padded,
+        ]);
+        cases
+    }
+
+    /// `max |a − b| ≤ tol · max(1, max |b|)`, and `a` not all zero.
+    fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
+        assert_eq!(a.shape(), b.shape(), "{what}: shapes");
+        let a = a.convert::<f32>().try_into_vec::<f32>().expect("f32 data");
+        let b = b.convert::<f32>().try_into_vec::<f32>().expect("f32 data");
+        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst <= tol * scale,
+            "{what}: max |fused − composed| = {worst} (scale {scale})"
+        );
+        assert!(a.iter().any(|x| *x != 0.0), "{what}: all zero");
+    }
+
+    /// Output, and gradients of the input (if it requires one), weight and bias, fused
+    /// against composed, for a weighted-sum loss and a plain sum (whose output gradient is a
+    /// broadcast, not a contiguous buffer).
+    fn check(case: &Case, seed: u64, device: &Device, input_grad: bool) {
+        let conv = case.conv(seed, device);
+        let x = uniform(case.x, -2.0, 2.0, seed + 2, device);
+        let out_shape = conv2d_composed(&conv, x.clone()).dims();
+        let w = uniform(out_shape, -1.0, 1.0, seed + 3, device);
+        for weighted in [true, false] {
+            let run = |fused: bool| {
+                let x = if input_grad {
+                    x.clone().require_grad()
+                } else {
+                    x.clone()
+                };
+                let out = if fused {
+                    try_conv2d_fused(&conv, x.clone()).expect("fused applies")
+                } else {
+                    conv2d_composed(&conv, x.clone())
+                };
+                let loss = if weighted {
+                    (out.clone() * w.clone()).sum()
+                } else {
+                    out.clone().sum()
+                };
+                let grads = loss.backward();
+                (
+                    out.into_data(),
+                    x.grad(&grads).map(|g| g.into_data()),
+                    conv.weight
+                        .val()
+                        .grad(&grads)
+                        .expect("weight grad")
+                        .into_data(),
+                    conv.bias
+                        .as_ref()
+                        .map(|b| b.val().grad(&grads).expect("bias grad").into_data()),
+                )
+            };
+            let (f, c) = (run(true), run(false));
+            let what = |s: &str| format!("{s} {case:?} weighted={weighted}");
+            assert_eq!(f.0, c.0, "{}", what("forward"));
+            match (f.1, c.1) {
+                (Some(a), Some(b)) => assert_close(&what("grad input"), a, b, 1e-4),
+                (None, None) => assert!(!input_grad),
+                _ => panic!("{}: input gradient on one side only", what("grad input")),
+            }
+            assert_close(&what("grad weight"), f.2, c.2, 1e-4);
+            if let (Some(a), Some(b)) = (f.3, c.3) {
+                assert_close(&what("grad bias"), a, b, 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_match_composed_under_autodiff() {
+        let device = Device::flex().autodiff();
+        for (i, case) in cases().iter().enumerate() {
+            check(case, 10 * i as u64, &device, true);
+        }
+    }
+
+    #[test]
+    fn gradients_match_composed_with_checkpointing() {
+        let device = Device::flex().autodiff().gradient_checkpointing();
+        for (i, case) in cases().iter().enumerate().step_by(2) {
+            check(case, 1000 + 10 * i as u64, &device, true);
+        }
+    }
+
+    /// The stem's case: the image needs no gradient, only the weight does.
+    #[test]
+    fn input_without_gradient() {
+        let device = Device::flex().autodiff();
+        check(&Case::new([2, 12, 16, 24], 16, 3, 1, 1), 7, &device, false);
+        check(&Case::depthwise([2, 4, 9, 10], 3, 2), 8, &device, false);
+    }
+
+    /// The AVX-512, AVX2 and baseline builds of the kernels give the composed gradients.
+    /// Other tests running meanwhile may pick up the cap: every version is correct, which is
+    /// the point.
+    #[test]
+    fn every_instruction_set_gives_the_same_result() {
+        let device = Device::flex().autodiff();
+        for cap in [2, 1, 0] {
+            kernel::ISA_CAP.store(cap, Ordering::Relaxed);
+            check(&Case::depthwise([2, 5, 9, 37], 3, 1), 20, &device, true);
+            check(&Case::depthwise([2, 5, 9, 37], 3, 2), 21, &device, true);
+        }
+        kernel::ISA_CAP.store(0, Ordering::Relaxed);
+    }
+
+    /// The gradients do not depend on the thread schedule (partial sums are added in order).
+    #[test]
+    fn gradients_are_deterministic() {
+        let device = Device::flex().autodiff();
+        for case in [
+            Case::new([2, 12, 40, 200], 16, 3, 1, 1),
+            Case::new([2, 64, 20, 200], 64, 1, 1, 1),
+            Case::depthwise([3, 8, 17, 30], 3, 2),
+        ] {
+            let conv = case.conv(1, &device);
+            let x = uniform(case.x, -1.0, 1.0, 2, &device);
+            let run = || {
+                let x = x.clone().require_grad();
+                let out = conv2d_fused(&conv, x.clone());
+                let grads = (out.clone() * out).sum().backward();
+                (
+                    x.grad(&grads).expect("input grad").into_data(),
+                    conv.weight
+                        .val()
+                        .grad(&grads)
+                        .expect("weight grad")
+                        .into_data(),
+                )
+            };
+            let first = run();
+            for _ in 0..3 {
+                assert_eq!(run(), first, "{case:?}");
+            }
+        }
+    }
+
+    /// Plain inference is not for the node: `conv2d` is `Conv2d::forward` there.
+    #[test]
+    fn inference_falls_back_to_composed() {
+        let device = Device::flex();
+        let case = Case::depthwise([2, 4, 9, 10], 3, 2);
+        let conv = case.conv(3, &device);
+        let x = uniform(case.x, -1.0, 1.0, 4, &device);
+        assert!(try_conv2d_fused(&conv, x.clone()).is_err());
+        assert_eq!(
+            conv2d(&conv, x.clone()).into_data(),
+            conv2d_composed(&conv, x).into_data()
+        );
+    }
+
+    /// `f64` tensors (here on autodiff Flex) are not for the node; the dispatcher composes.
+    #[test]
+    fn f64_falls_back_to_composed() {
+        let device = Device::flex().autodiff();
+        let case = Case::new([2, 3, 6, 7], 4, 3, 1, 1);
+        let mut conv = case.conv(5, &device);
+        conv.weight = Param::from_tensor(conv.weight.val().cast(DType::F64).detach());
+        let x = uniform(case.x, -1.0, 1.0, 6, &device).cast(DType::F64);
+        let x = match try_conv2d_fused(&conv, x) {
+            Ok(_) => panic!("the fused node ran on f64"),
+            Err(x) => *x,
+        };
+        let out = conv2d(&conv, x.clone());
+        assert_eq!(out.dtype(), DType::F64);
+        assert_eq!(out.into_data(), conv2d_composed(&conv, x).into_data());
+    }
+
+    #[test]
+    fn path_switch_selects_the_implementation() {
+        // Only checks the switch itself (the node and the composed ops agree anyway).
+        set_conv_path(ConvPath::Composed);
+        assert_eq!(conv_path(), ConvPath::Composed);
+        set_conv_path(ConvPath::Fused);
+        assert_eq!(conv_path(), ConvPath::Fused);
+    }
+}
