@@ -2,10 +2,12 @@
 """PyTorch twin of `stalefusion bench layers`: the same cases on the same shapes.
 
 Cases: 3x3 conv forward / backward (stride 1 and 2), training-mode batch norm and SiLU
-(forward, forward + backward), multi-scale deformable attention (pure-PyTorch grid_sample
+(forward, forward + backward), batch norm + SiLU (nn.BatchNorm2d: training forward + backward,
+eval-mode forward), multi-scale deformable attention (pure-PyTorch grid_sample
 formulation), and a YOLOX-PAFPN backbone that mirrors crates/yolox layer for layer
 (inference and one AdamW training step). Writes medians (ms) as JSON that
-`stalefusion bench layers --compare FILE` reads; prints the YOLOX parameter count, which must
+`stalefusion bench layers --compare FILE` reads (Burn's `X_kernels` cases, the project's own
+kernels, are compared with the case `X` here); prints the YOLOX parameter count, which must
 equal the Rust side's.
 
 Run (CPU PyTorch in out/bench-venv, see torch_twin.sh, which also runs the Burn side):
@@ -27,6 +29,8 @@ import torch.nn.functional as F
 LAYER_CHANNELS = 64
 LAYER_HW = (96, 192)
 BN_EPSILON = 1e-3
+BN_MOMENTUM = 0.03
+KERNELS_SUFFIX = "_kernels"
 DEFORM_BATCH = 2
 DEFORM_HEADS = 8
 DEFORM_CHANNELS = 32
@@ -282,6 +286,31 @@ def layer_cases(run, b):
         lambda: timed(lambda: torch.autograd.grad(bn(xg, gg, bg).sum(), [xg, gg, bg])),
     )
 
+    # Batch norm + SiLU, as every YOLOX BaseConv (Burn: composed ops and its fused kernel).
+    norm = nn.BatchNorm2d(c, eps=BN_EPSILON, momentum=BN_MOMENTUM).train()
+    run.case(
+        "batchnorm_silu_fwd_bwd",
+        f"[{b}, {c}, {h}, {w}], training mode, eps {BN_EPSILON}, momentum {BN_MOMENTUM}; "
+        "nn.BatchNorm2d + F.silu; grads of input, gamma, beta",
+        lambda: timed(
+            lambda: torch.autograd.grad(
+                F.silu(norm(xg)).sum(), [xg, norm.weight, norm.bias]
+            )
+        ),
+    )
+    norm_eval = nn.BatchNorm2d(c, eps=BN_EPSILON, momentum=BN_MOMENTUM).eval()
+
+    def bn_silu_eval():
+        with torch.no_grad():
+            return timed(lambda: F.silu(norm_eval(x)))
+
+    run.case(
+        "batchnorm_silu_fwd_eval",
+        f"[{b}, {c}, {h}, {w}], eval mode (running statistics), eps {BN_EPSILON}; "
+        "nn.BatchNorm2d + F.silu",
+        bn_silu_eval,
+    )
+
     shape = f"[{b}, {c}, {h}, {w}]"
 
     def silu_fwd():
@@ -369,10 +398,17 @@ def summarize(dirs):
     print(f"\nMedians over {len(rounds)} back-to-back rounds (ms; ratio = Burn / PyTorch, "
           "median of the per-round ratios)\n")
     print("| case | Burn | PyTorch | ratio | per-round ratios |\n|---|---:|---:|---:|---|")
+    def twin_of(rec, torch_cases):
+        # As the Rust side's `twin_record`: the twin's name, else a `_kernels` case's plain one.
+        twin = rec.get("twin") or rec["case"]
+        if twin not in torch_cases and twin.endswith(KERNELS_SUFFIX):
+            return twin[: -len(KERNELS_SUFFIX)]
+        return twin
+
     for case, rec in rounds[0]["burn"].items():
-        twin = rec.get("twin") or case
         pairs = [(r["burn"][case]["median_ms"], r["torch"][twin]["median_ms"])
-                 for r in rounds if case in r["burn"] and twin in r["torch"]]
+                 for r in rounds if case in r["burn"]
+                 for twin in [twin_of(r["burn"][case], r["torch"])] if twin in r["torch"]]
         if not pairs:
             print(f"| {case} | {rec['median_ms']:.2f} | - | - | |")
             continue

@@ -1,15 +1,25 @@
 //! Per-layer timings for a side-by-side comparison with PyTorch: 3x3 convolutions (forward and
-//! backward), training-mode batch norm, SiLU, multi-scale deformable attention and the
-//! YOLOX-PAFPN backbone of a model preset (inference and one AdamW training step).
+//! backward), training-mode batch norm, SiLU, batch norm + SiLU (training and inference),
+//! multi-scale deformable attention and the YOLOX-PAFPN backbone of a model preset (inference
+//! and one AdamW training step).
+//!
+//! The plain conv, batch-norm and SiLU cases time Burn's own ops; the cases ending in
+//! [`KERNELS_SUFFIX`] time what the model runs instead: [`stalefusion_kernels::conv::conv2d`]
+//! (one autodiff node with a hand-written backward on Flex) and
+//! [`stalefusion_kernels::norm_act::batch_norm_silu`] (batch norm and SiLU fused).
 //!
 //! `scripts/bench/torch_twin.py` measures the same cases with the same shapes and writes a
-//! [`LayerReport`] of its own; [`compare`] pairs the two by case name. Timings are medians of
+//! [`LayerReport`] of its own; [`compare`] pairs the two by case name (a `_kernels` case with
+//! the twin's case without the suffix where the twin has none of its own). Timings are medians of
 //! repeated runs after a warm-up, each one ending with a device sync so that asynchronous
 //! backends are timed to completion.
 
 use std::path::Path;
 use std::time::Instant;
 
+use burn::module::Param;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::Distribution;
@@ -20,6 +30,8 @@ use serde::{Deserialize, Serialize};
 use stalefusion_data::SampleConfig;
 use stalefusion_detector::{InputLayout, ModelConfig};
 use stalefusion_dino::deform_attn::{LevelShapes, ms_deform_attn, ms_deform_attn_composed};
+use stalefusion_kernels::conv::conv_path;
+use stalefusion_kernels::norm_act::{batch_norm_silu, batch_norm_silu_composed, norm_act_path};
 use stalefusion_sim::config::SimConfig;
 use stalefusion_yolox::{YoloxConfig, trainable_params};
 
@@ -33,6 +45,11 @@ pub const LAYER_CHANNELS: usize = 64;
 pub const LAYER_HW: (usize, usize) = (96, 192);
 /// Batch-norm epsilon (YOLOX's).
 pub const BN_EPSILON: f64 = 1e-3;
+/// Batch-norm momentum of the batch norm + SiLU cases (YOLOX's).
+pub const BN_MOMENTUM: f64 = 0.03;
+/// Suffix of the cases that time the project kernels (`crates/kernels`) the model runs; the
+/// twin measures them under the name without it (see [`compare`]).
+pub const KERNELS_SUFFIX: &str = "_kernels";
 /// Deformable attention: batch (fixed, as in `crates/dino/benches/deform_attn.rs`).
 pub const DEFORM_BATCH: usize = 2;
 /// Deformable attention: heads.
@@ -132,6 +149,8 @@ pub struct LayerReport {
 pub struct ComparisonRow {
     /// Burn's case name.
     pub case: String,
+    /// The twin's case it was paired with, if any.
+    pub torch_case: Option<String>,
     /// Burn's median, milliseconds.
     pub burn_ms: f64,
     /// The twin's median, milliseconds, when it measured the case.
@@ -159,14 +178,25 @@ impl ComparisonRow {
     }
 }
 
-/// Pairs every Burn case with the twin's case of the same name ([`LayerRecord::twin_case`]).
+/// The twin's record that `burn` is compared with: the twin's case named
+/// [`LayerRecord::twin_case`], else, for a name ending in [`KERNELS_SUFFIX`], the twin's case
+/// without the suffix (PyTorch has no project kernels: its own op is the counterpart).
+pub fn twin_record<'a>(burn: &LayerRecord, torch: &'a LayerReport) -> Option<&'a LayerRecord> {
+    let find = |name: &str| torch.records.iter().find(|t| t.case == name);
+    let name = burn.twin_case();
+    find(name).or_else(|| name.strip_suffix(KERNELS_SUFFIX).and_then(find))
+}
+
+/// Pairs every Burn case with the twin's case of the same name ([`twin_record`]: a `_kernels`
+/// case with the twin's case without the suffix where the twin has none of its own).
 pub fn compare(burn: &LayerReport, torch: &LayerReport) -> Vec<ComparisonRow> {
     burn.records
         .iter()
         .map(|b| {
-            let twin = torch.records.iter().find(|t| t.case == b.twin_case());
+            let twin = twin_record(b, torch);
             ComparisonRow {
                 case: b.case.clone(),
+                torch_case: twin.map(|t| t.case.clone()),
                 burn_ms: b.median_ms,
                 torch_ms: twin.map(|t| t.median_ms),
                 burn_min_ms: b.min_ms,
@@ -203,7 +233,8 @@ pub fn report_table(report: &LayerReport) -> String {
     s
 }
 
-/// Markdown table of [`compare`]'s rows, with the parameter counts of both backbones below.
+/// Markdown table of [`compare`]'s rows, with a caption on the pairing and the parameter
+/// counts of both backbones below.
 pub fn comparison_table(burn: &LayerReport, torch: &LayerReport) -> String {
     let mut s = format!(
         "| case | Burn {} (ms) | PyTorch {} (ms) | Burn / PyTorch | Burn min (ms) | PyTorch \
@@ -223,6 +254,11 @@ pub fn comparison_table(burn: &LayerReport, torch: &LayerReport) -> String {
             opt(row.min_ratio())
         );
     }
+    s += &format!(
+        "\nCases ending in `{KERNELS_SUFFIX}` time the project kernels the model runs \
+         (crates/kernels); where PyTorch has no case of that name they are compared with its \
+         case without the suffix (its own op).\n"
+    );
     let count = |n: Option<usize>| n.map_or_else(|| "?".to_string(), |n| n.to_string());
     let verdict = match (burn.yolox_params, torch.yolox_params) {
         (Some(a), Some(b)) if a == b => "equal",
@@ -230,7 +266,7 @@ pub fn comparison_table(burn: &LayerReport, torch: &LayerReport) -> String {
         _ => "not both known",
     };
     s += &format!(
-        "\nYOLOX trainable parameters: Burn {}, PyTorch {} ({verdict}). Threads: Burn {}, \
+        "YOLOX trainable parameters: Burn {}, PyTorch {} ({verdict}). Threads: Burn {}, \
          PyTorch {}.\n",
         count(burn.yolox_params),
         count(torch.yolox_params),
@@ -418,6 +454,38 @@ pub fn measure_layers(
                 })
             },
         )?;
+
+        // The same convolution as the model runs it in training: `stalefusion_kernels`'
+        // `conv2d` on the autodiff device (on a plain device it is `Conv2d::forward`, the
+        // same op as `conv3x3_s*_fwd`), the weight a parameter that requires its gradient.
+        let conv = conv3x3_module(c, stride, &weight_ad);
+        let kernel_shape = format!(
+            "{shape}; stalefusion_kernels::conv::conv2d ({:?} path), autodiff device",
+            conv_path()
+        );
+        run.case(
+            &format!("conv3x3_s{stride}_fwd{KERNELS_SUFFIX}"),
+            None,
+            format!("{kernel_shape}, input and weight require grads"),
+            || {
+                timed(&ad, || {
+                    std::hint::black_box(stalefusion_kernels::conv::conv2d(&conv, x_grad.clone()));
+                })
+            },
+        )?;
+        run.case(
+            &format!("conv3x3_s{stride}_bwd{KERNELS_SUFFIX}"),
+            None,
+            format!("{kernel_shape}; grads of input and weight (forward untimed)"),
+            || {
+                let loss = stalefusion_kernels::conv::conv2d(&conv, x_grad.clone()).sum();
+                sync(&ad)?;
+                timed(&ad, || {
+                    let grads = loss.backward();
+                    std::hint::black_box((x_grad.grad(&grads), conv.weight.grad(&grads)));
+                })
+            },
+        )?;
     }
 
     // Batch norm with batch statistics (what training computes).
@@ -447,6 +515,8 @@ pub fn measure_layers(
             },
         )?;
     }
+
+    batch_norm_silu_cases(&mut run, &x, &x_ad, device, &ad)?;
 
     // SiLU.
     let shape = format!("[{b}, {c}, {h}, {w}]");
@@ -485,6 +555,97 @@ pub fn measure_layers(
         yolox: yolox_words(&cfg, image, b),
         records: run.records,
     })
+}
+
+/// A 3x3 convolution without bias, padding 1, whose weight is `weight` (as YOLOX's `BaseConv`).
+fn conv3x3_module(c: usize, stride: usize, weight: &Tensor<4>) -> Conv2d {
+    let mut conv = Conv2dConfig::new([c, c], [3, 3])
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .with_bias(false)
+        .init(&weight.device());
+    conv.weight = Param::from_tensor(weight.clone());
+    conv
+}
+
+/// Batch norm + SiLU as in every YOLOX `BaseConv`, by Burn's composed ops
+/// ([`batch_norm_silu_composed`]: `BatchNorm::forward`, then SiLU) and by the fused kernel the
+/// model runs ([`batch_norm_silu`]), in training (batch statistics, running-statistic
+/// updates, gradients of input, gamma and beta) and in inference (running statistics).
+fn batch_norm_silu_cases(
+    run: &mut Runner<'_>,
+    x: &Tensor<4>,
+    x_ad: &Tensor<4>,
+    device: &Device,
+    ad: &Device,
+) -> Result<(), RunError> {
+    let [b, c, h, w] = x.dims();
+    let config = BatchNormConfig::new(c)
+        .with_epsilon(BN_EPSILON)
+        .with_momentum(BN_MOMENTUM);
+    type Op = fn(&BatchNorm, Tensor<4>) -> Tensor<4>;
+    let ops = |name: &str| {
+        [
+            (name.to_string(), batch_norm_silu_composed as Op),
+            (format!("{name}{KERNELS_SUFFIX}"), batch_norm_silu as Op),
+        ]
+    };
+    let path = norm_act_path();
+    let words = |name: &str| {
+        if name.ends_with(KERNELS_SUFFIX) {
+            format!("stalefusion_kernels::norm_act::batch_norm_silu ({path:?} path)")
+        } else {
+            "BatchNorm::forward + SiLU".to_string()
+        }
+    };
+
+    let norm = config.init(ad);
+    let x_grad = x_ad.clone().require_grad();
+    for (name, op) in ops("batchnorm_silu_fwd_bwd") {
+        run.case(
+            &name,
+            None,
+            format!(
+                "[{b}, {c}, {h}, {w}], training mode, eps {BN_EPSILON}, momentum {BN_MOMENTUM}; \
+                 {}; grads of input, gamma, beta",
+                words(&name)
+            ),
+            || {
+                timed(ad, || {
+                    let grads = op(&norm, x_grad.clone()).sum().backward();
+                    std::hint::black_box((
+                        x_grad.grad(&grads),
+                        norm.gamma.grad(&grads),
+                        norm.beta.grad(&grads),
+                    ));
+                })
+            },
+        )?;
+    }
+
+    // A plain device runs batch norm with the running statistics (eval mode). The fused op
+    // works in place on an input it owns alone, as a convolution's output in the model: each
+    // run gets a fresh copy of `x`, made untimed.
+    let norm = config.init(device);
+    for (name, op) in ops("batchnorm_silu_fwd_eval") {
+        run.case(
+            &name,
+            None,
+            format!(
+                "[{b}, {c}, {h}, {w}], eval mode (running statistics), eps {BN_EPSILON}; {}; \
+                 input owned (fresh copy per run, untimed)",
+                words(&name)
+            ),
+            || {
+                let input = x.clone().add_scalar(0.0);
+                sync(device)?;
+                timed(device, || {
+                    std::hint::black_box(op(&norm, input));
+                })
+            },
+        )?;
+    }
+    Ok(())
 }
 
 fn yolox_words(cfg: &YoloxConfig, (w, h): (usize, usize), b: usize) -> String {
@@ -634,6 +795,33 @@ mod tests {
                     min_ms: 8.0,
                     iters: 5,
                 },
+                // No `batchnorm_silu_fwd_bwd_kernels` in the twin: paired with its plain case.
+                LayerRecord {
+                    case: "batchnorm_silu_fwd_bwd_kernels".into(),
+                    twin: None,
+                    shape: String::new(),
+                    median_ms: 6.0,
+                    min_ms: 5.0,
+                    iters: 5,
+                },
+                // The twin's exact name wins over the suffix rule.
+                LayerRecord {
+                    case: "conv3x3_s1_fwd_kernels".into(),
+                    twin: None,
+                    shape: String::new(),
+                    median_ms: 4.0,
+                    min_ms: 4.0,
+                    iters: 5,
+                },
+                // Neither `silu_bwd_kernels` nor `silu_bwd` in the twin.
+                LayerRecord {
+                    case: "silu_bwd_kernels".into(),
+                    twin: None,
+                    shape: String::new(),
+                    median_ms: 1.0,
+                    min_ms: 1.0,
+                    iters: 5,
+                },
                 LayerRecord {
                     case: "only_burn".into(),
                     twin: None,
@@ -649,16 +837,38 @@ mod tests {
             r#"{"framework": "pytorch", "version": "2.15.0", "threads": 2, "yolox_params": 11,
                 "extra": true,
                 "records": [{"case": "silu_fwd", "median_ms": 1.5},
-                            {"case": "deform_attn_fwd", "median_ms": 2.0, "min_ms": 1.9}]}"#,
+                            {"case": "deform_attn_fwd", "median_ms": 2.0, "min_ms": 1.9},
+                            {"case": "batchnorm_silu_fwd_bwd", "median_ms": 3.0, "min_ms": 2.0},
+                            {"case": "conv3x3_s1_fwd", "median_ms": 1.0, "min_ms": 1.0},
+                            {"case": "conv3x3_s1_fwd_kernels", "median_ms": 2.0, "min_ms": 2.0},
+                            {"case": "silu_bwd_kernelsx", "median_ms": 2.0}]}"#,
             Path::new("torch.json"),
         )
         .unwrap();
         let rows = compare(&burn, &torch);
         let ratios: Vec<Option<f64>> = rows.iter().map(ComparisonRow::ratio).collect();
-        assert_eq!(ratios, [Some(2.0), Some(4.0), None]);
+        assert_eq!(
+            ratios,
+            [Some(2.0), Some(4.0), Some(2.0), Some(2.0), None, None]
+        );
+        let paired: Vec<Option<&str>> = rows.iter().map(|r| r.torch_case.as_deref()).collect();
+        assert_eq!(
+            paired,
+            [
+                Some("silu_fwd"),
+                Some("deform_attn_fwd"),
+                Some("batchnorm_silu_fwd_bwd"),
+                Some("conv3x3_s1_fwd_kernels"),
+                None,
+                None
+            ]
+        );
         // A missing `min_ms` reads as 0 and gives no ratio rather than infinity.
         let min_ratios: Vec<Option<f64>> = rows.iter().map(ComparisonRow::min_ratio).collect();
-        assert_eq!(min_ratios, [None, Some(8.0 / 1.9), None]);
+        assert_eq!(
+            min_ratios,
+            [None, Some(8.0 / 1.9), Some(2.5), Some(2.0), None, None]
+        );
         let table = comparison_table(&burn, &torch);
         assert!(
             table.contains("| silu_fwd | 3.00 | 1.50 | 2.00 | 2.50 | 0.00 | - |"),
@@ -668,6 +878,13 @@ mod tests {
             table.contains("| only_burn | 1.00 | - | - | 1.00 | - | - |"),
             "{table}"
         );
+        assert!(
+            table.contains(
+                "| batchnorm_silu_fwd_bwd_kernels | 6.00 | 3.00 | 2.00 | 5.00 | 2.00 | 2.50 |"
+            ),
+            "{table}"
+        );
+        assert!(table.contains("without the suffix"), "{table}");
         assert!(table.contains("MISMATCH"), "{table}");
 
         let err = parse_report(r#"{"records": 3}"#, Path::new("out/torch.json")).unwrap_err();
