@@ -8,6 +8,9 @@
 //! the weight. `loss-only` is the loss and its backward alone (with an input gradient),
 //! included in the others.
 //!
+//! `conv_forward/*`: the forward alone of dense convolutions (plain inference): Flex's
+//! `conv2d` (`composed`) against the fused path's tiled im2col + GEMM (`fused`).
+//!
 //! `cargo bench -p stalefusion-kernels --bench conv`
 //! (the whole backbone with the switch: `cargo bench -p stalefusion-yolox --bench base_conv`).
 
@@ -19,7 +22,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use stalefusion_kernels::conv::{conv2d_composed, conv2d_fused};
+use stalefusion_kernels::conv::{ConvPath, conv2d, conv2d_composed, conv2d_fused, set_conv_path};
 
 /// A benchmarked convolution: name, input, output channels, kernel, stride, groups, and
 /// whether the input needs a gradient.
@@ -143,5 +146,45 @@ fn conv_train(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, conv_train);
+/// Forward-only dense convolutions (plain Flex inference, no autodiff; the fused node's
+/// forward runs the same kernel): input, output channels, kernel, stride. The 256-channel
+/// one is left to Flex by the fused path (its tiles would be tiny): both sides are Flex's.
+const FORWARD_SHAPES: [(&str, [usize; 4], usize, usize, usize); 5] = [
+    ("stem3x3s1", [4, 12, 96, 192], 16, 3, 1),
+    ("dense3x3s1", [4, 64, 96, 192], 64, 3, 1),
+    ("dense3x3s2", [4, 64, 96, 192], 64, 3, 2),
+    ("dense3x3s1", [4, 256, 12, 24], 256, 3, 1),
+    ("dense5x5s1", [4, 16, 48, 96], 32, 5, 1),
+];
+
+fn conv_forward(c: &mut Criterion) {
+    let device = Device::flex();
+    set_conv_path(ConvPath::Fused);
+    let mut group = c.benchmark_group("conv_forward");
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(3));
+    for (name, x_shape, c_out, kernel, stride) in FORWARD_SHAPES {
+        let p = (kernel - 1) / 2;
+        let conv = Conv2dConfig::new([x_shape[1], c_out], [kernel; 2])
+            .with_stride([stride; 2])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .with_bias(true)
+            .init(&device);
+        let x = Tensor::<4>::random(x_shape, Distribution::Normal(0.0, 1.0), &device);
+        let [b, ci, h, wi] = x_shape;
+        let label = format!("{name}/{b}x{ci}x{h}x{wi}->{c_out}");
+        // `conv2d` (the fused path): its dense forward where it applies, else Flex's.
+        let ops: [(&str, Op); 2] = [("composed", conv2d_composed), ("fused", conv2d)];
+        for (op_name, op) in ops {
+            group.bench_function(BenchmarkId::new(op_name, &label), |bench| {
+                bench.iter(|| black_box(op(&conv, x.clone())))
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, conv_forward, conv_train);
 criterion_main!(benches);

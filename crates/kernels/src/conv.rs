@@ -6,7 +6,10 @@
 //! gradient a transposed convolution (one tiny GEMM per batch and group for a depthwise one).
 //! Both are slow for the depthwise and 1x1 convolutions of YOLOX-Nano. [`conv2d`] registers
 //! ONE graph node instead, whose forward is Flex's own `conv2d` (so its values are those of
-//! the composed path, bit for bit) and whose backward computes
+//! the composed path, bit for bit), except for dense (`groups == 1`) convolutions other than
+//! the 1x1, stride-1, unpadded ones: there it is a tiled im2col + GEMM on Flex's matmul
+//! (Flex's forward transposes the whole input to NHWC on one thread and is several times
+//! slower), equal to Flex's up to the summation order (~1e-6 relative). Its backward computes
 //!
 //! - **depthwise** (`groups == C_in == C_out`): the weight and input gradients directly, one
 //!   `(batch, channel)` plane per rayon task; an input row is split into its `stride` phases
@@ -26,8 +29,9 @@
 //!
 //! The loops are compiled for AVX-512F, AVX2 and the baseline, and the best one the CPU has
 //! runs. The fused node is used where the input, weight and bias are `f32` Flex tensors and
-//! at least one is on an autodiff device; everywhere else (other backends and dtypes, plain
-//! inference) [`conv2d`] runs [`Conv2d::forward`] unchanged.
+//! at least one is on an autodiff device; in plain Flex `f32` inference the dense forward
+//! above runs (no node); everywhere else (other backends and dtypes, other inference)
+//! [`conv2d`] runs [`Conv2d::forward`] unchanged.
 //!
 //! The path can be forced for benchmarking with [`set_conv_path`] or the environment variable
 //! `STALEFUSION_CONV` (`fused` or `composed`), read once.
@@ -130,13 +134,17 @@ pub fn conv2d_composed(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 /// If it does not apply (see [`try_conv2d_fused`]).
 pub fn conv2d_fused(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     try_conv2d_fused(conv, x).unwrap_or_else(|_| {
-        panic!("conv2d_fused: needs f32 tensors on Flex, at least one on an autodiff device")
+        panic!(
+            "conv2d_fused: needs f32 tensors on Flex, at least one on an autodiff device \
+             (or a dense, not pointwise, convolution)"
+        )
     })
 }
 
-/// The fused node, or the input back (boxed: it is large) when it does not apply: a tensor
-/// not on Flex or not `f32`, an empty input, shapes that do not fit the module (left to
-/// [`Conv2d::forward`] to report), autodiff contexts that disagree, or no autodiff at all.
+/// The fused node (or, without autodiff, the dense forward alone), or the input back (boxed:
+/// it is large) when it does not apply: a tensor not on Flex or not `f32`, an empty input,
+/// shapes that do not fit the module (left to [`Conv2d::forward`] to report), autodiff
+/// contexts that disagree, or no autodiff and not a dense forward.
 pub fn try_conv2d_fused(conv: &Conv2d, x: Tensor<4>) -> Result<Tensor<4>, Box<Tensor<4>>> {
     let weight = conv.weight.val();
     let bias = conv.bias.as_ref().map(|b| b.val());
@@ -182,8 +190,9 @@ pub fn try_conv2d_fused(conv: &Conv2d, x: Tensor<4>) -> Result<Tensor<4>, Box<Te
         }
     }
     let out = match strategy {
-        // Inference: `Conv2d::forward` is already Flex's conv2d.
-        None => None,
+        // Inference: the dense im2col + GEMM where it applies; elsewhere `Conv2d::forward`
+        // is already Flex's conv2d.
+        None => dense_inference(&x, &weight, bias.as_ref(), &options),
         Some(GradientCheckpointingStrategy::Disabled) => {
             fused_autodiff::<NoCheckpointing>(&x, &weight, bias.as_ref(), options)
         }
@@ -252,8 +261,7 @@ where
 {
     let (x, x_node) = as_autodiff::<4, C>(x)?.into_parts();
     let (weight, weight_node) = as_autodiff::<4, C>(weight)?.into_parts();
-    let out =
-        |bias: Option<FlexTensor>| Flex::conv2d(x.clone(), weight.clone(), bias, options.clone());
+    let out = |bias: Option<FlexTensor>| forward(&x, &weight, bias.as_ref(), &options);
     let saved = || Saved {
         x: x.clone(),
         weight: weight.clone(),
@@ -281,6 +289,127 @@ where
         }
     };
     Some(Tensor::from_primitive::<Autodiff<Flex, C>>(out))
+}
+
+/// Fewest output pixels per tile of [`dense_forward`] for it to be used (at 24, for 256
+/// channels at 12x24, it was ~10% slower than Flex's forward).
+const MIN_FORWARD_TILE_PIXELS: usize = 128;
+
+/// The geometry of a dense (`groups == 1`) convolution whose forward is faster as the tiled
+/// im2col + GEMM of [`dense_forward`] than as Flex's `conv2d`: every one but the 1x1,
+/// stride-1, unpadded ones (a plain GEMM in Flex already) and those whose tiles would be
+/// tiny (many channels, few pixels).
+fn dense_forward_geometry(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    options: &ConvOptions<2>,
+) -> Option<Geometry> {
+    let x_shape: [usize; 4] = TensorMetadata::shape(x).dims();
+    let w_shape: [usize; 4] = TensorMetadata::shape(weight).dims();
+    if options.groups != 1 || x.dtype() != DType::F32 || weight.dtype() != DType::F32 {
+        return None;
+    }
+    let out = |i: usize| {
+        let (begin, end) = options.padding[i];
+        let span = options.dilation[i] * (w_shape[2 + i].max(1) - 1) + 1;
+        let padded = (x_shape[2 + i] + begin + end).checked_sub(span)?;
+        Some(padded.checked_div(options.stride[i])? + 1)
+    };
+    let g_shape = [x_shape[0], w_shape[0], out(0)?, out(1)?];
+    let geo = Geometry::new(x_shape, w_shape, g_shape, options);
+    // Many channels on a small image: tiles of a few pixels, no faster than Flex (measured).
+    (!geo.is_pointwise() && geo.forward_tile_pixels() >= MIN_FORWARD_TILE_PIXELS).then_some(geo)
+}
+
+/// The forward of the fused node: [`dense_forward`] where it applies, else Flex's `conv2d`.
+fn forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: Option<&FlexTensor>,
+    options: &ConvOptions<2>,
+) -> FlexTensor {
+    match dense_forward_geometry(x, weight, options) {
+        Some(geo) => dense_forward(x, weight, bias, &geo),
+        None => Flex::conv2d(x.clone(), weight.clone(), bias.cloned(), options.clone()),
+    }
+}
+
+/// Plain (no autodiff) Flex inference by [`dense_forward`], where it applies.
+fn dense_inference(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: Option<&Tensor<1>>,
+    options: &ConvOptions<2>,
+) -> Option<Tensor<4>> {
+    let (x, weight) = (as_flex(x)?, as_flex(weight)?);
+    let bias = match bias {
+        Some(b) => Some(as_flex(b)?),
+        None => None,
+    };
+    let geo = dense_forward_geometry(&x, &weight, options)?;
+    let out = dense_forward(&x, &weight, bias.as_ref(), &geo);
+    Some(Tensor::from_primitive::<Flex>(out))
+}
+
+/// The forward of a dense (`groups == 1`) convolution as `W[C_out, K] × cols[K, n]` per tile
+/// of output rows of one image (`K = C_in·k_h·k_w`, `cols` the tile's im2col, the tiles sized
+/// as those of [`dense_weight_grad`]), on Flex's matmul, plus the bias. Flex's own forward
+/// transposes the whole input to NHWC on one thread first, and gathers its im2col pixel by
+/// pixel.
+fn dense_forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: Option<&FlexTensor>,
+    geo: &Geometry,
+) -> FlexTensor {
+    let (h, w) = (&geo.h, &geo.w);
+    let k = geo.c_in * geo.taps();
+    let (wo, c_out, plane) = (w.output, geo.c_out, geo.out_plane());
+    let rows = (geo.forward_tile_pixels() / wo).clamp(1, h.output);
+    let tiles_per_image = h.output.div_ceil(rows);
+    let x = x.to_contiguous();
+    // A strided convolution's im2col reads each input row's phases, contiguous per tap.
+    let phased = w.stride > 1;
+    let split = phased.then(|| kernel::split_rows(slice(&x), w));
+    let x_data = split.as_deref().unwrap_or(slice(&x));
+    let weight = weight.to_contiguous();
+    let w_mat = weight.clone().with_layout(Layout::new(
+        Shape::new([c_out, k]),
+        vec![k as isize, 1],
+        weight.layout().start_offset(),
+    ));
+    let image_len = geo.c_in * geo.in_plane();
+    let parts: Vec<FlexTensor> = (0..geo.batch * tiles_per_image)
+        .into_par_iter()
+        .map(|i| {
+            let (b, oh0) = (i / tiles_per_image, (i % tiles_per_image) * rows);
+            let rows = rows.min(h.output - oh0);
+            let image = &x_data[b * image_len..][..image_len];
+            let cols = kernel::im2col(image, geo, oh0, rows, phased);
+            let cols = FlexTensor::from_data(TensorData::new(cols, [k, rows * wo]));
+            Flex::float_matmul(w_mat.clone(), cols).to_contiguous()
+        })
+        .collect();
+    let bias = bias.map(|b| b.to_contiguous());
+    let bias = bias.as_ref().map(slice);
+    let mut out = vec![0.0f32; geo.batch * c_out * plane];
+    out.par_chunks_exact_mut(plane)
+        .enumerate()
+        .for_each(|(i, dst_plane)| {
+            let (b, co) = (i / c_out, i % c_out);
+            let parts = &parts[b * tiles_per_image..][..tiles_per_image];
+            for (dst, part) in dst_plane.chunks_mut(rows * wo).zip(parts) {
+                let src = &slice(part)[co * dst.len()..][..dst.len()];
+                match bias {
+                    Some(bias) => {
+                        let bv = bias[co];
+                        dst.iter_mut().zip(src).for_each(|(d, s)| *d = s + bv);
+                    }
+                    None => dst.copy_from_slice(src),
+                }
+            }
+        });
+    FlexTensor::from_data(TensorData::new(out, [geo.batch, c_out, h.output, w.output]))
 }
 
 /// The graph node of the fused convolution (two parents without a bias, three with one).
@@ -487,6 +616,13 @@ impl Geometry {
         self.h.kernel * self.w.kernel
     }
 
+    /// Output pixels per tile of the dense forward (before rounding to whole rows): its GEMM
+    /// `[C_out, K] × [K, n]` under Flex's serial threshold, its im2col under [`TILE_FLOATS`].
+    fn forward_tile_pixels(&self) -> usize {
+        let k = (self.c_in * self.taps()).max(1);
+        (GEMM_SERIAL_WORK / (self.c_out.max(1) * k)).min(TILE_FLOATS / k)
+    }
+
     /// A 1x1, stride-1, unpadded convolution: a matrix product per pixel.
     fn is_pointwise(&self) -> bool {
         [&self.h, &self.w]
@@ -540,7 +676,7 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
                 ))
             } else {
                 let image = &x_data[b * geo.c_in * geo.in_plane()..][..geo.c_in * geo.in_plane()];
-                let cols = kernel::im2col(image, geo, oh0, rows);
+                let cols = kernel::im2col(image, geo, oh0, rows, false);
                 FlexTensor::from_data(TensorData::new(cols, [k, n]))
             };
             Flex::float_matmul(g, cols.transpose(0, 1))
@@ -761,9 +897,32 @@ mod kernel {
             .collect()
     }
 
+    /// Every row of `x` (rows of `axis.input` floats) split into its `stride` phases.
+    pub(super) fn split_rows(x: &[f32], axis: &Axis) -> Vec<f32> {
+        let mut out = vec![0.0f32; x.len()];
+        out.par_chunks_mut(axis.input * 64)
+            .zip(x.par_chunks(axis.input * 64))
+            .for_each(|(dst, src)| {
+                for (d, s) in dst
+                    .chunks_exact_mut(axis.input)
+                    .zip(src.chunks_exact(axis.input))
+                {
+                    split_phases(s, axis, d);
+                }
+            });
+        out
+    }
+
     /// The im2col of output rows `oh0..oh0 + rows` of one image `[C_in, H, W]`, as
-    /// `[C_in·k_h·k_w, rows·W_o]` (row `(ci·k_h + kh)·k_w + kw`, zero where it reads padding).
-    pub(super) fn im2col(image: &[f32], geo: &Geometry, oh0: usize, rows: usize) -> Vec<f32> {
+    /// `[C_in·k_h·k_w, rows·W_o]` (row `(ci·k_h + kh)·k_w + kw`, zero where it reads padding);
+    /// `phased`: each row of `image` is split into its width-stride phases ([`split_rows`]).
+    pub(super) fn im2col(
+        image: &[f32],
+        geo: &Geometry,
+        oh0: usize,
+        rows: usize,
+        phased: bool,
+    ) -> Vec<f32> {
         let (h, w) = (&geo.h, &geo.w);
         let (wi, wo) = (w.input, w.output);
         let n = rows * wo;
@@ -779,7 +938,9 @@ mod kernel {
                 }
                 let row = &plane[ih as usize * wi..][..wi];
                 let seg = &mut seg[tap.lo..tap.hi];
-                if w.stride == 1 {
+                if phased {
+                    seg.copy_from_slice(&row[tap.src..][..seg.len()]);
+                } else if w.stride == 1 {
                     seg.copy_from_slice(&row[tap.first..][..seg.len()]);
                 } else {
                     for (d, v) in seg
@@ -966,7 +1127,8 @@ mod tests {
             };
             let (f, c) = (run(true), run(false));
             let what = |s: &str| format!("{s} {case:?} weighted={weighted}");
-            assert_eq!(f.0, c.0, "{}", what("forward"));
+            // The dense forward is an im2col + GEMM of its own: other summation order.
+            assert_close(&what("forward"), f.0, c.0, 1e-5);
             match (f.1, c.1) {
                 (Some(a), Some(b)) => assert_close(&what("grad input"), a, b, 1e-4),
                 (None, None) => assert!(!input_grad),
@@ -1048,7 +1210,76 @@ mod tests {
         }
     }
 
-    /// Plain inference is not for the node: `conv2d` is `Conv2d::forward` there.
+    /// The dense forward (im2col + GEMM), plain and under autodiff, against Burn's
+    /// `conv2d`: 3x3 stride 1 and 2, 5x5, padding variants, bias, odd sizes, several tiles.
+    #[test]
+    fn dense_forward_matches_composed() {
+        let mut cases = vec![
+            Case::new([2, 5, 13, 11], 7, 3, 1, 1),
+            Case::new([3, 4, 11, 14], 6, 3, 2, 1),
+            Case::new([2, 3, 17, 12], 4, 5, 1, 1),
+            Case::new([1, 3, 12, 17], 5, 5, 2, 1),
+            Case::new([2, 12, 40, 200], 16, 3, 1, 1),
+            Case::new([1, 64, 9, 30], 64, 3, 2, 1),
+            Case::new([2, 5, 6, 7], 3, 1, 2, 1),
+        ];
+        for (i, padding) in [
+            PaddingConfig2d::Valid,
+            PaddingConfig2d::Same,
+            PaddingConfig2d::Explicit(0, 2, 1, 0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut case = Case::new([2, 3, 9, 10 + i], 4, 3, 1 + i % 2, 1);
+            case.padding = padding;
+            cases.push(case);
+        }
+        let mut dilated = Case::new([2, 3, 13, 12], 4, 3, 1, 1);
+        dilated.dilation = [2, 3];
+        cases.push(dilated);
+        let with_bias: Vec<Case> = cases
+            .iter()
+            .map(|c| Case {
+                bias: true,
+                ..c.clone()
+            })
+            .collect();
+        cases.extend(with_bias);
+        for (i, case) in cases.iter().enumerate() {
+            for (autodiff, device) in [(false, Device::flex()), (true, Device::flex().autodiff())] {
+                let conv = case.conv(50 + i as u64, &device);
+                let x = uniform(case.x, -2.0, 2.0, 60 + i as u64, &device);
+                let fused = try_conv2d_fused(&conv, x.clone()).expect("dense forward applies");
+                let composed = conv2d_composed(&conv, x.clone());
+                assert_close(
+                    &format!("forward {case:?} autodiff={autodiff}"),
+                    fused.into_data(),
+                    composed.into_data(),
+                    1e-5,
+                );
+                let via_dispatch = conv2d(&conv, x.clone());
+                assert_eq!(via_dispatch.dims(), conv2d_composed(&conv, x).dims());
+            }
+        }
+        // Pointwise convolutions, and many channels on few pixels, stay Flex's in inference.
+        let device = Device::flex();
+        for case in [
+            Case::new([2, 5, 6, 7], 3, 1, 1, 1),
+            Case::new([1, 256, 6, 8], 256, 3, 1, 1),
+        ] {
+            let conv = case.conv(9, &device);
+            let x = uniform(case.x, -1.0, 1.0, 10, &device);
+            assert!(try_conv2d_fused(&conv, x.clone()).is_err(), "{case:?}");
+            assert_eq!(
+                conv2d(&conv, x.clone()).into_data(),
+                conv2d_composed(&conv, x).into_data()
+            );
+        }
+    }
+
+    /// Plain inference of a depthwise convolution is not for the node: `conv2d` is
+    /// `Conv2d::forward` there.
     #[test]
     fn inference_falls_back_to_composed() {
         let device = Device::flex();
