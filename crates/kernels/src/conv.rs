@@ -36,6 +36,7 @@
 //! The path can be forced for benchmarking with [`set_conv_path`] or the environment variable
 //! `STALEFUSION_CONV` (`fused` or `composed`), read once.
 
+use crate::flex::{as_autodiff, as_flex, autodiff_context};
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use burn::backend::autodiff::NodeId;
@@ -224,29 +225,6 @@ fn padding_pair(
             (total / 2, total - total / 2)
         }
     }
-}
-
-fn autodiff_context<const D: usize>(tensor: &Tensor<D>) -> DispatchAutodiffContext {
-    tensor.clone().into_dispatch().autodiff
-}
-
-fn as_flex<const D: usize>(tensor: &Tensor<D>) -> Option<FlexTensor> {
-    tensor.clone().try_into_primitive::<Flex>().ok()
-}
-
-type AdTensor<C> = burn::backend::tensor::FloatTensor<Autodiff<Flex, C>>;
-
-/// The autodiff primitive of a tensor; a plain Flex tensor becomes an untracked constant.
-fn as_autodiff<const D: usize, C>(tensor: &Tensor<D>) -> Option<AdTensor<C>>
-where
-    C: CheckpointStrategy,
-    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
-{
-    tensor
-        .clone()
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .ok()
-        .or_else(|| as_flex(tensor).map(AdTensor::<C>::new))
 }
 
 fn fused_autodiff<C>(

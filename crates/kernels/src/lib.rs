@@ -3,4 +3,5 @@
 //! Burn ops on every other backend, so results agree everywhere to float tolerance.
 
 pub mod conv;
+pub mod flex;
 pub mod norm_act;

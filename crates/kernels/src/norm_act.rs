@@ -33,6 +33,7 @@
 //! The path can be forced for benchmarking with [`set_norm_act_path`] or the environment
 //! variable `STALEFUSION_NORM_ACT` (`fused`, `composed` or `skip`), read once.
 
+use crate::flex::{as_autodiff, as_flex, autodiff_context};
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -240,29 +241,6 @@ pub fn try_batch_norm_silu_fused<const D: usize>(
     x: Tensor<D>,
 ) -> Result<Tensor<D>, Box<Tensor<D>>> {
     try_batch_norm_act_fused(norm, x, Activation::Silu)
-}
-
-fn autodiff_context<const D: usize>(tensor: &Tensor<D>) -> DispatchAutodiffContext {
-    tensor.clone().into_dispatch().autodiff
-}
-
-fn as_flex<const D: usize>(tensor: &Tensor<D>) -> Option<FlexTensor> {
-    tensor.clone().try_into_primitive::<Flex>().ok()
-}
-
-type AdTensor<C> = burn::backend::tensor::FloatTensor<Autodiff<Flex, C>>;
-
-/// The autodiff primitive of a tensor; a plain Flex tensor becomes an untracked constant.
-fn as_autodiff<const D: usize, C>(tensor: &Tensor<D>) -> Option<AdTensor<C>>
-where
-    C: CheckpointStrategy,
-    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
-{
-    tensor
-        .clone()
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .ok()
-        .or_else(|| as_flex(tensor).map(AdTensor::<C>::new))
 }
 
 /// The `f32` values of a small tensor (a per-channel vector).

@@ -14,6 +14,7 @@ use burn::backend::{
 };
 use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
+use stalefusion_kernels::flex::{as_autodiff, as_flex, autodiff_context};
 
 use super::{Dims, LevelShapes};
 
@@ -99,29 +100,6 @@ pub fn try_ms_deform_attn_fused(
         ),
     };
     out.ok_or_else(|| unsupported(value, sampling_locations, attention_weights))
-}
-
-fn autodiff_context<const D: usize>(tensor: &Tensor<D>) -> DispatchAutodiffContext {
-    tensor.clone().into_dispatch().autodiff
-}
-
-fn as_flex<const D: usize>(tensor: &Tensor<D>) -> Option<FlexTensor> {
-    tensor.clone().try_into_primitive::<Flex>().ok()
-}
-
-type AdTensor<C> = burn::backend::tensor::FloatTensor<Autodiff<Flex, C>>;
-
-/// The autodiff primitive of a tensor; a plain Flex tensor becomes an untracked constant.
-fn as_autodiff<const D: usize, C>(tensor: &Tensor<D>) -> Option<AdTensor<C>>
-where
-    C: CheckpointStrategy,
-    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
-{
-    tensor
-        .clone()
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .ok()
-        .or_else(|| as_flex(tensor).map(AdTensor::<C>::new))
 }
 
 fn fused_plain(
