@@ -97,19 +97,7 @@ mod tests {
         DynamicFusionConfig::new(4, 3, 5, 8)
     }
 
-    /// `max |a − b| ≤ tol · max(1, max |b|)`.
-    fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
-        assert_eq!(a.shape(), b.shape(), "{what}: shapes");
-        let a = a.try_to_vec::<f32>().expect("f32");
-        let b = b.try_to_vec::<f32>().expect("f32");
-        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst <= tol * scale, "{what}: max difference {worst}");
-    }
+    use stalefusion_testkit::assert_close;
 
     fn inputs(seed: u64, device: &Device) -> [Tensor<4>; 3] {
         [(4, 0), (3, 1), (5, 2)].map(|(c, i)| uniform([B, c, H, W], -1.0, 1.0, seed + i, device))

@@ -1046,22 +1046,11 @@ mod tests {
         cases
     }
 
-    /// `max |a − b| ≤ tol · max(1, max |b|)`, and `a` not all zero.
+    /// [`stalefusion_testkit::assert_close`], and `a` not all zero.
     fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
-        assert_eq!(a.shape(), b.shape(), "{what}: shapes");
-        let a = a.convert::<f32>().try_into_vec::<f32>().expect("f32 data");
-        let b = b.convert::<f32>().try_into_vec::<f32>().expect("f32 data");
-        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
-        assert!(
-            worst <= tol * scale,
-            "{what}: max |fused − composed| = {worst} (scale {scale})"
-        );
-        assert!(a.iter().any(|x| *x != 0.0), "{what}: all zero");
+        let nonzero = a.iter::<f32>().any(|x| x != 0.0);
+        stalefusion_testkit::assert_close(what, a, b, tol);
+        assert!(nonzero, "{what}: all zero");
     }
 
     /// Output, and gradients of the input (if it requires one), weight and bias, fused

@@ -96,19 +96,7 @@ mod tests {
     const SHAPE: [usize; 4] = [2, 6, 9, 5];
     const OUT: usize = 12;
 
-    /// `max |a − b| ≤ tol · max(1, max |b|)`.
-    fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
-        assert_eq!(a.shape(), b.shape(), "{what}: shapes");
-        let a = a.try_to_vec::<f32>().expect("f32");
-        let b = b.try_to_vec::<f32>().expect("f32");
-        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst <= tol * scale, "{what}: max difference {worst}");
-    }
+    use stalefusion_testkit::assert_close;
 
     /// The layer as it was before the fused op: Burn's batch norm, then its ReLU.
     fn composed(

@@ -1,5 +1,6 @@
-//! Test helpers shared by the model crates (dev-dependency only): seeded random tensors and
-//! a check that every trainable parameter received a non-zero gradient.
+//! Test helpers shared by the model crates (dev-dependency only): seeded random tensors, a
+//! relative closeness check, and a check that every trainable parameter received a non-zero
+//! gradient.
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::prelude::*;
@@ -19,6 +20,24 @@ pub fn uniform<const D: usize>(
     let n = shape.iter().product();
     let values: Vec<f32> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
     Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Asserts `max |a − b| ≤ tol · max(1, max |b|)` over two tensors' values (same shape), naming
+/// `what` and the worst difference when it fails.
+pub fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
+    assert_eq!(a.shape(), b.shape(), "{what}: shapes");
+    let a = a.convert::<f32>().try_to_vec::<f32>().expect("f32 data");
+    let b = b.convert::<f32>().try_to_vec::<f32>().expect("f32 data");
+    let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst <= tol * scale,
+        "{what}: max difference {worst} (scale {scale})"
+    );
 }
 
 /// The number of trainable float parameters visited, and the module paths of those whose
