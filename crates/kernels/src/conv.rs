@@ -37,7 +37,7 @@
 //! `STALEFUSION_CONV` (`fused` or `composed`), read once.
 
 use crate::flex::{as_autodiff, as_flex, autodiff_context};
-use std::sync::atomic::{AtomicU8, Ordering};
+use crate::switch::PathSwitch;
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -68,51 +68,23 @@ pub enum ConvPath {
     Composed,
 }
 
-/// 0: not read yet; otherwise a [`ConvPath::code`].
-static PATH: AtomicU8 = AtomicU8::new(0);
-
-impl ConvPath {
-    fn code(self) -> u8 {
-        match self {
-            ConvPath::Fused => 1,
-            ConvPath::Composed => 2,
-        }
-    }
-
-    fn from_env() -> Self {
-        match std::env::var("STALEFUSION_CONV") {
-            Err(_) => ConvPath::Fused,
-            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
-                "" | "fused" => ConvPath::Fused,
-                "composed" => ConvPath::Composed,
-                other => {
-                    // A benchmarking switch: say so rather than fail a run over a typo.
-                    eprintln!("STALEFUSION_CONV={other:?} is not fused or composed; using fused");
-                    ConvPath::Fused
-                }
-            },
-        }
-    }
-}
+static PATH: PathSwitch = PathSwitch::new("STALEFUSION_CONV", &["fused", "composed"]);
 
 /// The path in use: the last [`set_conv_path`], else `STALEFUSION_CONV` (`fused` or
 /// `composed`; read on first use), else [`ConvPath::Fused`].
 pub fn conv_path() -> ConvPath {
-    match PATH.load(Ordering::Relaxed) {
-        1 => ConvPath::Fused,
-        2 => ConvPath::Composed,
-        _ => {
-            let path = ConvPath::from_env();
-            // A concurrent `set_conv_path` wins over the environment.
-            let _ = PATH.compare_exchange(0, path.code(), Ordering::Relaxed, Ordering::Relaxed);
-            conv_path()
-        }
+    match PATH.get() {
+        1 => ConvPath::Composed,
+        _ => ConvPath::Fused,
     }
 }
 
 /// Forces the path of every [`conv2d`] in the process (a benchmarking switch).
 pub fn set_conv_path(path: ConvPath) {
-    PATH.store(path.code(), Ordering::Relaxed);
+    PATH.set(match path {
+        ConvPath::Fused => 0,
+        ConvPath::Composed => 1,
+    });
 }
 
 /// `conv.forward(x)`, with the same values and gradients, by the fused node where it applies
@@ -672,6 +644,9 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
 mod kernel {
     use super::*;
 
+    #[cfg(test)]
+    use std::sync::atomic::{AtomicU8, Ordering};
+
     /// Caps the instruction set of the multiversioned kernels, so tests can run every
     /// version: 0 the best the CPU has, 1 at most AVX2, 2 the baseline.
     #[cfg(test)]
@@ -940,6 +915,7 @@ mod tests {
     use burn::module::Param;
     use burn::nn::conv::Conv2dConfig;
     use stalefusion_testkit::uniform;
+    use std::sync::atomic::Ordering;
 
     /// One test convolution: input shape, output channels, kernel, stride, padding, dilation,
     /// groups, bias.

@@ -5,3 +5,4 @@
 pub mod conv;
 pub mod flex;
 pub mod norm_act;
+mod switch;

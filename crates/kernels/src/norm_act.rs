@@ -34,7 +34,7 @@
 //! variable `STALEFUSION_NORM_ACT` (`fused`, `composed` or `skip`), read once.
 
 use crate::flex::{as_autodiff, as_flex, autodiff_context};
-use std::sync::atomic::{AtomicU8, Ordering};
+use crate::switch::PathSwitch;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{
@@ -90,57 +90,26 @@ pub enum NormActPath {
     Skip,
 }
 
-/// 0: not read yet; otherwise a [`NormActPath::code`].
-static PATH: AtomicU8 = AtomicU8::new(0);
-
-impl NormActPath {
-    fn code(self) -> u8 {
-        match self {
-            NormActPath::Fused => 1,
-            NormActPath::Composed => 2,
-            NormActPath::Skip => 3,
-        }
-    }
-
-    fn from_env() -> Self {
-        match std::env::var("STALEFUSION_NORM_ACT") {
-            Err(_) => NormActPath::Fused,
-            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
-                "" | "fused" => NormActPath::Fused,
-                "composed" => NormActPath::Composed,
-                "skip" => NormActPath::Skip,
-                other => {
-                    // A benchmarking switch: say so rather than fail a run over a typo.
-                    eprintln!(
-                        "STALEFUSION_NORM_ACT={other:?} is not fused, composed or skip; using fused"
-                    );
-                    NormActPath::Fused
-                }
-            },
-        }
-    }
-}
+static PATH: PathSwitch = PathSwitch::new("STALEFUSION_NORM_ACT", &["fused", "composed", "skip"]);
 
 /// The path in use: the last [`set_norm_act_path`], else `STALEFUSION_NORM_ACT` (`fused`,
 /// `composed` or `skip`; read on first use), else [`NormActPath::Fused`].
 pub fn norm_act_path() -> NormActPath {
-    match PATH.load(Ordering::Relaxed) {
-        1 => NormActPath::Fused,
-        2 => NormActPath::Composed,
-        3 => NormActPath::Skip,
-        _ => {
-            let path = NormActPath::from_env();
-            // A concurrent `set_norm_act_path` wins over the environment.
-            let _ = PATH.compare_exchange(0, path.code(), Ordering::Relaxed, Ordering::Relaxed);
-            norm_act_path()
-        }
+    match PATH.get() {
+        1 => NormActPath::Composed,
+        2 => NormActPath::Skip,
+        _ => NormActPath::Fused,
     }
 }
 
 /// Forces the path of every [`batch_norm_act`] (and [`batch_norm_silu`]) in the process (a
 /// benchmarking switch).
 pub fn set_norm_act_path(path: NormActPath) {
-    PATH.store(path.code(), Ordering::Relaxed);
+    PATH.set(match path {
+        NormActPath::Fused => 0,
+        NormActPath::Composed => 1,
+        NormActPath::Skip => 2,
+    });
 }
 
 /// `act(batch_norm(x))` for `x: [B, C, ...]`, exactly as `act.forward(norm.forward(x))`
@@ -673,6 +642,9 @@ pub(crate) mod kernel {
         per
     }
 
+    #[cfg(test)]
+    use std::sync::atomic::{AtomicU8, Ordering};
+
     /// Caps the instruction set of the multiversioned kernels, so tests can run every
     /// version: 0 the best the CPU has, 1 at most AVX2, 2 the baseline.
     #[cfg(test)]
@@ -1116,6 +1088,7 @@ mod tests {
     use burn::module::{Param, RunningState};
     use burn::nn::BatchNormConfig;
     use stalefusion_testkit::uniform;
+    use std::sync::atomic::Ordering;
 
     /// A batch norm on `device` with seeded `γ`, `β` and running statistics (each call builds
     /// its own running state: clones of one module would share it).
