@@ -187,6 +187,30 @@ fn train_resume_eval_and_infer() {
         assert!(r["n_gt"].as_u64().is_some());
     }
     assert!(eval_dir.join("table.md").is_file() && eval_dir.join("metrics.csv").is_file());
+    // The evaluated frames do not depend on which other sets are listed: the synchronized
+    // rows alone equal those of the evaluation of every set.
+    let sync_dir = s.dir.path().join("eval-sync");
+    ok(&[
+        "eval",
+        "--config",
+        cfg,
+        "--checkpoint",
+        p(&run_a),
+        "--out",
+        p(&sync_dir),
+        "--sets",
+        "synchronized",
+    ]);
+    let alone: Value = serde_json::from_str(
+        &std::fs::read_to_string(sync_dir.join("metrics.json")).expect("json"),
+    )
+    .expect("metrics.json");
+    let with_all: Vec<&Value> = records
+        .iter()
+        .filter(|r| r["set"] == "synchronized")
+        .collect();
+    let alone: Vec<&Value> = alone.as_array().expect("records").iter().collect();
+    assert_eq!(alone, with_all);
     // The staleness curve: F1 per class at -200, -100, 0, 100, 200 ms for each modality.
     let curve_dir = s.dir.path().join("curve");
     ok(&[

@@ -2,13 +2,14 @@
 //! in its mode (and may drop a modality at inference), the detections are matched to the
 //! ground truth, and precision / recall / F1 / AP come out per class.
 
+use std::collections::HashSet;
 use std::path::PathBuf;
 
 use burn::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use stalefusion_data::{Dataset, Sample, SampleConfig, SampleKey, sample_seed, to_tensors};
+use stalefusion_data::{Dataset, Mode, Sample, SampleConfig, SampleKey, sample_seed, to_tensors};
 use stalefusion_detector::{Detector, DetectorConfig};
 use stalefusion_eval::{EvalResult, Evaluator, GroundTruth, MatchCriterion};
 
@@ -24,8 +25,8 @@ pub struct EvalOptions {
     pub criterion: MatchCriterion,
     /// Score threshold of precision, recall and F1.
     pub score_threshold: f32,
-    /// At most this many samples per set, evenly spread over the keys every set can
-    /// assemble (the same keys for all sets).
+    /// At most this many samples per set: the synchronized keys of the validation logs,
+    /// evenly spread, less those a set's mode cannot assemble.
     pub max_samples: usize,
     /// Samples per forward pass.
     pub batch_size: usize,
@@ -44,6 +45,19 @@ pub struct SetResult {
     pub samples: usize,
     /// Samples that failed to assemble (damaged messages), left out.
     pub failed: usize,
+    /// Selected keys this set's mode cannot assemble (e.g. a frame 100 ms older than the
+    /// log's first), left out.
+    pub unassembled: usize,
+}
+
+/// The seed of a key's assembly draws: a function of the key alone, so a frame is assembled
+/// the same way whatever else is evaluated with it.
+pub fn key_seed(key: SampleKey) -> u64 {
+    sample_seed(
+        u64::from(key.log),
+        u64::from(key.sweep),
+        usize::from(key.camera),
+    )
 }
 
 /// The ground truth of a sample for evaluation.
@@ -78,8 +92,23 @@ pub fn evaluate(
     device: &Device,
     progress: &dyn Fn(&str, usize, usize),
 ) -> Result<Vec<SetResult>, RunError> {
-    // Every set evaluates the same (log, sweep, camera) keys: those all of its modes can
-    // assemble, evenly spread, so rows of the table differ only in the staleness.
+    // The evaluated keys are a property of the validation logs alone, not of the set list: at
+    // most `max_samples` of the synchronized keys, evenly spread. Each set evaluates those it
+    // can assemble (a stale mode loses a few at the log edges), so rows of one table, and of
+    // tables from different `--sets` lists, differ only in the staleness.
+    let reference = Dataset::open(
+        val_logs,
+        SampleConfig {
+            mode: Mode::Synchronized,
+            ..opts.sample.clone()
+        },
+    )
+    .map_err(|e| RunError::Data(format!("validation logs: {e}")))?;
+    let all = reference.keys();
+    let keys: Vec<SampleKey> = spread(all.len(), opts.max_samples)
+        .into_iter()
+        .map(|i| all[i])
+        .collect();
     let mut datasets = Vec::with_capacity(opts.sets.len());
     for set in &opts.sets {
         let sample_cfg = SampleConfig {
@@ -90,30 +119,22 @@ pub fn evaluate(
             .map_err(|e| RunError::Data(format!("set {}: {e}", set.name)))?;
         datasets.push(ds);
     }
-    let mut common: Vec<SampleKey> = datasets
-        .first()
-        .map(|d| d.keys().to_vec())
-        .unwrap_or_default();
-    for ds in &datasets[1.min(datasets.len())..] {
-        let keys: std::collections::HashSet<SampleKey> = ds.keys().iter().copied().collect();
-        common.retain(|k| keys.contains(k));
-    }
-    let keys: Vec<SampleKey> = spread(common.len(), opts.max_samples)
-        .into_iter()
-        .map(|i| common[i])
-        .collect();
     let mut out = Vec::with_capacity(opts.sets.len());
     for (set, ds) in opts.sets.iter().zip(&datasets) {
+        let assemblable: HashSet<SampleKey> = ds.keys().iter().copied().collect();
+        let set_keys: Vec<SampleKey> = keys
+            .iter()
+            .copied()
+            .filter(|k| assemblable.contains(k))
+            .collect();
         let mut evaluator = Evaluator::new(opts.criterion)?;
         let mut failed = 0;
         let mut done = 0;
-        for (c, chunk) in keys.chunks(opts.batch_size.max(1)).enumerate() {
-            let first = c * opts.batch_size.max(1);
+        for chunk in set_keys.chunks(opts.batch_size.max(1)) {
             let samples: Vec<Result<Sample, String>> = chunk
                 .par_iter()
-                .enumerate()
-                .map(|(j, &key)| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(sample_seed(0, 0, first + j));
+                .map(|&key| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(key_seed(key));
                     ds.sample(key, &mut rng).map_err(|e| e.to_string())
                 })
                 .collect();
@@ -130,13 +151,14 @@ pub fn evaluate(
             for (sample, dets) in samples.iter().zip(&detections) {
                 evaluator.add_frame(dets, &ground_truth(sample));
             }
-            progress(&set.name, done, keys.len());
+            progress(&set.name, done, set_keys.len());
         }
         out.push(SetResult {
             set: set.name.clone(),
             result: evaluator.finish(opts.score_threshold),
             samples: evaluator.frames(),
             failed,
+            unassembled: keys.len() - set_keys.len(),
         });
     }
     Ok(out)

@@ -157,6 +157,13 @@ pub fn run(args: Args) -> Result<()> {
                 r.set, r.failed
             );
         }
+        if r.unassembled > 0 {
+            eprintln!(
+                "note: set {}: {} of the selected frames cannot be assembled in its mode \
+                 (log edges), left out",
+                r.set, r.unassembled
+            );
+        }
     }
     let recs = records(&results, &name);
     let table = markdown_table(&recs);
