@@ -306,7 +306,7 @@ fn run_config_errors_name_the_key_and_the_file() {
 
 /// A fake run directory trained with `p_s` whose evaluation has the given F1 per class
 /// (Car, Cyc, Ped) on the synchronized set.
-fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3]) -> PathBuf {
+fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3], n_gt: [usize; 3]) -> PathBuf {
     use stalefusion_eval::{EvalRecord, write_json};
     use stalefusion_geom::Class;
     let dir = root.join(name);
@@ -325,8 +325,8 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3]) -> PathBuf {
     .expect("write");
     let records: Vec<EvalRecord> = Class::ALL
         .iter()
-        .zip(f1)
-        .map(|(&class, f1)| EvalRecord {
+        .zip(f1.into_iter().zip(n_gt))
+        .map(|(&class, (f1, n_gt))| EvalRecord {
             set: "synchronized".into(),
             model: name.into(),
             class,
@@ -337,7 +337,7 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3]) -> PathBuf {
             tp: 1,
             fp: 0,
             r#fn: 0,
-            n_gt: 1,
+            n_gt,
             score_threshold: 0.3,
             criterion: "test".into(),
         })
@@ -349,14 +349,17 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3]) -> PathBuf {
 #[test]
 fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let a = fake_run(dir.path(), "ps-0", 0.0, [0.5, 0.4, 0.2]);
-    let b = fake_run(dir.path(), "ps-0.1", 0.1, [0.55, 0.4, 0.3]);
+    let a = fake_run(dir.path(), "ps-0", 0.0, [0.5, 0.4, 0.2], [9, 3, 4]);
+    let b = fake_run(dir.path(), "ps-0.1", 0.1, [0.55, 0.4, 0.3], [9, 3, 4]);
+    // A run whose frames hold no cyclist: its Cyc F1 is absent, not 0.
+    let c = fake_run(dir.path(), "ps-0.2", 0.2, [0.45, 0.0, 0.2], [9, 0, 4]);
     let out = dir.path().join("sweep");
     ok(&[
         "sweep-report",
         "--runs",
         p(&b),
         p(&a),
+        p(&c),
         "--sets",
         "synchronized",
         "--out",
@@ -377,7 +380,13 @@ fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
             .expect("number");
         assert!((v - norm).abs() < 1e-9, "{line}");
     }
-    assert!(out.join("ps_sweep.png").is_file() && out.join("ps_sweep.md").is_file());
+    let md = std::fs::read_to_string(out.join("ps_sweep.md")).expect("md");
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| 0.2 |"))
+        .expect("P_S = 0.2 row");
+    assert!(row.contains("| 0.900 | - | - |"), "{row}");
+    assert!(out.join("ps_sweep.png").is_file());
     // The combined table of both runs.
     let table = ok(&[
         "table",

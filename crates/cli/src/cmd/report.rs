@@ -101,10 +101,11 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
     if base_ps != 0.0 {
         bail!("the sweep needs a P_S = 0 run as the baseline (smallest P_S here: {base_ps})");
     }
+    // A class without ground truth in the set has no F1 (the table's `-`), not F1 = 0.
     let f1 = |records: &[EvalRecord], set: &str, class: Class| {
         records
             .iter()
-            .find(|r| r.set == set && r.class == class)
+            .find(|r| r.set == set && r.class == class && r.n_gt > 0)
             .map(|r| r.f1)
     };
     let mut csv = String::from("p_s,set,class,f1,f1_baseline,f1_normalized\n");
@@ -139,8 +140,8 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
                     b.unwrap_or(f64::NAN)
                 ));
                 md.push_str(&format!(
-                    " {:.3} | {} |",
-                    v.unwrap_or(f64::NAN),
+                    " {} | {} |",
+                    v.map_or_else(|| "-".into(), |v| format!("{v:.3}")),
                     if norm.is_finite() {
                         format!("{norm:.3}")
                     } else {
