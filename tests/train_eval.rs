@@ -340,6 +340,8 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3], n_gt: [usize; 3]) -
             n_gt,
             score_threshold: 0.3,
             criterion: "test".into(),
+            f1_lo: None,
+            f1_hi: None,
         })
         .collect();
     write_json(&dir.join("eval/metrics.json"), &records).expect("json");

@@ -41,7 +41,10 @@ pub mod report;
 pub use criterion::MatchCriterion;
 pub use error::EvalError;
 pub use matching::{FrameMatch, GroundTruth, Outcome, match_frame};
-pub use metrics::{ClassMetrics, EvalResult, Evaluator, PrPoint, average_precision};
+pub use metrics::{
+    BOOTSTRAP_RESAMPLES, ClassMetrics, EvalResult, Evaluator, PrPoint, average_precision,
+};
 pub use report::{
-    CSV_COLUMNS, EvalRecord, markdown_table, read_csv, read_json, write_csv, write_json,
+    CSV_COLUMNS, EvalRecord, markdown_f1_intervals, markdown_table, read_csv, read_json, write_csv,
+    write_json,
 };

@@ -9,6 +9,10 @@
 //!   `f1 = 2 p r / (p + r)` (0 when `p + r = 0`).
 //! - `ap`: all-point interpolated average precision (VOC 2010+) over the detections of every
 //!   score, independent of the threshold; see [`average_precision`].
+//! - `f1_interval`: a 95 % percentile-bootstrap interval of F1 over frames (frames resampled
+//!   with replacement, [`BOOTSTRAP_RESAMPLES`] times from a fixed seed), so a reader can tell
+//!   a difference between rows from the sampling noise of the evaluated frames. Frames of one
+//!   drive are correlated, so the interval is a lower bound of the real uncertainty.
 
 use serde::{Deserialize, Serialize};
 use stalefusion_geom::{Class, Detection};
@@ -29,8 +33,10 @@ pub struct Evaluator {
     frames: usize,
     /// Non-ignored ground-truth boxes per class index.
     n_gt: [usize; 3],
-    /// Per class index: `(score, is_tp)` of every detection that is a TP or an FP.
-    scored: [Vec<(f32, bool)>; 3],
+    /// Per class index: `(score, is_tp, frame)` of every detection that is a TP or an FP.
+    scored: [Vec<(f32, bool, u32)>; 3],
+    /// Non-ignored ground-truth boxes per frame and class index (for the bootstrap).
+    frame_gt: Vec<[u32; 3]>,
     /// Detections dropped because their score was NaN.
     nan_scores: usize,
 }
@@ -56,7 +62,15 @@ pub struct ClassMetrics {
     pub r#fn: usize,
     /// Non-ignored ground-truth boxes.
     pub n_gt: usize,
+    /// 95 % bootstrap interval of `f1` over frames; `None` without ground truth.
+    #[serde(default)]
+    pub f1_interval: Option<[f64; 2]>,
 }
+
+/// Resamples of the F1 bootstrap.
+pub const BOOTSTRAP_RESAMPLES: usize = 1000;
+/// Seed of the F1 bootstrap: fixed, so the same frames give the same interval.
+pub const BOOTSTRAP_SEED: u64 = 0x005e_edf1;
 
 /// The result of an evaluation at one score threshold.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -95,6 +109,8 @@ impl EvalResult {
                 fp: m.fp,
                 r#fn: m.r#fn,
                 n_gt: m.n_gt,
+                f1_lo: m.f1_interval.map(|i| i[0]),
+                f1_hi: m.f1_interval.map(|i| i[1]),
                 score_threshold: self.score_threshold,
                 criterion: self.criterion.clone(),
             })
@@ -127,6 +143,7 @@ impl Evaluator {
             frames: 0,
             n_gt: [0; 3],
             scored: Default::default(),
+            frame_gt: Vec::new(),
             nan_scores: 0,
         })
     }
@@ -157,11 +174,15 @@ impl Evaluator {
                 Outcome::FalsePositive => false,
                 Outcome::Ignored { .. } => continue,
             };
-            self.scored[kept[i].class.index()].push((kept[i].score, is_tp));
+            let frame = self.frames as u32;
+            self.scored[kept[i].class.index()].push((kept[i].score, is_tp, frame));
         }
+        let mut gt = [0u32; 3];
         for g in ground_truth.iter().filter(|g| !g.ignore) {
             self.n_gt[g.class.index()] += 1;
+            gt[g.class.index()] += 1;
         }
+        self.frame_gt.push(gt);
         self.frames += 1;
     }
 
@@ -173,8 +194,10 @@ impl Evaluator {
                 let k = class.index();
                 let n_gt = self.n_gt[k];
                 let (mut tp, mut fp) = (0, 0);
-                let kept = self.scored[k].iter().filter(|(s, _)| *s >= score_threshold);
-                for &(_, is_tp) in kept {
+                let kept = self.scored[k]
+                    .iter()
+                    .filter(|(s, ..)| *s >= score_threshold);
+                for &(_, is_tp, _) in kept {
                     if is_tp {
                         tp += 1;
                     } else {
@@ -193,6 +216,7 @@ impl Evaluator {
                     fp,
                     r#fn: n_gt - tp,
                     n_gt,
+                    f1_interval: (n_gt > 0).then(|| self.f1_interval(k, score_threshold)),
                 }
             })
             .collect();
@@ -205,6 +229,44 @@ impl Evaluator {
         }
     }
 
+    /// The 95 % percentile-bootstrap interval of class `k`'s F1 at `score_threshold`: the
+    /// frames are resampled with replacement [`BOOTSTRAP_RESAMPLES`] times and the 2.5 % and
+    /// 97.5 % quantiles (nearest rank) of the resampled F1 are returned.
+    fn f1_interval(&self, k: usize, score_threshold: f32) -> [f64; 2] {
+        let n = self.frames;
+        // Per frame: (tp, fp, n_gt) of class k at the threshold.
+        let mut counts = vec![(0u32, 0u32, 0u32); n];
+        for (c, gt) in counts.iter_mut().zip(&self.frame_gt) {
+            c.2 = gt[k];
+        }
+        for &(score, is_tp, frame) in &self.scored[k] {
+            if score >= score_threshold {
+                let c = &mut counts[frame as usize];
+                if is_tp {
+                    c.0 += 1;
+                } else {
+                    c.1 += 1;
+                }
+            }
+        }
+        let mut rng = SplitMix64(BOOTSTRAP_SEED ^ k as u64);
+        let mut f1s: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
+            .map(|_| {
+                let (mut tp, mut fp, mut gt) = (0usize, 0usize, 0usize);
+                for _ in 0..n {
+                    let c = counts[rng.below(n)];
+                    tp += c.0 as usize;
+                    fp += c.1 as usize;
+                    gt += c.2 as usize;
+                }
+                f1(ratio(tp, tp + fp), ratio(tp, gt))
+            })
+            .collect();
+        f1s.sort_by(f64::total_cmp);
+        let at = |q: f64| f1s[((f1s.len() - 1) as f64 * q).round() as usize];
+        [at(0.025), at(0.975)]
+    }
+
     /// The precision-recall curve of `class` over all frames: one point per distinct score,
     /// by descending score (so ascending recall); tied scores enter together.
     pub fn pr_curve(&self, class: Class) -> Vec<PrPoint> {
@@ -214,7 +276,7 @@ impl Evaluator {
         let n_gt = self.n_gt[k];
         let (mut tp, mut fp) = (0, 0);
         let mut curve = Vec::new();
-        for (i, &(score, is_tp)) in all.iter().enumerate() {
+        for (i, &(score, is_tp, _)) in all.iter().enumerate() {
             if is_tp {
                 tp += 1;
             } else {
@@ -250,6 +312,25 @@ pub fn average_precision(curve: &[PrPoint]) -> f64 {
         ap += (curve[k].recall - prev) * envelope;
     }
     ap
+}
+
+/// A small, fixed generator for the bootstrap (SplitMix64): the interval must not change
+/// with a dependency's generator.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `0..n` (`n > 0`), by the multiply-shift reduction.
+    fn below(&mut self, n: usize) -> usize {
+        ((u128::from(self.next()) * n as u128) >> 64) as usize
+    }
 }
 
 /// `num / den`, 0 when `den = 0`.
@@ -310,6 +391,72 @@ mod tests {
             assert_eq!((m.tp, m.fp, m.r#fn), (0, 0, 3));
             assert_eq!((m.precision, m.recall, m.f1, m.ap), (0.0, 0.0, 0.0, 1.0));
         }
+    }
+
+    /// `n` frames cycling through four kinds: a hit, a miss, a hit with a false positive,
+    /// and a hit plus a missed second car.
+    fn mixed_frames(n: usize) -> Evaluator {
+        let mut e = eval();
+        for f in 0..n {
+            let z = 10.0 + (f % 7) as f64;
+            match f % 4 {
+                0 => e.add_frame(&[det(Class::Car, 0.9, 0.0, z)], &[gt(Class::Car, 0.0, z)]),
+                1 => e.add_frame(&[], &[gt(Class::Car, 0.0, z)]),
+                2 => e.add_frame(
+                    &[det(Class::Car, 0.9, 0.0, z), det(Class::Car, 0.8, 8.0, z)],
+                    &[gt(Class::Car, 0.0, z)],
+                ),
+                _ => e.add_frame(
+                    &[det(Class::Car, 0.9, 0.0, z)],
+                    &[gt(Class::Car, 0.0, z), gt(Class::Car, -8.0, z)],
+                ),
+            }
+        }
+        e
+    }
+
+    #[test]
+    fn f1_interval_brackets_f1_and_shrinks_with_more_frames() {
+        let small = mixed_frames(40).finish(0.5);
+        let car = small.class(Class::Car);
+        // 30 TP, 10 FP, 20 FN: P = 0.75, R = 0.6.
+        assert_eq!((car.tp, car.fp, car.r#fn), (30, 10, 20));
+        let [lo, hi] = car.f1_interval.expect("an interval with ground truth");
+        assert!(lo < car.f1 && car.f1 < hi, "{lo} {} {hi}", car.f1);
+        // Sixteen times the frames: the interval narrows about four-fold (1/sqrt(n)).
+        let big = mixed_frames(640).finish(0.5);
+        let big_car = big.class(Class::Car);
+        assert!((big_car.f1 - car.f1).abs() < EPS);
+        let [blo, bhi] = big_car.f1_interval.expect("interval");
+        let ratio = (hi - lo) / (bhi - blo);
+        assert!((2.8..5.5).contains(&ratio), "width ratio {ratio}");
+        // The same frames give the same interval; a class without objects has none.
+        assert_eq!(
+            mixed_frames(40).finish(0.5).class(Class::Car).f1_interval,
+            car.f1_interval
+        );
+        assert_eq!(small.class(Class::Ped).f1_interval, None);
+    }
+
+    #[test]
+    fn f1_interval_of_identical_frames_is_a_point() {
+        let mut e = eval();
+        for _ in 0..20 {
+            e.add_frame(
+                &[
+                    det(Class::Car, 0.9, 0.0, 10.0),
+                    det(Class::Car, 0.7, 8.0, 10.0),
+                ],
+                &[gt(Class::Car, 0.0, 10.0), gt(Class::Car, -8.0, 10.0)],
+            );
+        }
+        let car = *e.finish(0.5).class(Class::Car);
+        let [lo, hi] = car.f1_interval.expect("interval");
+        assert!((car.f1 - 0.5).abs() < EPS);
+        assert!(
+            (lo - 0.5).abs() < EPS && (hi - 0.5).abs() < EPS,
+            "{lo} {hi}"
+        );
     }
 
     #[test]

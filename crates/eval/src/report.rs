@@ -1,7 +1,9 @@
 //! Result records and their files: CSV, JSON and the paper's Table 1 as Markdown.
 //!
 //! CSV columns, in this order (one row per set × model × class):
-//! `set,model,class,precision,recall,f1,ap,tp,fp,fn,n_gt,score_threshold,criterion`.
+//! `set,model,class,precision,recall,f1,ap,tp,fp,fn,n_gt,score_threshold,criterion,f1_lo,f1_hi`
+//! (`f1_lo` / `f1_hi`: the 95 % bootstrap interval of F1 over frames, empty without ground
+//! truth; files without these two columns, written before they existed, still read).
 //! Ratios are written as fractions in `[0, 1]` with the shortest text that reads back exactly;
 //! fields holding a comma, quote or line break are quoted (RFC 4180). Both writers are atomic:
 //! they write `<path>.tmp` and rename it to `path` (creating missing parent folders).
@@ -44,10 +46,17 @@ pub struct EvalRecord {
     pub score_threshold: f32,
     /// The match criterion's name ([`crate::MatchCriterion::name`]).
     pub criterion: String,
+    /// Lower end of the 95 % bootstrap interval of `f1` over frames (none without ground
+    /// truth, or in records written before intervals existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub f1_lo: Option<f64>,
+    /// Upper end of that interval.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub f1_hi: Option<f64>,
 }
 
 /// The CSV header, one name per [`EvalRecord`] field in order.
-pub const CSV_COLUMNS: [&str; 13] = [
+pub const CSV_COLUMNS: [&str; 15] = [
     "set",
     "model",
     "class",
@@ -61,7 +70,12 @@ pub const CSV_COLUMNS: [&str; 13] = [
     "n_gt",
     "score_threshold",
     "criterion",
+    "f1_lo",
+    "f1_hi",
 ];
+
+/// The columns of files written before the F1 interval existed.
+const LEGACY_COLUMNS: usize = 13;
 
 /// Writes `records` as CSV (header + one row each), atomically.
 pub fn write_csv(path: &Path, records: &[EvalRecord]) -> Result<(), EvalError> {
@@ -82,6 +96,8 @@ pub fn write_csv(path: &Path, records: &[EvalRecord]) -> Result<(), EvalError> {
             r.n_gt.to_string(),
             r.score_threshold.to_string(),
             csv_field(&r.criterion),
+            r.f1_lo.map_or_else(String::new, |v| v.to_string()),
+            r.f1_hi.map_or_else(String::new, |v| v.to_string()),
         ];
         text.push_str(&fields.join(","));
         text.push('\n');
@@ -102,8 +118,9 @@ pub fn read_csv(path: &Path) -> Result<Vec<EvalRecord>, EvalError> {
     };
     let rows = parse_csv(&text).map_err(|(line, m)| err(line, m))?;
     let mut rows = rows.into_iter();
-    match rows.next() {
-        Some((_, header)) if header == CSV_COLUMNS => {}
+    let columns = match rows.next() {
+        Some((_, header)) if header == CSV_COLUMNS => CSV_COLUMNS.len(),
+        Some((_, header)) if header == CSV_COLUMNS[..LEGACY_COLUMNS] => LEGACY_COLUMNS,
         Some((line, header)) => {
             return Err(err(
                 line,
@@ -115,17 +132,24 @@ pub fn read_csv(path: &Path) -> Result<Vec<EvalRecord>, EvalError> {
             ));
         }
         None => return Err(err(1, "empty file, expected a header".to_string())),
-    }
+    };
     rows.map(|(line, f)| {
-        if f.len() != CSV_COLUMNS.len() {
+        if f.len() != columns {
             return Err(err(
                 line,
-                format!("expected {} fields, got {}", CSV_COLUMNS.len(), f.len()),
+                format!("expected {columns} fields, got {}", f.len()),
             ));
         }
         let num = |i: usize| -> Result<f64, EvalError> {
             f[i].parse()
                 .map_err(|e| err(line, format!("column `{}`: {e}", CSV_COLUMNS[i])))
+        };
+        // An interval end: absent in legacy files, empty without ground truth.
+        let bound = |i: usize| -> Result<Option<f64>, EvalError> {
+            match f.get(i).map(String::as_str) {
+                None | Some("") => Ok(None),
+                Some(_) => num(i).map(Some),
+            }
         };
         let count = |i: usize| -> Result<usize, EvalError> {
             f[i].parse()
@@ -148,6 +172,8 @@ pub fn read_csv(path: &Path) -> Result<Vec<EvalRecord>, EvalError> {
                 .parse()
                 .map_err(|e| err(line, format!("column `score_threshold`: {e}")))?,
             criterion: f[12].clone(),
+            f1_lo: bound(13)?,
+            f1_hi: bound(14)?,
         })
     })
     .collect()
@@ -270,6 +296,54 @@ pub fn markdown_table(records: &[EvalRecord]) -> String {
     out
 }
 
+/// F1 with its 95 % bootstrap interval over frames, as Markdown: one row per (set, model) in
+/// order of first appearance, one column per class in the paper's order, cells
+/// `22.5% (20.9-24.1)`; `-` where F1 is undefined (no objects), the value alone where a record
+/// has no interval.
+pub fn markdown_f1_intervals(records: &[EvalRecord]) -> String {
+    let mut rows: Vec<(&str, &str)> = Vec::new();
+    let mut cells: Vec<[String; 3]> = Vec::new();
+    for r in records {
+        let key = (r.set.as_str(), r.model.as_str());
+        let row = match rows.iter().position(|k| *k == key) {
+            Some(i) => i,
+            None => {
+                rows.push(key);
+                cells.push(std::array::from_fn(|_| "-".to_string()));
+                rows.len() - 1
+            }
+        };
+        let col = TABLE_CLASSES
+            .iter()
+            .position(|&c| c == r.class)
+            .expect("every class is a table column");
+        cells[row][col] = match (r.n_gt > 0, r.f1_lo, r.f1_hi) {
+            (false, ..) => "-".to_string(),
+            (true, Some(lo), Some(hi)) => {
+                format!("{:.1}% ({:.1}-{:.1})", r.f1 * 100.0, lo * 100.0, hi * 100.0)
+            }
+            (true, ..) => format!("{:.1}%", r.f1 * 100.0),
+        };
+    }
+    let mut out = String::from("| Validation dataset | Model |");
+    for c in TABLE_CLASSES {
+        let _ = write!(out, " F1 {c} (95% CI) |");
+    }
+    out.push_str("\n|:---|:---|");
+    out.push_str(&"---:|".repeat(3));
+    out.push('\n');
+    for ((set, model), row) in rows.iter().zip(&cells) {
+        let _ = writeln!(
+            out,
+            "| {} | {} | {} |",
+            md_escape(set),
+            md_escape(model),
+            row.join(" | ")
+        );
+    }
+    out
+}
+
 fn md_escape(s: &str) -> String {
     s.replace('|', "\\|")
 }
@@ -377,6 +451,8 @@ mod tests {
             n_gt: 4,
             score_threshold: 0.3,
             criterion: "bev_center(car=2m;cyc=1m;ped=1m)".to_string(),
+            f1_lo: Some(f1 * 0.9),
+            f1_hi: Some(f1 * 1.1),
         }
     }
 
@@ -470,6 +546,22 @@ Matching: bev_center(car=2m;cyc=1m;ped=1m); score threshold: 0.3.
     }
 
     #[test]
+    fn f1_intervals_table() {
+        let mut recs = paper_rows();
+        (recs[1].n_gt, recs[1].f1_lo, recs[1].f1_hi) = (0, None, None);
+        (recs[2].f1_lo, recs[2].f1_hi) = (None, None);
+        let t = markdown_f1_intervals(&recs);
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines.len(), 2 + 3, "{t}");
+        // Paper order Cyc, Car, Ped; Car F1 0.528 with the test interval 0.9x-1.1x; no Cyc
+        // objects: `-`; Ped without an interval: the value alone.
+        assert_eq!(
+            lines[2],
+            "| synchronized | baseline | - | 52.8% (47.5-58.1) | 28.2% |"
+        );
+    }
+
+    #[test]
     fn csv_and_json_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let mut recs = paper_rows();
@@ -477,13 +569,28 @@ Matching: bev_center(car=2m;cyc=1m;ped=1m); score threshold: 0.3.
         recs[0].set = "with, comma and \"quotes\"\nand a line break".to_string();
         recs[1].precision = 1.0 / 3.0;
         recs[2].score_threshold = 0.123_456_79;
+        // A record without an interval (no ground truth) keeps it absent.
+        (recs[3].f1_lo, recs[3].f1_hi) = (None, None);
         let csv = dir.path().join("nested/out/eval.csv");
         write_csv(&csv, &recs).unwrap();
         assert_eq!(read_csv(&csv).unwrap(), recs);
         let text = std::fs::read_to_string(&csv).unwrap();
         assert!(text.starts_with(
-            "set,model,class,precision,recall,f1,ap,tp,fp,fn,n_gt,score_threshold,criterion\n"
+            "set,model,class,precision,recall,f1,ap,tp,fp,fn,n_gt,score_threshold,criterion,f1_lo,\
+             f1_hi\n"
         ));
+        // A file from before the interval columns reads, without intervals.
+        let legacy = dir.path().join("legacy.csv");
+        std::fs::write(
+            &legacy,
+            format!(
+                "{}\ns,m,Car,0.5,0.25,0.3,0.2,1,1,3,4,0.3,c\n",
+                CSV_COLUMNS[..13].join(",")
+            ),
+        )
+        .unwrap();
+        let old = read_csv(&legacy).unwrap();
+        assert_eq!((old[0].f1, old[0].f1_lo, old[0].f1_hi), (0.3, None, None));
 
         let json = dir.path().join("eval.json");
         write_json(&json, &recs).unwrap();
@@ -522,7 +629,7 @@ Matching: bev_center(car=2m;cyc=1m;ped=1m); score threshold: 0.3.
 
         let bad_row = dir.path().join("bad_row.csv");
         let mut text = CSV_COLUMNS.join(",");
-        text.push_str("\ns,m,Truck,1,1,1,1,1,0,0,1,0.5,c\n");
+        text.push_str("\ns,m,Truck,1,1,1,1,1,0,0,1,0.5,c,,\n");
         std::fs::write(&bad_row, text).unwrap();
         let msg = read_csv(&bad_row).unwrap_err().to_string();
         assert!(msg.contains("line 2") && msg.contains("Truck"), "{msg}");

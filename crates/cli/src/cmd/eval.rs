@@ -4,7 +4,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use stalefusion_eval::{EvalRecord, MatchCriterion, markdown_table, write_csv, write_json};
+use stalefusion_eval::{
+    EvalRecord, MatchCriterion, markdown_f1_intervals, markdown_table, write_csv, write_json,
+};
 use stalefusion_geom::Class;
 use stalefusion_run::model::{device, load, locate};
 use stalefusion_run::{EvalOptions, EvalSet, RunConfig, SetResult, evaluate, sources};
@@ -166,7 +168,12 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     let recs = records(&results, &name);
-    let table = markdown_table(&recs);
+    // The paper's table, then F1 with its bootstrap interval over the evaluated frames.
+    let table = format!(
+        "{}\nF1 with its 95% bootstrap interval over the evaluated frames:\n\n{}",
+        markdown_table(&recs),
+        markdown_f1_intervals(&recs)
+    );
     println!("{table}");
     std::fs::write(out.join("table.md"), &table)
         .with_context(|| format!("writing {}", out.join("table.md").display()))?;

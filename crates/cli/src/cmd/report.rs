@@ -102,13 +102,15 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         bail!("the sweep needs a P_S = 0 run as the baseline (smallest P_S here: {base_ps})");
     }
     // A class without ground truth in the set has no F1 (the table's `-`), not F1 = 0.
-    let f1 = |records: &[EvalRecord], set: &str, class: Class| {
+    let find = |records: &'_ [EvalRecord], set: &str, class: Class| -> Option<EvalRecord> {
         records
             .iter()
             .find(|r| r.set == set && r.class == class && r.n_gt > 0)
-            .map(|r| r.f1)
+            .cloned()
     };
-    let mut csv = String::from("p_s,set,class,f1,f1_baseline,f1_normalized\n");
+    let f1 =
+        |records: &[EvalRecord], set: &str, class: Class| find(records, set, class).map(|r| r.f1);
+    let mut csv = String::from("p_s,set,class,f1,f1_lo,f1_hi,f1_baseline,f1_normalized\n");
     let mut md = String::from("| P_S | set |");
     for c in Class::ALL {
         md.push_str(&format!(" F1 {0} | F1/F1(0) {0} |", c.name()));
@@ -129,19 +131,26 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             md.push_str(&format!("| {p_s} | {set} |"));
             for (i, class) in Class::ALL.iter().enumerate() {
                 let (v, b) = (f1(records, set, *class), f1(&base, set, *class));
+                let interval = find(records, set, *class).and_then(|r| r.f1_lo.zip(r.f1_hi));
                 let norm = match (v, b) {
                     (Some(v), Some(b)) if b > 0.0 => v / b,
                     _ => f64::NAN,
                 };
                 csv.push_str(&format!(
-                    "{p_s},{set},{},{},{},{norm}\n",
+                    "{p_s},{set},{},{},{},{},{},{norm}\n",
                     class.name(),
                     v.unwrap_or(f64::NAN),
+                    interval.map_or(f64::NAN, |i| i.0),
+                    interval.map_or(f64::NAN, |i| i.1),
                     b.unwrap_or(f64::NAN)
                 ));
+                let cell = match (v, interval) {
+                    (Some(v), Some((lo, hi))) => format!("{v:.3} ({lo:.3}-{hi:.3})"),
+                    (Some(v), None) => format!("{v:.3}"),
+                    (None, _) => "-".into(),
+                };
                 md.push_str(&format!(
-                    " {} | {} |",
-                    v.map_or_else(|| "-".into(), |v| format!("{v:.3}")),
+                    " {cell} | {} |",
                     if norm.is_finite() {
                         format!("{norm:.3}")
                     } else {
