@@ -71,7 +71,7 @@ train "$base_cfg" "$base"
 train "$aug_cfg" "$aug"
 evaluate "$base_cfg" "$base" synchronized,camera-stale-100ms,camera-dropout,lidar-stale-100ms,radar-stale-100ms
 evaluate "$aug_cfg" "$aug" synchronized,camera-stale-100ms,lidar-stale-100ms,radar-stale-100ms
-table=$("${bin[@]}" table --metrics "$base/eval/metrics.json" "$aug/eval/metrics.json" --rows \
+table=$("${bin[@]}" table --intervals --metrics "$base/eval/metrics.json" "$aug/eval/metrics.json" --rows \
     synchronized:baseline,synchronized:augmented,camera-stale-100ms:baseline,camera-stale-100ms:augmented,camera-dropout:baseline,lidar-stale-100ms:baseline,lidar-stale-100ms:augmented,radar-stale-100ms:baseline,radar-stale-100ms:augmented)
 wall=$(( $(date +%s) - start ))
 # A hand-written discussion after a `<!-- discussion -->` line of the old file is kept.

@@ -340,8 +340,8 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3], n_gt: [usize; 3]) -
             n_gt,
             score_threshold: 0.3,
             criterion: "test".into(),
-            f1_lo: None,
-            f1_hi: None,
+            f1_lo: (n_gt > 0).then_some(f1 - 0.05),
+            f1_hi: (n_gt > 0).then_some(f1 + 0.05),
         })
         .collect();
     write_json(&dir.join("eval/metrics.json"), &records).expect("json");
@@ -397,9 +397,15 @@ fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
         p(&b.join("eval/metrics.json")),
         "--rows",
         "synchronized:ps-0,synchronized:ps-0.1",
+        "--intervals",
     ]);
     assert!(
         table.contains("ps-0.1") && table.contains("55.0%"),
         "{table}"
     );
+    assert!(
+        table.contains("| synchronized | ps-0.1 | 40.0% (35.0-45.0) | 55.0% (50.0-60.0) |"),
+        "{table}"
+    );
+    assert!(md.contains("0.550 (0.500-0.600)"), "{md}");
 }

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use stalefusion_data::Mode;
-use stalefusion_eval::{EvalRecord, markdown_table, read_json};
+use stalefusion_eval::{EvalRecord, markdown_f1_intervals, markdown_table, read_json};
 use stalefusion_geom::Class;
 use stalefusion_run::RunConfig;
 use stalefusion_viz::curves::{LinePanel, Series, save_line_panels};
@@ -22,6 +22,9 @@ pub struct TableArgs {
     /// Write the table here too.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Append F1 with its 95% bootstrap interval over frames, per row and class.
+    #[arg(long)]
+    intervals: bool,
 }
 
 pub fn table(args: TableArgs) -> Result<()> {
@@ -47,7 +50,11 @@ pub fn table(args: TableArgs) -> Result<()> {
         }
         records = picked;
     }
-    let text = markdown_table(&records);
+    let mut text = markdown_table(&records);
+    if args.intervals {
+        text.push_str("\nF1 with its 95% bootstrap interval over the evaluated frames:\n\n");
+        text.push_str(&markdown_f1_intervals(&records));
+    }
     println!("{text}");
     if let Some(out) = &args.out {
         std::fs::write(out, &text).with_context(|| format!("writing {}", out.display()))?;
