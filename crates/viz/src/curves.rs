@@ -12,6 +12,9 @@ pub struct Series {
     pub name: String,
     /// `(x, y)` points, drawn in the given order; non-finite points are left out.
     pub points: Vec<(f64, f64)>,
+    /// Vertical error bars `(x, y_lo, y_hi)` (e.g. a bootstrap interval) in the line's
+    /// colour; non-finite ones are left out.
+    pub error_bars: Vec<(f64, f64, f64)>,
 }
 
 /// One chart panel.
@@ -79,7 +82,22 @@ pub fn line_panels_rgb(
                     panel.title
                 )));
             };
-            let y = bounds(points().map(|p| p.1).chain(panel.reference_y)).unwrap_or((0.0, 1.0));
+            let bars = || {
+                panel
+                    .series
+                    .iter()
+                    .flat_map(|s| s.error_bars.iter())
+                    .filter(|b| b.0.is_finite() && b.1.is_finite() && b.2.is_finite())
+            };
+            let y = bounds(
+                points()
+                    .map(|p| p.1)
+                    .chain(bars().flat_map(|b| [b.1, b.2]))
+                    .chain(panel.reference_y),
+            )
+            .unwrap_or((0.0, 1.0));
+            // Error-bar caps: 1.2 % of the x range each side.
+            let cap = (x.1 - x.0) * 0.012;
             let mut chart = ChartBuilder::on(area)
                 .caption(&panel.title, ("sans-serif", 18))
                 .margin(12)
@@ -117,6 +135,21 @@ pub fn line_panels_rgb(
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
                     .map_err(draw_err)?;
+                let finite = s
+                    .error_bars
+                    .iter()
+                    .filter(|b| b.0.is_finite() && b.1.is_finite() && b.2.is_finite());
+                for &(bx, lo, hi) in finite {
+                    let style = colour.stroke_width(1);
+                    let lines = [
+                        vec![(bx, lo), (bx, hi)],
+                        vec![(bx - cap, lo), (bx + cap, lo)],
+                        vec![(bx - cap, hi), (bx + cap, hi)],
+                    ];
+                    chart
+                        .draw_series(lines.into_iter().map(|l| PathElement::new(l, style)))
+                        .map_err(draw_err)?;
+                }
             }
             chart
                 .configure_series_labels()
@@ -151,14 +184,33 @@ mod tests {
                 Series {
                     name: "Car".into(),
                     points: vec![(0.0, 1.0), (0.1, 1.05), (0.5, 1.2)],
+                    error_bars: Vec::new(),
                 },
                 Series {
                     name: "Ped".into(),
                     points: vec![(0.0, 1.0), (0.1, f64::NAN), (0.5, 0.9)],
+                    error_bars: Vec::new(),
                 },
             ],
             reference_y: Some(1.0),
         }
+    }
+
+    #[test]
+    fn error_bars_widen_the_axis_and_are_drawn() {
+        let plain = panel("p");
+        let mut with_bars = plain.clone();
+        with_bars.series[0].error_bars = vec![(0.1, 0.5, 1.6), (0.5, f64::NAN, 1.0)];
+        let count = |p: &LinePanel| {
+            let buf = line_panels_rgb(std::slice::from_ref(p), 420, 340).expect("draw");
+            // Pixels in the first series' colour: its line, markers and bars.
+            let c = PALETTE[0];
+            buf.chunks(3).filter(|px| *px == [c.0, c.1, c.2]).count()
+        };
+        // One finite bar from 0.5 to 1.6 with its caps: over a hundred pixels more, although
+        // the wider axis squeezes the line a little.
+        let (without, with) = (count(&plain), count(&with_bars));
+        assert!(with > without + 100, "{with} vs {without}");
     }
 
     #[test]

@@ -207,7 +207,7 @@ fn staleness_curve(
 ) -> Result<()> {
     let step = args.curve_step_ms.max(1) as i64;
     let offsets: Vec<i64> = (-200 / step..=200 / step).map(|i| i * step).collect();
-    let mut csv = String::from("modality,staleness_ms,class,precision,recall,f1,ap\n");
+    let mut csv = String::from("modality,staleness_ms,class,precision,recall,f1,ap,f1_lo,f1_hi\n");
     let mut panels = Vec::new();
     let progress = bar();
     for modality in ["camera", "lidar", "radar"] {
@@ -232,13 +232,15 @@ fn staleness_curve(
             .map(|c| Series {
                 name: c.name().to_string(),
                 points: Vec::new(),
+                error_bars: Vec::new(),
             })
             .collect();
         for (ms, r) in offsets.iter().zip(&results) {
             for (i, class) in Class::ALL.iter().enumerate() {
                 let m = r.result.class(*class);
+                let [lo, hi] = m.f1_interval.unwrap_or([f64::NAN; 2]);
                 csv.push_str(&format!(
-                    "{modality},{ms},{},{},{},{},{}\n",
+                    "{modality},{ms},{},{},{},{},{},{lo},{hi}\n",
                     class.name(),
                     m.precision,
                     m.recall,
@@ -246,6 +248,7 @@ fn staleness_curve(
                     m.ap
                 ));
                 series[i].points.push((*ms as f64, m.f1));
+                series[i].error_bars.push((*ms as f64, lo, hi));
             }
         }
         panels.push(LinePanel {

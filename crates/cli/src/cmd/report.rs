@@ -132,6 +132,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             .map(|c| Series {
                 name: c.name().into(),
                 points: Vec::new(),
+                error_bars: Vec::new(),
             })
             .collect();
         for (p_s, records) in &runs {
@@ -165,6 +166,10 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
                     }
                 ));
                 series[i].points.push((*p_s, norm));
+                // The interval, normalized by the same baseline F1.
+                if let (Some((lo, hi)), Some(b)) = (interval, b.filter(|b| *b > 0.0)) {
+                    series[i].error_bars.push((*p_s, lo / b, hi / b));
+                }
             }
             md.push('\n');
         }
