@@ -59,6 +59,36 @@ fn bounds(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     Some((lo - pad, hi + pad))
 }
 
+/// The corner of the panel with the fewest points and error-bar ends in its quarter of the
+/// axes, where the legend hides the least.
+fn legend_corner(panel: &LinePanel, x: (f64, f64), y: (f64, f64)) -> SeriesLabelPosition {
+    let (xm, ym) = ((x.0 + x.1) / 2.0, (y.0 + y.1) / 2.0);
+    let mut counts = [0usize; 4]; // upper-left, upper-right, lower-left, lower-right
+    let mut add = |px: f64, py: f64| {
+        if px.is_finite() && py.is_finite() {
+            counts[usize::from(py < ym) * 2 + usize::from(px >= xm)] += 1;
+        }
+    };
+    for s in &panel.series {
+        for &(px, py) in &s.points {
+            add(px, py);
+        }
+        for &(bx, lo, hi) in &s.error_bars {
+            add(bx, lo);
+            add(bx, hi);
+        }
+    }
+    // Ties keep the conventional upper right first.
+    let order = [1, 0, 3, 2];
+    let best = order.into_iter().min_by_key(|&i| counts[i]).unwrap_or(1);
+    match best {
+        0 => SeriesLabelPosition::UpperLeft,
+        1 => SeriesLabelPosition::UpperRight,
+        2 => SeriesLabelPosition::LowerLeft,
+        _ => SeriesLabelPosition::LowerRight,
+    }
+}
+
 /// Draws `panels` side by side into an RGB buffer of `width x height`.
 pub fn line_panels_rgb(
     panels: &[LinePanel],
@@ -125,13 +155,16 @@ pub fn line_panels_rgb(
                     .copied()
                     .filter(|(a, b)| a.is_finite() && b.is_finite())
                     .collect();
-                chart
+                let line = chart
                     .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
-                    .map_err(draw_err)?
-                    .label(s.name.as_str())
-                    .legend(move |(x, y)| {
+                    .map_err(draw_err)?;
+                // A series with nothing to show (e.g. a class without objects) stays out of
+                // the legend.
+                if !pts.is_empty() {
+                    line.label(s.name.as_str()).legend(move |(x, y)| {
                         PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2))
                     });
+                }
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
                     .map_err(draw_err)?;
@@ -153,6 +186,7 @@ pub fn line_panels_rgb(
             }
             chart
                 .configure_series_labels()
+                .position(legend_corner(panel, x, y))
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK.mix(0.3))
                 .label_font(("sans-serif", 13))
@@ -194,6 +228,33 @@ mod tests {
             ],
             reference_y: Some(1.0),
         }
+    }
+
+    #[test]
+    fn legend_goes_to_the_emptiest_corner() {
+        let pos = |points: Vec<(f64, f64)>, error_bars: Vec<(f64, f64, f64)>| {
+            let p = LinePanel {
+                series: vec![Series {
+                    name: "Car".into(),
+                    points,
+                    error_bars,
+                }],
+                ..panel("p")
+            };
+            // The axes span -0.08..1.08 both ways: the middle is 0.5.
+            format!("{:?}", legend_corner(&p, (-0.08, 1.08), (-0.08, 1.08)))
+        };
+        let l = vec![(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)];
+        assert_eq!(pos(l.clone(), vec![]), "UpperLeft");
+        assert_eq!(
+            pos(vec![(0.0, 1.0), (1.0, 1.0), (0.0, 0.0)], vec![]),
+            "LowerRight"
+        );
+        // A full corner each: the conventional upper right.
+        let all = vec![(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)];
+        assert_eq!(pos(all, vec![]), "UpperRight");
+        // Error-bar ends count too: a bar in the upper left fills it.
+        assert_eq!(pos(l, vec![(0.0, 0.9, 1.0)]), "UpperRight");
     }
 
     #[test]
