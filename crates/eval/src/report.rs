@@ -219,19 +219,7 @@ pub fn markdown_table(records: &[EvalRecord]) -> String {
     let mut rows: Vec<(&str, &str)> = Vec::new();
     let mut values: Vec<[Option<f64>; 9]> = Vec::new();
     for r in records {
-        let key = (r.set.as_str(), r.model.as_str());
-        let row = match rows.iter().position(|k| *k == key) {
-            Some(i) => i,
-            None => {
-                rows.push(key);
-                values.push([None; 9]);
-                rows.len() - 1
-            }
-        };
-        let col = TABLE_CLASSES
-            .iter()
-            .position(|&c| c == r.class)
-            .expect("every class is a table column");
+        let (row, col) = cell_of(r, &mut rows, &mut values, || [None; 9]);
         // Undefined values (no detections counted for precision; no objects for recall and
         // F1) print as `-` rather than a misleading 0 %.
         let defined = [r.tp + r.fp > 0, r.n_gt > 0, r.n_gt > 0 || r.tp + r.fp > 0];
@@ -304,19 +292,9 @@ pub fn markdown_f1_intervals(records: &[EvalRecord]) -> String {
     let mut rows: Vec<(&str, &str)> = Vec::new();
     let mut cells: Vec<[String; 3]> = Vec::new();
     for r in records {
-        let key = (r.set.as_str(), r.model.as_str());
-        let row = match rows.iter().position(|k| *k == key) {
-            Some(i) => i,
-            None => {
-                rows.push(key);
-                cells.push(std::array::from_fn(|_| "-".to_string()));
-                rows.len() - 1
-            }
-        };
-        let col = TABLE_CLASSES
-            .iter()
-            .position(|&c| c == r.class)
-            .expect("every class is a table column");
+        let (row, col) = cell_of(r, &mut rows, &mut cells, || {
+            std::array::from_fn(|_| "-".to_string())
+        });
         cells[row][col] = match (r.n_gt > 0, r.f1_lo, r.f1_hi) {
             (false, ..) => "-".to_string(),
             (true, Some(lo), Some(hi)) => {
@@ -342,6 +320,27 @@ pub fn markdown_f1_intervals(records: &[EvalRecord]) -> String {
         );
     }
     out
+}
+
+/// The (row, class column) of `r` in a table with one row per (set, model) in order of first
+/// appearance: a new row (`rows` and `values` grow, the values from `empty`) for a new pair.
+fn cell_of<'a, T>(
+    r: &'a EvalRecord,
+    rows: &mut Vec<(&'a str, &'a str)>,
+    values: &mut Vec<T>,
+    empty: impl FnOnce() -> T,
+) -> (usize, usize) {
+    let key = (r.set.as_str(), r.model.as_str());
+    let row = rows.iter().position(|k| *k == key).unwrap_or_else(|| {
+        rows.push(key);
+        values.push(empty());
+        rows.len() - 1
+    });
+    let col = TABLE_CLASSES
+        .iter()
+        .position(|&c| c == r.class)
+        .expect("every class is a table column");
+    (row, col)
 }
 
 fn md_escape(s: &str) -> String {
