@@ -115,8 +115,6 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             .find(|r| r.set == set && r.class == class && r.n_gt > 0)
             .cloned()
     };
-    let f1 =
-        |records: &[EvalRecord], set: &str, class: Class| find(records, set, class).map(|r| r.f1);
     let mut csv = String::from("p_s,set,class,f1,f1_lo,f1_hi,f1_baseline,f1_normalized\n");
     let mut md = String::from("| P_S | set |");
     for c in Class::ALL {
@@ -138,8 +136,10 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         for (p_s, records) in &runs {
             md.push_str(&format!("| {p_s} | {set} |"));
             for (i, class) in Class::ALL.iter().enumerate() {
-                let (v, b) = (f1(records, set, *class), f1(&base, set, *class));
-                let interval = find(records, set, *class).and_then(|r| r.f1_lo.zip(r.f1_hi));
+                let record = find(records, set, *class);
+                let v = record.as_ref().map(|r| r.f1);
+                let b = find(&base, set, *class).map(|r| r.f1);
+                let interval = record.and_then(|r| r.f1_lo.zip(r.f1_hi));
                 let norm = match (v, b) {
                     (Some(v), Some(b)) if b > 0.0 => v / b,
                     _ => f64::NAN,
