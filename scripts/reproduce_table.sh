@@ -79,6 +79,8 @@ discussion=""
 if [[ -f "$results" ]]; then
     discussion=$(sed -n '/^<!-- discussion -->$/,$p' "$results")
 fi
+# The seed each model was trained with, from the resolved config saved with the run.
+seed_of() { python3 -c "import sys,tomllib; print(tomllib.load(open(sys.argv[1],'rb'))['train']['seed'])" "$1/run.toml" 2>/dev/null || echo "?"; }
 train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(round(r[-1]['wall_s']))" "$1/metrics.jsonl" 2>/dev/null || echo "?"; }
 {
     echo "# Results: Table 1 on the simulated benchmark"
@@ -87,8 +89,8 @@ train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv
     echo
     echo "Rows as in the paper: 1a/1b synchronized (baseline / augmented), 2a/2b camera stale by"
     echo "100 ms, 3 the baseline with the camera dropped at inference; then LiDAR- and radar-stale"
-    echo "sets. Both models: \`small\` preset, dt feature on, seed 1 (\`[train] seed\`), simulated"
-    echo "data \`configs/sim/default.toml\` (its seed), every 5th log for validation."
+    echo "sets. Both models: \`small\` preset, dt feature on, training seed $(seed_of "$base") / $(seed_of "$aug") (baseline / augmented, \`[train] seed\`),"
+    echo "simulated data \`configs/sim/default.toml\` (its own seed), every 5th log for validation."
     echo
     echo "$table"
     echo
