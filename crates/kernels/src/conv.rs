@@ -644,56 +644,7 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
 mod kernel {
     use super::*;
 
-    #[cfg(test)]
-    use std::sync::atomic::{AtomicU8, Ordering};
-
-    /// Caps the instruction set of the multiversioned kernels, so tests can run every
-    /// version: 0 the best the CPU has, 1 at most AVX2, 2 the baseline.
-    #[cfg(test)]
-    pub(super) static ISA_CAP: AtomicU8 = AtomicU8::new(0);
-
-    #[inline(always)]
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // only x86-64 has versions
-    fn isa_cap() -> u8 {
-        #[cfg(test)]
-        return ISA_CAP.load(Ordering::Relaxed);
-        #[cfg(not(test))]
-        0
-    }
-
-    /// Defines `fn $name` whose body is compiled three times — for AVX-512F, for AVX2 and for
-    /// the baseline target — and runs the best one the CPU has (the loops are written to
-    /// auto-vectorize; the x86-64 baseline only has 4-wide SSE2).
-    macro_rules! multiversioned {
-        ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
-            $(#[$meta])*
-            fn $name($($arg: $ty),*) $(-> $ret)? {
-                #[inline(always)]
-                fn generic($($arg: $ty),*) $(-> $ret)? $body
-                #[cfg(target_arch = "x86_64")]
-                {
-                    let cap = isa_cap();
-                    #[target_feature(enable = "avx512f")]
-                    fn avx512($($arg: $ty),*) $(-> $ret)? {
-                        generic($($arg),*)
-                    }
-                    #[target_feature(enable = "avx2")]
-                    fn avx2($($arg: $ty),*) $(-> $ret)? {
-                        generic($($arg),*)
-                    }
-                    if cap < 1 && std::arch::is_x86_feature_detected!("avx512f") {
-                        // SAFETY: the CPU has AVX-512F, checked just above.
-                        return unsafe { avx512($($arg),*) };
-                    }
-                    if cap < 2 && std::arch::is_x86_feature_detected!("avx2") {
-                        // SAFETY: the CPU has AVX2, checked just above.
-                        return unsafe { avx2($($arg),*) };
-                    }
-                }
-                generic($($arg),*)
-            }
-        };
-    }
+    use crate::isa::multiversioned;
 
     /// `row`'s `stride` phases one after the other (phase `r`: `row[stride·j + r]`).
     #[inline(always)]
@@ -912,10 +863,10 @@ mod kernel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::isa::{CapGuard, IsaCap, set_isa_cap};
     use burn::module::Param;
     use burn::nn::conv::Conv2dConfig;
     use stalefusion_testkit::uniform;
-    use std::sync::atomic::Ordering;
 
     /// One test convolution: input shape, output channels, kernel, stride, padding, dilation,
     /// groups, bias.
@@ -1114,12 +1065,12 @@ mod tests {
     #[test]
     fn every_instruction_set_gives_the_same_result() {
         let device = Device::flex().autodiff();
-        for cap in [2, 1, 0] {
-            kernel::ISA_CAP.store(cap, Ordering::Relaxed);
+        let _restore = CapGuard::new();
+        for cap in [IsaCap::Baseline, IsaCap::Avx2, IsaCap::Best] {
+            set_isa_cap(cap);
             check(&Case::depthwise([2, 5, 9, 37], 3, 1), 20, &device, true);
             check(&Case::depthwise([2, 5, 9, 37], 3, 2), 21, &device, true);
         }
-        kernel::ISA_CAP.store(0, Ordering::Relaxed);
     }
 
     /// The gradients do not depend on the thread schedule (partial sums are added in order).

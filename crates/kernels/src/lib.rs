@@ -4,5 +4,6 @@
 
 pub mod conv;
 pub mod flex;
+pub mod isa;
 pub mod norm_act;
 mod switch;

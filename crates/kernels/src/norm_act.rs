@@ -642,61 +642,7 @@ pub(crate) mod kernel {
         per
     }
 
-    #[cfg(test)]
-    use std::sync::atomic::{AtomicU8, Ordering};
-
-    /// Caps the instruction set of the multiversioned kernels, so tests can run every
-    /// version: 0 the best the CPU has, 1 at most AVX2, 2 the baseline.
-    #[cfg(test)]
-    pub(crate) static ISA_CAP: AtomicU8 = AtomicU8::new(0);
-
-    #[inline(always)]
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // only x86-64 has versions
-    fn isa_cap() -> u8 {
-        #[cfg(test)]
-        return ISA_CAP.load(Ordering::Relaxed);
-        #[cfg(not(test))]
-        0
-    }
-
-    /// Defines `fn $name` (optionally generic over one activation) whose body is compiled
-    /// three times — for AVX-512F, for AVX2 and for the baseline target — and runs the best
-    /// one the CPU has. The loops are written to auto-vectorize; the x86-64 baseline only has
-    /// 4-wide SSE2.
-    macro_rules! multiversioned {
-        (
-            $(#[$meta:meta])*
-            fn $name:ident $(<$g:ident: $bound:ident>)? ($($arg:ident: $ty:ty),* $(,)?)
-            $(-> $ret:ty)? $body:block
-        ) => {
-            $(#[$meta])*
-            fn $name $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
-                #[inline(always)]
-                fn generic $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? $body
-                #[cfg(target_arch = "x86_64")]
-                {
-                    let cap = isa_cap();
-                    #[target_feature(enable = "avx512f")]
-                    fn avx512 $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
-                        generic $(::<$g>)? ($($arg),*)
-                    }
-                    #[target_feature(enable = "avx2")]
-                    fn avx2 $(<$g: $bound>)? ($($arg: $ty),*) $(-> $ret)? {
-                        generic $(::<$g>)? ($($arg),*)
-                    }
-                    if cap < 1 && std::arch::is_x86_feature_detected!("avx512f") {
-                        // SAFETY: the CPU has AVX-512F, checked just above.
-                        return unsafe { avx512 $(::<$g>)? ($($arg),*) };
-                    }
-                    if cap < 2 && std::arch::is_x86_feature_detected!("avx2") {
-                        // SAFETY: the CPU has AVX2, checked just above.
-                        return unsafe { avx2 $(::<$g>)? ($($arg),*) };
-                    }
-                }
-                generic $(::<$g>)? ($($arg),*)
-            }
-        };
-    }
+    use crate::isa::multiversioned;
 
     // ---- Planes layout: one task per channel. ----
 
@@ -1085,10 +1031,10 @@ pub(crate) mod kernel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::isa::{CapGuard, IsaCap, set_isa_cap};
     use burn::module::{Param, RunningState};
     use burn::nn::BatchNormConfig;
     use stalefusion_testkit::uniform;
-    use std::sync::atomic::Ordering;
 
     /// A batch norm on `device` with seeded `γ`, `β` and running statistics (each call builds
     /// its own running state: clones of one module would share it).
@@ -1137,12 +1083,15 @@ mod tests {
         assert_eq!(kernel::sigmoid(1e4), 1.0);
     }
 
-    /// The AVX-512, AVX2 and baseline builds of the kernels agree (only the summation
-    /// order differs), for every activation and both layouts. Other tests running meanwhile
+    /// The AVX-512, AVX2 and baseline builds of the kernels agree, for every activation and
+    /// both layouts. The source fixes the summation order (explicit f32 lanes flushed to f64),
+    /// so the versions give the same bits where the compiler keeps that order; the bar is the
+    /// composed ops' tolerance, which any correct version meets. Other tests running meanwhile
     /// may pick up the cap: every version is correct, which is the point.
     #[test]
     fn every_instruction_set_gives_the_same_result() {
         let device = Device::flex();
+        let _restore = CapGuard::new();
         let data = |len: usize, lo, hi, seed| {
             uniform([len], lo, hi, seed, &device)
                 .into_data()
@@ -1160,8 +1109,8 @@ mod tests {
                     epsilon: 1e-3,
                     act,
                 };
-                let run = |cap: u8| {
-                    kernel::ISA_CAP.store(cap, Ordering::Relaxed);
+                let run = |cap: IsaCap| {
+                    set_isa_cap(cap);
                     let (out, stats) = kernel::train_forward(&x, dims, &p);
                     let grads = kernel::train_backward(&x, &g, dims, &p, &stats);
                     let mut inferred = x.clone();
@@ -1183,12 +1132,12 @@ mod tests {
                         stats.var,
                     ]
                 };
-                let baseline = run(2);
-                for cap in [1, 0] {
+                let baseline = run(IsaCap::Baseline);
+                for cap in [IsaCap::Avx2, IsaCap::Best] {
                     for (i, (a, b)) in run(cap).into_iter().zip(&baseline).enumerate() {
                         let len = a.len();
                         assert_close(
-                            &format!("{act:?} {dims:?} cap {cap}, output {i}"),
+                            &format!("{act:?} {dims:?} cap {cap:?}, output {i}"),
                             TensorData::new(a, [len]),
                             TensorData::new(b.clone(), [len]),
                             1e-5,
@@ -1197,7 +1146,6 @@ mod tests {
                 }
             }
         }
-        kernel::ISA_CAP.store(0, Ordering::Relaxed);
     }
 
     fn check_inference<const D: usize>(shapes: &[[usize; D]], act: Activation) {

@@ -87,6 +87,27 @@ fn parse_vm_hwm(status: &str) -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// The machine in words for a benchmark's header: the processor as the OS names it, the
+/// worker threads and the instruction set the project's kernels run (which `STALEFUSION_ISA`
+/// can cap), e.g. `AMD EPYC, 2 threads, kernels on AVX2`.
+pub fn machine_words() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| parse_cpu_name(&info))
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    format!(
+        "{cpu}, {} threads, kernels on {}",
+        rayon::current_num_threads(),
+        stalefusion_kernels::isa::active_isa()
+    )
+}
+
+fn parse_cpu_name(cpuinfo: &str) -> Option<String> {
+    let line = cpuinfo.lines().find(|l| l.starts_with("model name"))?;
+    let name = line.split_once(':')?.1.split_whitespace();
+    Some(name.collect::<Vec<_>>().join(" ")).filter(|n| !n.is_empty())
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -305,6 +326,15 @@ mod tests {
             "Name:\tstalefusion\nVmPeak:\t  999 kB\nVmHWM:\t   12345 kB\nVmRSS:\t 100 kB\n";
         assert_eq!(parse_vm_hwm(status), Some(12345 * 1024));
         assert_eq!(parse_vm_hwm("VmRSS: 1 kB\n"), None);
+    }
+
+    #[test]
+    fn the_cpu_is_named_from_cpuinfo() {
+        let info = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD  EPYC 7B13\n\
+                    processor\t: 1\nmodel name\t: AMD  EPYC 7B13\n";
+        assert_eq!(parse_cpu_name(info).as_deref(), Some("AMD EPYC 7B13"));
+        assert_eq!(parse_cpu_name("model name\t:\n"), None);
+        assert_eq!(parse_cpu_name("processor: 0\n"), None);
     }
 
     #[test]

@@ -134,6 +134,10 @@ pub struct LayerReport {
     /// Worker threads.
     #[serde(default)]
     pub threads: usize,
+    /// The processor and the project kernels' instruction set, in words
+    /// ([`crate::bench::machine_words`]).
+    #[serde(default)]
+    pub machine: String,
     /// Trainable parameters of the measured YOLOX backbone (checks that the twin mirrors it).
     #[serde(default)]
     pub yolox_params: Option<usize>,
@@ -551,6 +555,7 @@ pub fn measure_layers(
         version: "0.22.1".to_string(),
         device: format!("{device:?}"),
         threads: rayon::current_num_threads(),
+        machine: crate::bench::machine_words(),
         yolox_params: Some(trainable_params(&cfg.init(device))),
         yolox: yolox_words(&cfg, image, b),
         records: run.records,
@@ -776,6 +781,7 @@ mod tests {
             version: "0.22.1".into(),
             device: "flex".into(),
             threads: 2,
+            machine: String::new(),
             yolox_params: Some(10),
             yolox: String::new(),
             records: vec![

@@ -80,6 +80,11 @@ fn model(args: ModelArgs) -> Result<()> {
         }
     }
     println!(
+        "{} on {}\n",
+        args.device,
+        stalefusion_run::bench::machine_words()
+    );
+    println!(
         "| preset | image | dt | params (M) | GFLOPs/frame | inference, batch 1 (ms) | GFLOP/s | \
          train step, batch {} (s) | samples/s | GFLOP/s |",
         args.batch

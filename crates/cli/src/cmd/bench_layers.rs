@@ -52,10 +52,10 @@ pub fn run(args: LayersArgs) -> Result<()> {
     // The name as given (`flex`) reads better in the tables than the device's Debug form.
     report.device = args.device.clone();
     println!(
-        "Burn {} on {}, {} threads; {}; YOLOX trainable parameters: {}\n",
+        "Burn {} on {} ({}); {}; YOLOX trainable parameters: {}\n",
         report.version,
         report.device,
-        report.threads,
+        report.machine,
         report.yolox,
         report.yolox_params.unwrap_or(0)
     );

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Runs the tests whose float path depends on the kernels' instruction set again, with the
+# kernels capped (STALEFUSION_ISA) at each instruction set named, so that one machine proves the
+# paths its CPU would not pick by itself: the kernels' unit tests (every version against the
+# composed ops), the fused-op tests of the LiDAR PFN and the fusion neck, and the detector's
+# learning test.
+#
+#   scripts/test-isa.sh [--release] [ISA ...] [-- TEST-ARGS ...]
+#
+# ISA: best, avx2 or baseline (default: avx2 baseline); TEST-ARGS go to every test executable
+# (e.g. `-- --nocapture`).
+#
+# Runs the executables `cargo test --workspace [--release]` builds, so after that command it
+# compiles nothing (a `cargo test -p ...` selection would resolve other features and rebuild Burn).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+profile=()
+if [[ "${1:-}" == "--release" ]]; then
+    profile=(--release)
+    shift
+fi
+isas=()
+while [[ $# -gt 0 && "$1" != "--" ]]; do
+    isas+=("$1")
+    shift
+done
+[[ "${1:-}" == "--" ]] && shift
+[[ ${#isas[@]} -gt 0 ]] || isas=(avx2 baseline)
+
+# (target name, kind) of the test executables to rerun.
+mapfile -t runs < <(cargo test --workspace "${profile[@]}" --no-run --message-format=json |
+    python3 -c '
+import json, sys
+want = {("stalefusion_kernels", "lib"), ("stalefusion_pillars", "lib"),
+        ("stalefusion_fusion", "lib"), ("overfit", "test")}
+found = {}
+for line in sys.stdin:
+    try:
+        msg = json.loads(line)
+    except ValueError:
+        continue
+    exe = msg.get("executable")
+    target = msg.get("target") or {}
+    for kind in target.get("kind", []):
+        if exe and (target.get("name"), kind) in want:
+            # Run where cargo test runs it: in the package directory.
+            pkg = msg["manifest_path"].rsplit("/", 1)[0]
+            found[(target["name"], kind)] = f"{pkg}\t{exe}"
+missing = sorted(want - set(found))
+if missing:
+    sys.exit(f"test executables not found: {missing}")
+for key in sorted(found):
+    print(found[key])
+')
+
+for isa in "${isas[@]}"; do
+    for run in "${runs[@]}"; do
+        dir="${run%%$'\t'*}"
+        exe="${run#*$'\t'}"
+        echo "== STALEFUSION_ISA=$isa $(basename "$exe")"
+        (cd "$dir" && STALEFUSION_ISA="$isa" "$exe" "$@")
+    done
+done
