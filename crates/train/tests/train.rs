@@ -176,6 +176,7 @@ fn loss_falls_by_more_than_90_percent() {
     assert_eq!(lines.len(), 150);
     let first = lines[0].loss;
     let last = lines.iter().rev().take(5).map(|r| r.loss).sum::<f64>() / 5.0;
+    eprintln!("loss {first} → {last} (mean of the last 5 steps)");
     assert!(last < 0.1 * first, "loss {first} → {last}");
     assert_eq!(result.summary.end_step, 150);
     assert_eq!(
