@@ -7,8 +7,9 @@
 #
 #   scripts/test-isa.sh [--release] [ISA ...] [-- TEST-ARGS ...]
 #
-# ISA: best, avx2 or baseline (default: avx2 baseline); TEST-ARGS go to every test executable
-# (e.g. `-- --nocapture`).
+# ISA: best, avx2 or baseline (default: avx2 and baseline, or baseline alone on a CPU without
+# AVX-512, whose uncapped run is its AVX2 path); TEST-ARGS go to every test executable (e.g.
+# `-- --nocapture`).
 #
 # Runs the executables `cargo test --workspace [--release]` builds, so after that command it
 # compiles nothing (a `cargo test -p ...` selection would resolve other features and rebuild Burn).
@@ -26,7 +27,15 @@ while [[ $# -gt 0 && "$1" != "--" ]]; do
     shift
 done
 [[ "${1:-}" == "--" ]] && shift
-[[ ${#isas[@]} -gt 0 ]] || isas=(avx2 baseline)
+if [[ ${#isas[@]} -eq 0 ]]; then
+    isas=(baseline)
+    # By default AVX2 only where it is not what the uncapped `cargo test` already ran.
+    if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then
+        isas=(avx2 baseline)
+    else
+        echo "this CPU has no AVX-512: the uncapped tests ran its best path; capping at baseline only"
+    fi
+fi
 
 # (target name, kind) of the test executables to rerun.
 mapfile -t runs < <(cargo test --workspace "${profile[@]}" --no-run --message-format=json |
