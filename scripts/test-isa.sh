@@ -5,22 +5,29 @@
 # composed ops), the fused-op tests of the LiDAR PFN and the fusion neck, and the detector's
 # learning test.
 #
-#   scripts/test-isa.sh [--release] [ISA ...] [-- TEST-ARGS ...]
+#   scripts/test-isa.sh [--release] [--features FEATURES] [ISA ...] [-- TEST-ARGS ...]
 #
 # ISA: best, avx2 or baseline (default: avx2 and baseline, or baseline alone on a CPU without
 # AVX-512, whose uncapped run is its AVX2 path); TEST-ARGS go to every test executable (e.g.
 # `-- --nocapture`).
 #
-# Runs the executables `cargo test --workspace [--release]` builds, so after that command it
-# compiles nothing (a `cargo test -p ...` selection would resolve other features and rebuild Burn).
+# Runs the executables `cargo test --workspace [--release] [--features FEATURES]` builds, so after
+# that command (given the same options) it compiles nothing; a `cargo test -p ...` selection, or
+# other features, would resolve Burn's features anew and rebuild it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-profile=()
-if [[ "${1:-}" == "--release" ]]; then
-    profile=(--release)
-    shift
-fi
+cargo_args=()
+while [[ "${1:-}" == "--release" || "${1:-}" == "--features" ]]; do
+    if [[ "$1" == "--release" ]]; then
+        cargo_args+=(--release)
+        shift
+    else
+        [[ $# -ge 2 ]] || { echo "--features needs a value" >&2; exit 2; }
+        cargo_args+=(--features "$2")
+        shift 2
+    fi
+done
 isas=()
 while [[ $# -gt 0 && "$1" != "--" ]]; do
     isas+=("$1")
@@ -38,7 +45,7 @@ if [[ ${#isas[@]} -eq 0 ]]; then
 fi
 
 # (target name, kind) of the test executables to rerun.
-mapfile -t runs < <(cargo test --workspace "${profile[@]}" --no-run --message-format=json |
+mapfile -t runs < <(cargo test --workspace "${cargo_args[@]}" --no-run --message-format=json |
     python3 -c '
 import json, sys
 want = {("stalefusion_kernels", "lib"), ("stalefusion_pillars", "lib"),
