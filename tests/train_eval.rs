@@ -187,6 +187,31 @@ fn train_resume_eval_and_infer() {
         assert!(r["n_gt"].as_u64().is_some());
     }
     assert!(eval_dir.join("table.md").is_file() && eval_dir.join("metrics.csv").is_file());
+    // The miss decomposition: per set and class, the causes add up to the table's fn and fp.
+    assert!(eval_dir.join("diagnosis.md").is_file());
+    let diagnosis: Value = serde_json::from_str(
+        &std::fs::read_to_string(eval_dir.join("diagnosis.json")).expect("diagnosis.json"),
+    )
+    .expect("diagnosis.json");
+    let sum = |pairs: &Value| -> u64 {
+        let pairs = pairs.as_array().expect("(cause, count) pairs");
+        pairs.iter().map(|p| p[1].as_u64().expect("count")).sum()
+    };
+    let diagnosis = diagnosis.as_array().expect("(set, diagnosis) pairs");
+    assert_eq!(diagnosis.len(), SETS.len());
+    for r in records {
+        let d = diagnosis
+            .iter()
+            .find(|d| d[0] == r["set"])
+            .unwrap_or_else(|| panic!("no diagnosis of {}", r["set"]));
+        let classes = d[1]["classes"].as_array().expect("classes");
+        let c = classes
+            .iter()
+            .find(|c| c["class"] == r["class"])
+            .expect("class");
+        assert_eq!(sum(&c["misses"]), r["fn"].as_u64().expect("fn"), "{r}");
+        assert_eq!(sum(&c["false_positives"]), r["fp"].as_u64().expect("fp"), "{r}");
+    }
     // The evaluated frames do not depend on which other sets are listed: the synchronized
     // rows alone equal those of the evaluation of every set.
     let sync_dir = s.dir.path().join("eval-sync");

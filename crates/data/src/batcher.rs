@@ -14,6 +14,7 @@
 //! | `velocities` | `[B, M, 3]` | float | velocity in camera axes, m/s |
 //! | `valid` | `[B, M]` | bool | a real target (not padding) |
 //! | `ignore` | `[B, M]` | bool | a real target marked ignore (never true on padding) |
+//! | `intrinsics` | `[B, 4]` | float | `fx / W, fy / H, cx / W, cy / H` of the camera |
 //!
 //! `P = grid_h * grid_w` pillars, cells row-major (`p = row * grid_w + col`), the layout of
 //! the `pillars` crate's encoder; `M` is the largest number of targets of a sample in the
@@ -61,6 +62,9 @@ pub struct SampleBatch {
     pub valid: Tensor<2, Bool>,
     /// `[B, M]` true for a real target marked ignore; false for positives and padding.
     pub ignore: Tensor<2, Bool>,
+    /// `[B, 4]` the pinhole intrinsics over the image size, `fx / W, fy / H, cx / W, cy / H`:
+    /// a normalized image point `(u, v)` looks along `x / z = (u - cx/W) / (fx/W)` (and `y`).
+    pub intrinsics: Tensor<2>,
     /// Number of real targets of every sample (the first `num_targets[b]` slots of row `b`).
     pub num_targets: Vec<usize>,
     /// Pillar grid `(grid_h, grid_w)`, shared by LiDAR and radar: `P = grid_h * grid_w`.
@@ -250,6 +254,22 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
         }
         image.extend_from_slice(&s.image.data);
     }
+    let intrinsics: Vec<f32> = samples
+        .iter()
+        .flat_map(|s| {
+            let c = &s.camera;
+            let (cw, ch) = (f64::from(c.width), f64::from(c.height));
+            [c.fx / cw, c.fy / ch, c.cx / cw, c.cy / ch].map(|v| v as f32)
+        })
+        .collect();
+    if let Some(i) = intrinsics.iter().position(|v| !v.is_finite()) {
+        return Err(batch_error(format!(
+            "{}: camera intrinsics are not finite (a {} x {} camera)",
+            describe(i / 4, &samples[i / 4]),
+            samples[i / 4].camera.width,
+            samples[i / 4].camera.height
+        )));
+    }
 
     let lidar = stack_pillars(samples, "LiDAR", |s| &s.lidar_pillars)?;
     let radar = stack_pillars(samples, "radar", |s| &s.radar_pillars)?;
@@ -323,6 +343,7 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
         velocities: Tensor::from_data(TensorData::new(velocities, [b, m, 3]), device),
         valid: Tensor::from_data(TensorData::new(valid, [b, m]), device),
         ignore: Tensor::from_data(TensorData::new(ignore, [b, m]), device),
+        intrinsics: Tensor::from_data(TensorData::new(intrinsics, [b, 4]), device),
         num_targets,
         grid: lidar.grid,
         image_size: (w, h),

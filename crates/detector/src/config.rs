@@ -24,7 +24,9 @@ use burn::config::Config;
 use serde::{Deserialize, Serialize};
 use stalefusion_config::ConfigError;
 use stalefusion_data::SampleConfig;
-use stalefusion_dino::{CriterionConfig, DinoHeadConfig, MatcherConfig, PostprocessConfig};
+use stalefusion_dino::{
+    Center3d, CriterionConfig, DinoHeadConfig, MatcherConfig, PostprocessConfig,
+};
 use stalefusion_fusion::{FusionNeckConfig, ModalityDropoutConfig};
 use stalefusion_pillars::PillarEncoderConfig;
 use stalefusion_yolox::{YoloxConfig, YoloxPreset};
@@ -128,6 +130,22 @@ pub struct HeadSection {
     /// GroupNorm groups of the input projections.
     #[serde(default = "default_norm_groups")]
     pub norm_groups: usize,
+    /// How the 3D head places a box's centre: `"reference"` (anchored to the query's 2D box,
+    /// depth refined from `depth_prior_m`) or `"absolute"` (regressed from the query state
+    /// alone, the head before the anchor existed).
+    #[serde(default = "default_center3d")]
+    pub center3d: Center3d,
+    /// Depth prior of `center3d = "reference"`, metres (about the training data's typical
+    /// object depth).
+    #[serde(default = "default_depth_prior_m")]
+    pub depth_prior_m: f64,
+}
+
+fn default_center3d() -> Center3d {
+    Center3d::Reference
+}
+fn default_depth_prior_m() -> f64 {
+    f64::from(DinoHeadConfig::new(0).depth_prior_m)
 }
 
 fn default_dn_number() -> usize {
@@ -355,6 +373,8 @@ impl ModelConfig {
             label_noise_ratio: h.label_noise_ratio as f32,
             box_noise_scale: h.box_noise_scale as f32,
             norm_groups: h.norm_groups,
+            center3d: h.center3d,
+            depth_prior_m: h.depth_prior_m as f32,
         };
         let l = &self.loss;
         let matcher = MatcherConfig::new()

@@ -53,8 +53,9 @@ impl DetectorConfig {
 pub struct ForwardOptions<'a> {
     /// Per-sample modality dropout (training): `Some(m)` zeroes modality `m` of that sample.
     pub dropout: Option<&'a [Option<Modality>]>,
-    /// A modality dropped for every sample (inference; the paper's Exp. 3).
-    pub drop: Option<Modality>,
+    /// Modalities dropped for every sample (inference; the paper's Exp. 3, or a camera-only
+    /// run with LiDAR and radar dropped).
+    pub drop: &'a [Modality],
     /// Ground truth for the denoising queries (training).
     pub targets: Option<&'a [ImageTargets]>,
     /// Seed of the denoising noise.
@@ -108,7 +109,7 @@ impl Detector {
         if let Some(choices) = opts.dropout {
             inputs = inputs.drop_per_sample(choices);
         }
-        if let Some(m) = opts.drop {
+        for &m in opts.drop {
             inputs = inputs.drop_modality(m);
         }
         Ok(inputs)
@@ -124,7 +125,12 @@ impl Detector {
         let f = self.neck.forward(inputs);
         Ok(self
             .head
-            .forward(vec![f.s8, f.s16, f.s32], opts.targets, opts.seed))
+            .forward(
+                vec![f.s8, f.s16, f.s32],
+                batch.intrinsics.clone(),
+                opts.targets,
+                opts.seed,
+            ))
     }
 
     /// One training forward pass and its losses: modality dropout drawn from `seed`,
@@ -140,7 +146,7 @@ impl Detector {
         let choices = dropout.sample_seeded(batch.batch_size(), seed);
         let opts = ForwardOptions {
             dropout: Some(&choices),
-            drop: None,
+            drop: &[],
             targets: Some(&targets),
             seed: seed ^ 0x9e37_79b9_7f4a_7c15,
         };
@@ -152,7 +158,7 @@ impl Detector {
     pub fn detect(
         &self,
         batch: &SampleBatch,
-        drop: Option<Modality>,
+        drop: &[Modality],
         cfg: &DetectorConfig,
     ) -> Result<Vec<Vec<Detection>>, DetectorError> {
         let opts = ForwardOptions {

@@ -99,14 +99,14 @@ fn every_parameter_gets_a_gradient_in_one_training_step() {
 }
 
 #[test]
-fn a_dropped_camera_contributes_exactly_zero() {
+fn a_dropped_modality_contributes_exactly_zero() {
     let device = Device::flex();
     let batch = simulated_batch(&device);
     let cfg = resolved("tiny");
     let model = cfg.init(&device);
     let mut other = batch.clone();
     other.image = uniform(batch.image.dims(), -2.0, 2.0, 9, &device);
-    let run = |b: &SampleBatch, drop| -> Vec<f32> {
+    let run = |b: &SampleBatch, drop: &[Modality]| -> Vec<f32> {
         let opts = ForwardOptions {
             drop,
             ..Default::default()
@@ -130,14 +130,21 @@ fn a_dropped_camera_contributes_exactly_zero() {
         v
     };
     assert_eq!(
-        run(&batch, Some(Modality::Camera)),
-        run(&other, Some(Modality::Camera))
+        run(&batch, &[Modality::Camera]),
+        run(&other, &[Modality::Camera])
     );
-    assert_ne!(run(&batch, None), run(&other, None), "the camera matters");
+    assert_ne!(run(&batch, &[]), run(&other, &[]), "the camera matters");
     // The model still runs with LiDAR or radar dropped.
     for m in [Modality::Lidar, Modality::Radar] {
-        assert!(run(&batch, Some(m)).iter().all(|v| v.is_finite()));
+        assert!(run(&batch, &[m]).iter().all(|v| v.is_finite()));
     }
+    // With both dropped (the camera-only set) the points no longer matter, the image does.
+    let camera_only = [Modality::Lidar, Modality::Radar];
+    let mut moved = batch.clone();
+    moved.lidar_points = uniform(batch.lidar_points.dims(), -2.0, 2.0, 10, &device);
+    moved.radar_points = uniform(batch.radar_points.dims(), -2.0, 2.0, 11, &device);
+    assert_eq!(run(&batch, &camera_only), run(&moved, &camera_only));
+    assert_ne!(run(&batch, &camera_only), run(&other, &camera_only));
 }
 
 #[test]

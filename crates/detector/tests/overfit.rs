@@ -122,7 +122,7 @@ fn tiny_model_overfits_two_simulated_samples() {
     // Inference (running batch-norm statistics off; no denoising) on the same batch.
     let eval_model = model.valid();
     let eval_batch = to_tensors(&samples, &Device::flex()).expect("batch");
-    let detections = eval_model.detect(&eval_batch, None, &cfg).expect("detect");
+    let detections = eval_model.detect(&eval_batch, &[], &cfg).expect("detect");
     for (sample, dets) in samples.iter().zip(&detections) {
         for target in sample.targets.iter().filter(|t| !t.ignore) {
             let best = dets

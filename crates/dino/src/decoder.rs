@@ -10,7 +10,8 @@
 //!
 //! The heads read `h_l = LN(q)`: class logits `Linear(d, K_c)` (bias at the focal prior),
 //! 2D box offset `Δb_l = MLP(h_l)` (3 layers, last zero-initialized), encoded 3D box
-//! `MLP(h_l)` (3 layers, [`BOX3_ENCODED`] outputs). With `b'_l = σ(Δb_l + σ⁻¹(b_{l-1}))`
+//! `MLP(h_l)` (3 layers, [`BOX3_ENCODED`] outputs; how its centre is placed is
+//! [`Center3d`]). With `b'_l = σ(Δb_l + σ⁻¹(b_{l-1}))`
 //! the next layer's reference is `b_l = detach(b'_l)`, while the box **predicted** at layer `l`
 //! is `σ(Δb_l + σ⁻¹(b'_{l-1}))` with the undetached `b'_{l-1}`: layer `l`'s loss also trains
 //! the refinement of layer `l-1` (look forward twice).
@@ -37,6 +38,22 @@ use crate::output::{BOX3_ENCODED, HeadOutput};
 use crate::position::{inverse_sigmoid, sine_embedding_boxes};
 use crate::query_selection::class_head;
 
+/// How the 3D head places a box's centre (`x/z, y/z, ln z` of [`crate::box3d`]); written
+/// `"absolute"` / `"reference"` in configs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Center3d {
+    /// Regressed from the query state alone, which carries no image position: the centre is
+    /// the 3D head's first three outputs as they are (models saved before [`Self::Reference`]).
+    Absolute,
+    /// Anchored to the query (MonoDETR-style): the projected centre is the layer's predicted
+    /// 2D box `(c, wh)` (detached) plus `wh ⊙ (o_0, o_1)` in normalized image coordinates,
+    /// back-projected with the camera's intrinsics, `x/z = (u − c_x/W) / (f_x/W)`; the log
+    /// depth is refined layer to layer like the 2D box, `ln z_l = detach(ln z_{l-1}) + o_2`
+    /// from a prior `ln z_0` (the data's typical depth).
+    Reference,
+}
+
 /// Configuration of the [`Decoder`].
 #[derive(Config, Debug)]
 pub struct DecoderConfig {
@@ -54,6 +71,12 @@ pub struct DecoderConfig {
     pub num_layers: usize,
     /// Object classes `K_c`.
     pub num_classes: usize,
+    /// How the 3D centre is placed.
+    #[config(default = "Center3d::Absolute")]
+    pub center3d: Center3d,
+    /// The depth prior `z_0` of [`Center3d::Reference`], metres.
+    #[config(default = 20.0)]
+    pub depth_prior_m: f32,
 }
 
 impl DecoderConfig {
@@ -87,6 +110,8 @@ impl DecoderConfig {
             box_head: MlpConfig::new(d, d, 4, 3).with_zero_last(true).init(device),
             box3d_head: MlpConfig::new(d, d, BOX3_ENCODED, 3).init(device),
             d_model: d,
+            center3d_from_reference: self.center3d == Center3d::Reference,
+            ln_depth_prior: self.depth_prior_m.max(crate::box3d::MIN_DEPTH).ln(),
         }
     }
 }
@@ -129,6 +154,8 @@ struct Part {
     reference: Tensor<3>,
     /// `b'_{l-1}`, undetached (layer 0: the initial reference).
     reference_undetached: Tensor<3>,
+    /// `[B, N, 1]` `ln z_{l-1}`, detached (layer 0: the prior), of [`Center3d::Reference`].
+    ln_depth: Tensor<3>,
 }
 
 impl DecoderLayer {
@@ -189,24 +216,32 @@ pub struct Decoder {
     box_head: Mlp,
     box3d_head: Mlp,
     d_model: usize,
+    center3d_from_reference: bool,
+    ln_depth_prior: f32,
 }
 
 impl Decoder {
     /// Runs the layers over `memory [B, S, d]` (levels `shapes`). `dn` carries the denoising
     /// queries and their mask `[B, N_dn, N_dn + Q]` (the denoising rows of the full mask).
+    /// `intrinsics [B, 4]` (`fx/W, fy/H, cx/W, cy/H`) back-project [`Center3d::Reference`]
+    /// centres.
     pub fn forward(
         &self,
         matching: DecoderQueries,
         dn: Option<(DecoderQueries, Tensor<3, Bool>)>,
         memory: Tensor<3>,
         shapes: &LevelShapes,
+        intrinsics: Tensor<2>,
     ) -> DecoderOutput {
+        let camera = intrinsics.unsqueeze_dim::<3>(1);
         let start = |q: DecoderQueries| {
             let reference = sigmoid(q.reference_unsig).detach();
+            let [b, n, _] = reference.dims();
             Part {
                 tgt: q.content,
                 reference_undetached: reference.clone(),
                 reference,
+                ln_depth: Tensor::full([b, n, 1], self.ln_depth_prior, &memory.device()),
             }
         };
         let mut m = start(matching);
@@ -227,7 +262,7 @@ impl Decoder {
             };
             let (m_tgt, d_tgt) = layer.self_attention((m.tgt.clone(), m_pos.clone()), dn_in);
             m.tgt = layer.cross_and_ffn(m_tgt, m_pos, m.reference.clone(), memory.clone(), shapes);
-            let (out, next) = self.predict(&m);
+            let (out, next) = self.predict(&m, &camera);
             layers.push(out);
             m.advance(next);
             if let (Some(d), Some(d_tgt), Some(d_pos), Some(dn_layers)) =
@@ -235,7 +270,7 @@ impl Decoder {
             {
                 d.tgt =
                     layer.cross_and_ffn(d_tgt, d_pos, d.reference.clone(), memory.clone(), shapes);
-                let (out, next) = self.predict(d);
+                let (out, next) = self.predict(d, &camera);
                 dn_layers.push(out);
                 d.advance(next);
             }
@@ -249,18 +284,38 @@ impl Decoder {
             .forward(sine_embedding_boxes(reference, self.d_model))
     }
 
-    /// The heads on `LN(tgt)`, and `b'_l = σ(Δb_l + σ⁻¹(b_{l-1}))` (undetached).
-    fn predict(&self, part: &Part) -> (HeadOutput, Tensor<3>) {
+    /// The heads on `LN(tgt)`, and the next layer's state: `b'_l = σ(Δb_l + σ⁻¹(b_{l-1}))`
+    /// (undetached) and `ln z_l`. `camera` is `[B, 1, 4]` intrinsics.
+    fn predict(&self, part: &Part, camera: &Tensor<3>) -> (HeadOutput, Step) {
         let hs = self.norm.forward(part.tgt.clone());
         let delta = self.box_head.forward(hs.clone());
         let boxes = sigmoid(delta.clone() + inverse_sigmoid(part.reference_undetached.clone()));
         let next = sigmoid(delta + inverse_sigmoid(part.reference.clone()));
-        let out = HeadOutput {
-            logits: self.class_head.forward(hs.clone()),
-            boxes,
-            boxes3d: Some(self.box3d_head.forward(hs)),
+        let raw3 = self.box3d_head.forward(hs.clone());
+        let (boxes3d, ln_depth) = if self.center3d_from_reference {
+            let col = |t: &Tensor<3>, i: usize, n: usize| t.clone().narrow(2, i, n);
+            let anchor = boxes.clone().detach();
+            let centre = col(&anchor, 0, 2) + col(&anchor, 2, 2) * col(&raw3, 0, 2);
+            let direction = (centre - col(camera, 2, 2)) / col(camera, 0, 2);
+            let ln_depth = part.ln_depth.clone() + col(&raw3, 2, 1);
+            let rest = col(&raw3, 3, BOX3_ENCODED - 3);
+            let encoded = Tensor::cat(vec![direction, ln_depth.clone(), rest], 2);
+            (encoded, ln_depth.detach())
+        } else {
+            (raw3, part.ln_depth.clone())
         };
-        (out, next)
+        let out = HeadOutput {
+            logits: self.class_head.forward(hs),
+            boxes,
+            boxes3d: Some(boxes3d),
+        };
+        (
+            out,
+            Step {
+                boxes: next,
+                ln_depth,
+            },
+        )
     }
 }
 
@@ -270,12 +325,26 @@ impl Decoder {
     pub(crate) fn box_head_last_bias(&self) -> Tensor<1> {
         self.box_head.last_bias()
     }
+
+    /// The decoder with its 3D head answering `output` for every query (last layer at zero
+    /// weight and that bias).
+    pub(crate) fn with_box3d_head_output(mut self, output: [f32; BOX3_ENCODED]) -> Self {
+        self.box3d_head = self.box3d_head.with_constant_output(&output);
+        self
+    }
+}
+
+/// What a layer hands the next: `b'_l` (undetached) and `ln z_l` (detached).
+struct Step {
+    boxes: Tensor<3>,
+    ln_depth: Tensor<3>,
 }
 
 impl Part {
     /// The next layer reads `b_l = detach(b'_l)`; its prediction uses `b'_l` itself.
-    fn advance(&mut self, next: Tensor<3>) {
-        self.reference = next.clone().detach();
-        self.reference_undetached = next;
+    fn advance(&mut self, next: Step) {
+        self.reference = next.boxes.clone().detach();
+        self.reference_undetached = next.boxes;
+        self.ln_depth = next.ln_depth;
     }
 }

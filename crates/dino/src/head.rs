@@ -16,7 +16,7 @@ use burn::nn::{GroupNorm, GroupNormConfig, Initializer, PaddingConfig2d};
 use burn::prelude::*;
 use thiserror::Error;
 
-use crate::decoder::{Decoder, DecoderConfig, DecoderQueries};
+use crate::decoder::{Center3d, Decoder, DecoderConfig, DecoderQueries};
 use crate::deform_attn::LevelShapes;
 use crate::denoising::{Denoising, DenoisingConfig, attention_mask};
 use crate::encoder::{Encoder, EncoderConfig};
@@ -60,6 +60,9 @@ pub enum DinoConfigError {
         /// Input levels.
         num_input_levels: usize,
     },
+    /// The depth prior is not a finite positive distance.
+    #[error("dino: depth_prior_m = {0} must be a finite positive distance in metres")]
+    DepthPrior(f32),
     /// A noise parameter is negative or not finite, or the label noise ratio exceeds 1.
     #[error("dino: `{name}` = {value} is out of range")]
     BadNoise {
@@ -117,6 +120,13 @@ pub struct DinoHeadConfig {
     /// Groups of the input projections' GroupNorm (must divide `d_model`).
     #[config(default = 32)]
     pub norm_groups: usize,
+    /// How the 3D head places a box's centre. The default is what configs saved without this
+    /// field meant; the model presets choose [`Center3d::Reference`].
+    #[config(default = "Center3d::Absolute")]
+    pub center3d: Center3d,
+    /// Depth prior `z_0` of [`Center3d::Reference`], metres.
+    #[config(default = 20.0)]
+    pub depth_prior_m: f32,
 }
 
 impl DinoHeadConfig {
@@ -166,6 +176,9 @@ impl DinoHeadConfig {
             if !(0.0..=max).contains(&value) {
                 return Err(DinoConfigError::BadNoise { name, value });
             }
+        }
+        if !(self.depth_prior_m.is_finite() && self.depth_prior_m > 0.0) {
+            return Err(DinoConfigError::DepthPrior(self.depth_prior_m));
         }
         Ok(())
     }
@@ -237,6 +250,8 @@ impl DinoHeadConfig {
                 self.dec_layers,
                 self.num_classes,
             )
+            .with_center3d(self.center3d)
+            .with_depth_prior_m(self.depth_prior_m)
             .init(device),
             num_input_levels: self.num_input_levels,
             d_model: d,
@@ -267,14 +282,16 @@ pub struct DinoHead {
 
 impl DinoHead {
     /// Predicts from `levels` (`num_input_levels` maps `[B, in_channels, H_l, W_l]`, finest
-    /// first). With `targets` (one per image) and denoising enabled, the denoising queries
-    /// are built from them with noise drawn from `seed` (same seed, same output).
+    /// first) seen by cameras with `intrinsics [B, 4]` (`fx/W, fy/H, cx/W, cy/H`). With
+    /// `targets` (one per image) and denoising enabled, the denoising queries are built from
+    /// them with noise drawn from `seed` (same seed, same output).
     ///
     /// # Panics
     /// If the number of levels or of targets does not fit.
     pub fn forward(
         &self,
         levels: Vec<Tensor<4>>,
+        intrinsics: Tensor<2>,
         targets: Option<&[ImageTargets]>,
         seed: u64,
     ) -> DinoOutput {
@@ -363,6 +380,7 @@ impl DinoHead {
             dn_in,
             memory,
             &shapes,
+            intrinsics,
         );
         DinoOutput {
             layers: out.layers,
@@ -394,6 +412,15 @@ mod tests {
             .with_num_queries(20)
             .with_dn_number(12)
             .with_norm_groups(8)
+    }
+
+    /// Intrinsics `fx/W, fy/H, cx/W, cy/H` of a 70° camera with a 2:1 image, per image.
+    const CAMERA: [f32; 4] = [0.714_074, 1.428_148, 0.5, 0.5];
+
+    fn camera(batch: usize, device: &Device) -> Tensor<2> {
+        Tensor::<1>::from_floats(CAMERA, device)
+            .unsqueeze_dim::<2>(0)
+            .repeat_dim(0, batch)
     }
 
     fn levels(batch: usize, seed: u64, device: &Device) -> Vec<Tensor<4>> {
@@ -463,6 +490,10 @@ mod tests {
             Err(DinoConfigError::BadNoise { .. })
         ));
         assert_eq!(
+            tiny().with_depth_prior_m(0.0).validate(),
+            Err(DinoConfigError::DepthPrior(0.0))
+        );
+        assert_eq!(
             tiny().with_num_queries(0).validate(),
             Err(DinoConfigError::Zero {
                 name: "num_queries"
@@ -470,11 +501,45 @@ mod tests {
         );
     }
 
+    /// With [`Center3d::Reference`] and the 3D head's last layer at zero weight and bias
+    /// `o`, every layer's centre is the back-projection of its own 2D box centre moved by
+    /// `wh ⊙ (o_0, o_1)`, and its log depth the prior plus `o_2` per layer so far.
+    #[test]
+    fn reference_centres_back_project_the_2d_box_and_refine_depth() {
+        let device = Device::flex();
+        let prior = 15.0f32;
+        let mut head = tiny()
+            .with_center3d(Center3d::Reference)
+            .with_depth_prior_m(prior)
+            .init(&device);
+        let o = [0.1f32, -0.2, 0.3];
+        let mut bias = [0.0f32; BOX3_ENCODED];
+        bias[..3].copy_from_slice(&o);
+        head.decoder = head.decoder.with_box3d_head_output(bias);
+        let out = head.forward(levels(2, 1, &device), camera(2, &device), None, 0);
+        let [fx, fy, cx, cy] = CAMERA;
+        for (l, layer) in out.layers.iter().enumerate() {
+            let boxes: Vec<f32> = layer.boxes.clone().into_data().try_to_vec().expect("f32");
+            let b3 = layer.boxes3d.clone().expect("3d").into_data();
+            let b3: Vec<f32> = b3.try_to_vec().expect("f32");
+            for (q, b) in boxes.chunks(4).enumerate() {
+                let e = &b3[q * BOX3_ENCODED..(q + 1) * BOX3_ENCODED];
+                let u = b[0] + b[2] * o[0];
+                let v = b[1] + b[3] * o[1];
+                assert!((e[0] - (u - cx) / fx).abs() < 1e-5, "layer {l} query {q}: x/z");
+                assert!((e[1] - (v - cy) / fy).abs() < 1e-5, "layer {l} query {q}: y/z");
+                let ln_z = prior.ln() + o[2] * (l + 1) as f32;
+                assert!((e[2] - ln_z).abs() < 1e-5, "layer {l} query {q}: ln z {}", e[2]);
+                assert_eq!(e[3..], bias[3..]);
+            }
+        }
+    }
+
     #[test]
     fn output_shapes_with_and_without_targets() {
         let device = Device::flex();
         let head = tiny().init(&device);
-        let out = head.forward(levels(2, 1, &device), None, 0);
+        let out = head.forward(levels(2, 1, &device), camera(2, &device), None, 0);
         assert_eq!(out.layers.len(), 2);
         for layer in &out.layers {
             check_shapes(layer, 2, 20, true);
@@ -483,7 +548,7 @@ mod tests {
         assert!(out.dn.is_none());
 
         let t = targets();
-        let out = head.forward(levels(2, 1, &device), Some(&t), 0);
+        let out = head.forward(levels(2, 1, &device), camera(2, &device), Some(&t), 0);
         let dn = out.dn.expect("denoising with targets");
         // max_gt = 2 (image 1 ignores one object), groups = 12 / 4 = 3.
         assert_eq!(
@@ -506,11 +571,11 @@ mod tests {
         assert!(b.clone().min().into_scalar::<f32>() >= 0.0 && b.max().into_scalar::<f32>() <= 1.0);
         // Tokens: 8·16 + 4·8 + 2·4 + 1·2 = 170 >= 20 queries; few tokens clamp K.
         let small = tiny().with_num_queries(500).init(&device);
-        let out = small.forward(levels(1, 1, &device), None, 0);
+        let out = small.forward(levels(1, 1, &device), camera(1, &device), None, 0);
         check_shapes(&out.layers[0], 1, 170, true);
         // No denoising when disabled or when every object is ignored.
         let off = tiny().with_dn_number(0).init(&device);
-        assert!(off.forward(levels(2, 1, &device), Some(&t), 0).dn.is_none());
+        assert!(off.forward(levels(2, 1, &device), camera(2, &device), Some(&t), 0).dn.is_none());
         let ignored: Vec<ImageTargets> = t
             .iter()
             .map(|t| ImageTargets {
@@ -519,7 +584,7 @@ mod tests {
             })
             .collect();
         assert!(
-            head.forward(levels(2, 1, &device), Some(&ignored), 0)
+            head.forward(levels(2, 1, &device), camera(2, &device), Some(&ignored), 0)
                 .dn
                 .is_none()
         );
@@ -547,13 +612,13 @@ mod tests {
                 })
                 .collect()
         };
-        let plain = head.forward(levels(2, 5, &device), None, 7);
+        let plain = head.forward(levels(2, 5, &device), camera(2, &device), None, 7);
         let t = targets();
-        let with_dn = head.forward(levels(2, 5, &device), Some(&t), 7);
+        let with_dn = head.forward(levels(2, 5, &device), camera(2, &device), Some(&t), 7);
         let mut other = t.clone();
         other[0].boxes[0] = [0.7, 0.7, 0.3, 0.3];
         other[1].labels[0] = 2;
-        let other_dn = head.forward(levels(2, 5, &device), Some(&other), 11);
+        let other_dn = head.forward(levels(2, 5, &device), camera(2, &device), Some(&other), 11);
         assert!(with_dn.dn.is_some() && other_dn.dn.is_some());
         assert_eq!(bits(&plain), bits(&with_dn));
         assert_eq!(bits(&plain), bits(&other_dn));
@@ -577,9 +642,9 @@ mod tests {
         let mut head = perturbed(tiny().init(&device), 0.1, 4);
         let t = targets();
         head.denoising.set_dn_number(4);
-        let one = head.forward(levels(2, 5, &device), Some(&t), 3).dn.unwrap();
+        let one = head.forward(levels(2, 5, &device), camera(2, &device), Some(&t), 3).dn.unwrap();
         head.denoising.set_dn_number(12);
-        let three = head.forward(levels(2, 5, &device), Some(&t), 3).dn.unwrap();
+        let three = head.forward(levels(2, 5, &device), camera(2, &device), Some(&t), 3).dn.unwrap();
         assert_eq!((one.meta.groups, three.meta.groups), (1, 3));
         for (a, b) in one.layers.iter().zip(&three.layers) {
             let gs = one.meta.group_size();
@@ -607,7 +672,7 @@ mod tests {
         let device = Device::flex().autodiff();
         let head = tiny().init(&device);
         let t = targets();
-        let out = head.forward(levels(2, 3, &device), Some(&t), 1);
+        let out = head.forward(levels(2, 3, &device), camera(2, &device), Some(&t), 1);
         let dn = out.dn.as_ref().unwrap();
         let mut loss = loss_of(&out.encoder);
         for layer in out.layers.iter().chain(&dn.layers) {
@@ -641,7 +706,7 @@ mod tests {
         let head = tiny().init(&device);
         let t = targets();
         let run = |seed| {
-            head.forward(levels(2, 1, &device), Some(&t), seed)
+            head.forward(levels(2, 1, &device), camera(2, &device), Some(&t), seed)
                 .dn
                 .unwrap()
                 .layers[0]
@@ -694,7 +759,7 @@ mod tests {
         let device = Device::flex().autodiff();
         let head = perturbed(tiny().init(&device), 0.05, 1);
         let t = targets();
-        let out = head.forward(levels(2, 3, &device), Some(&t), 1);
+        let out = head.forward(levels(2, 3, &device), camera(2, &device), Some(&t), 1);
         let dn = out.dn.as_ref().unwrap();
         let mut loss = loss_of(&out.encoder);
         for layer in out.layers.iter().chain(&dn.layers) {
@@ -715,7 +780,7 @@ mod tests {
     fn layer_two_box_loss_trains_layer_one_refinement() {
         let device = Device::flex().autodiff();
         let head = perturbed(tiny().init(&device), 0.05, 2);
-        let out = head.forward(levels(2, 3, &device), None, 0);
+        let out = head.forward(levels(2, 3, &device), camera(2, &device), None, 0);
         let boxes = out.layers[1].boxes.clone();
         let grads = boxes.clone().sum().backward();
         let bias = head.decoder.box_head_last_bias();

@@ -73,6 +73,18 @@ impl Mlp {
         let last = self.layers.last().expect("an mlp has a layer");
         last.bias.as_ref().expect("mlp layers have a bias").val()
     }
+
+    /// The perceptron with its last layer at zero weight and bias `output`: it answers
+    /// `output` for every input.
+    pub(crate) fn with_constant_output(mut self, output: &[f32]) -> Self {
+        let last = self.layers.last_mut().expect("an mlp has a layer");
+        let device = last.weight.val().device();
+        let [d_in, d_out] = last.weight.val().dims();
+        assert_eq!(output.len(), d_out, "mlp: output width");
+        last.weight = Param::from_tensor(Tensor::zeros([d_in, d_out], &device));
+        last.bias = Some(Param::from_tensor(Tensor::<1>::from_floats(output, &device)));
+        self
+    }
 }
 
 #[cfg(test)]

@@ -33,12 +33,14 @@
 //! ```
 
 pub mod criterion;
+pub mod diagnose;
 pub mod error;
 pub mod matching;
 pub mod metrics;
 pub mod report;
 
 pub use criterion::MatchCriterion;
+pub use diagnose::{Diagnoser, Diagnosis, markdown_diagnosis};
 pub use error::EvalError;
 pub use matching::{FrameMatch, GroundTruth, Outcome, match_frame};
 pub use metrics::{

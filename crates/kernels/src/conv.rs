@@ -1076,6 +1076,9 @@ mod tests {
     /// The gradients do not depend on the thread schedule (partial sums are added in order).
     #[test]
     fn gradients_are_deterministic() {
+        // Bit-exact runs need one instruction set throughout: hold the cap still while the
+        // instruction-set test, in this binary, sets it.
+        let _cap = CapGuard::new();
         let device = Device::flex().autodiff();
         for case in [
             Case::new([2, 12, 40, 200], 16, 3, 1, 1),

@@ -118,7 +118,8 @@ macro_rules! multiversioned {
 }
 pub(crate) use multiversioned;
 
-/// Serializes the tests that set the process-wide cap, and restores it afterwards.
+/// Serializes the tests that set the process-wide cap, and restores it afterwards; a test that
+/// compares two runs bit for bit holds one too, so the cap cannot change between its runs.
 #[cfg(test)]
 pub(crate) struct CapGuard(
     #[allow(dead_code)] std::sync::MutexGuard<'static, ()>,

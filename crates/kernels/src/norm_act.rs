@@ -1176,6 +1176,8 @@ mod tests {
     /// The `batch_norm_silu*` wrappers are the SiLU case of `batch_norm_act*`.
     #[test]
     fn silu_wrappers_match_the_general_op() {
+        // Compared bit for bit: one instruction set throughout (see `CapGuard`).
+        let _cap = CapGuard::new();
         let device = Device::flex();
         let norm = norm(5, 1, &device);
         let x = uniform([3, 5, 5, 7], -3.0, 4.0, 2, &device);

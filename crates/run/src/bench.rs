@@ -239,7 +239,9 @@ pub fn measure(
             },
         });
         let d = lap();
-        let out = model.head.forward(vec![f.s8, f.s16, f.s32], None, 0);
+        let out = model
+            .head
+            .forward(vec![f.s8, f.s16, f.s32], one.intrinsics.clone(), None, 0);
         let e = lap();
         let dets = stalefusion_dino::postprocess(out.last(), &model_cfg.postprocess);
         std::hint::black_box(dets);
@@ -253,7 +255,7 @@ pub fn measure(
     let mut infer = Vec::with_capacity(iters);
     for i in 0..iters + 1 {
         let t = Instant::now();
-        let dets = model.detect(&one, None, &model_cfg)?;
+        let dets = model.detect(&one, &[], &model_cfg)?;
         std::hint::black_box(dets);
         if i > 0 {
             infer.push(t.elapsed().as_secs_f64());

@@ -353,29 +353,32 @@ impl RunConfig {
     }
 }
 
-/// A validation set: an assembly mode and, at inference, a dropped modality.
+/// A validation set: an assembly mode and, at inference, the modalities dropped.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvalSet {
     /// The set's name as written in configs and tables.
     pub name: String,
     /// How its samples are assembled.
     pub mode: Mode,
-    /// The modality dropped at inference (`<modality>-dropout` sets).
-    pub drop: Option<Modality>,
+    /// The modalities dropped at inference (`<modality>-dropout` sets; LiDAR and radar for
+    /// `camera-only`).
+    pub drop: Vec<Modality>,
 }
 
 impl EvalSet {
     /// Parses a set name: `synchronized`, `camera-stale-<ms>ms`, `lidar-stale-<ms>ms`,
-    /// `radar-stale-<ms>ms`, `on-vehicle`, or `camera-dropout` / `lidar-dropout` /
-    /// `radar-dropout` (synchronized samples, that modality dropped at inference).
+    /// `radar-stale-<ms>ms`, `on-vehicle`, `camera-dropout` / `lidar-dropout` /
+    /// `radar-dropout` (synchronized samples, that modality dropped at inference) or
+    /// `camera-only` (synchronized samples, LiDAR and radar dropped).
     pub fn parse(name: &str) -> Result<Self, String> {
         let drop = match name {
-            "camera-dropout" => Some(Modality::Camera),
-            "lidar-dropout" => Some(Modality::Lidar),
-            "radar-dropout" => Some(Modality::Radar),
-            _ => None,
+            "camera-dropout" => vec![Modality::Camera],
+            "lidar-dropout" => vec![Modality::Lidar],
+            "radar-dropout" => vec![Modality::Radar],
+            "camera-only" => vec![Modality::Lidar, Modality::Radar],
+            _ => vec![],
         };
-        let mode = if drop.is_some() {
+        let mode = if !drop.is_empty() {
             Mode::Synchronized
         } else {
             Mode::from_name(name, &Mode::Synchronized)?
@@ -464,7 +467,12 @@ steps = 10
         let s = EvalSet::parse("camera-dropout").expect("set");
         assert_eq!(
             (s.mode, s.drop),
-            (Mode::Synchronized, Some(Modality::Camera))
+            (Mode::Synchronized, vec![Modality::Camera])
+        );
+        let s = EvalSet::parse("camera-only").expect("set");
+        assert_eq!(
+            (s.mode, s.drop),
+            (Mode::Synchronized, vec![Modality::Lidar, Modality::Radar])
         );
         let s = EvalSet::parse("radar-stale-100ms").expect("set");
         assert!(matches!(s.mode, Mode::Stale { radar_s, .. } if (radar_s - 0.1).abs() < 1e-12));

@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use stalefusion_data::{Dataset, Mode, Sample, SampleConfig, SampleKey, sample_seed, to_tensors};
 use stalefusion_detector::{Detector, DetectorConfig};
-use stalefusion_eval::{EvalResult, Evaluator, GroundTruth, MatchCriterion};
+use stalefusion_eval::{Diagnoser, Diagnosis, EvalResult, Evaluator, GroundTruth, MatchCriterion};
 
 use crate::config::EvalSet;
 use crate::error::RunError;
@@ -41,6 +41,8 @@ pub struct SetResult {
     pub set: String,
     /// Per-class metrics.
     pub result: EvalResult,
+    /// Where the misses and false positives at the threshold come from.
+    pub diagnosis: Diagnosis,
     /// Samples evaluated.
     pub samples: usize,
     /// Samples that failed to assemble (damaged messages), left out.
@@ -128,6 +130,7 @@ pub fn evaluate(
             .filter(|k| assemblable.contains(k))
             .collect();
         let mut evaluator = Evaluator::new(opts.criterion)?;
+        let mut diagnoser = Diagnoser::new(opts.criterion, opts.score_threshold);
         let mut failed = 0;
         let mut done = 0;
         for chunk in set_keys.chunks(opts.batch_size.max(1)) {
@@ -147,15 +150,18 @@ pub fn evaluate(
                 continue;
             }
             let batch = to_tensors(&samples, device).map_err(|e| RunError::Data(e.to_string()))?;
-            let detections = model.detect(&batch, set.drop, cfg)?;
+            let detections = model.detect(&batch, &set.drop, cfg)?;
             for (sample, dets) in samples.iter().zip(&detections) {
-                evaluator.add_frame(dets, &ground_truth(sample));
+                let gt = ground_truth(sample);
+                evaluator.add_frame(dets, &gt);
+                diagnoser.add_frame(dets, &gt);
             }
             progress(&set.name, done, set_keys.len());
         }
         out.push(SetResult {
             set: set.name.clone(),
             result: evaluator.finish(opts.score_threshold),
+            diagnosis: diagnoser.finish(),
             samples: evaluator.frames(),
             failed,
             unassembled: keys.len() - set_keys.len(),

@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use stalefusion_eval::{
-    EvalRecord, MatchCriterion, markdown_f1_intervals, markdown_table, write_csv, write_json,
+    EvalRecord, MatchCriterion, markdown_diagnosis, markdown_f1_intervals, markdown_table,
+    write_csv, write_json,
 };
 use stalefusion_geom::Class;
 use stalefusion_run::model::{device, load, locate};
@@ -16,11 +17,14 @@ use crate::cmd::train::{run_dir, simulation_bar};
 
 /// Evaluate a trained model: precision, recall and F1 per class (Cyc, Car, Ped) on each
 /// validation set, printed as the paper's table and written to `<out>/table.md`,
-/// `<out>/metrics.csv` and `<out>/metrics.json`.
+/// `<out>/metrics.csv` and `<out>/metrics.json`; where the misses and false positives come
+/// from (depth, lateral, class, score, duplicates, ...) and recall per range go to
+/// `<out>/diagnosis.md` and `.json`.
 ///
 /// Sets: synchronized, camera-stale-<ms>ms, lidar-stale-<ms>ms, radar-stale-<ms>ms,
 /// camera-dropout (synchronized data, camera dropped at inference), lidar-dropout,
-/// radar-dropout, on-vehicle (what had arrived at the decision time). The matching rule is
+/// radar-dropout, camera-only (LiDAR and radar dropped), on-vehicle (what had arrived at the
+/// decision time). The matching rule is
 /// in docs/evaluation.md.
 #[derive(clap::Args)]
 pub struct Args {
@@ -179,6 +183,20 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("writing {}", out.join("table.md").display()))?;
     write_csv(&out.join("metrics.csv"), &recs)?;
     write_json(&out.join("metrics.json"), &recs)?;
+    let diagnoses: Vec<(String, stalefusion_eval::Diagnosis)> = results
+        .iter()
+        .map(|r| (r.set.clone(), r.diagnosis.clone()))
+        .collect();
+    let diagnosis = format!(
+        "# Where the misses and false positives of {name} come from\n\n\
+         The causes and their order are defined in docs/evaluation.md.\n\n{}",
+        markdown_diagnosis(&diagnoses)
+    );
+    std::fs::write(out.join("diagnosis.md"), diagnosis)
+        .with_context(|| format!("writing {}", out.join("diagnosis.md").display()))?;
+    let json = serde_json::to_string_pretty(&diagnoses).context("diagnosis as JSON")?;
+    std::fs::write(out.join("diagnosis.json"), json)
+        .with_context(|| format!("writing {}", out.join("diagnosis.json").display()))?;
     println!(
         "{} samples per set at most, {} frames in all; written to {}",
         opts.max_samples,

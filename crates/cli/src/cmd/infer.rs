@@ -165,7 +165,7 @@ pub fn run(args: Args) -> Result<()> {
         let t1 = Instant::now();
         let batch = to_tensors(std::slice::from_ref(&sample), &device)?;
         let dets = model
-            .detect(&batch, drop, &model_cfg)?
+            .detect(&batch, drop.as_slice(), &model_cfg)?
             .into_iter()
             .next()
             .unwrap_or_default();
