@@ -1,8 +1,9 @@
-//! Dataset statistics (for `stalefusion dataset stats`): samples, objects per class, points per
-//! sample, staleness per modality, and the `T_C - T_L` / `T_R - T_L` offsets of paper Fig. 2.
+//! Dataset statistics (for `stalefusion dataset stats`): samples, objects per class (with their
+//! range buckets and depths), points per sample, staleness per modality, and the `T_C - T_L` / `T_R - T_L` offsets of paper Fig. 2.
 
 use std::fmt;
 
+use stalefusion_geom::range::{RANGE_BUCKETS, ground_range_m, range_bucket, range_label};
 use stalefusion_geom::{Class, secs_between};
 
 use crate::sample::Sample;
@@ -29,6 +30,18 @@ impl Summary {
     /// Mean (NaN when empty).
     pub fn mean(&self) -> f64 {
         self.values.iter().sum::<f64>() / self.values.len() as f64
+    }
+
+    /// `exp(mean ln v)` of the positive values (NaN when there is none): e.g. the depth prior
+    /// of a 3D head that regresses `ln z`.
+    pub fn geometric_mean(&self) -> f64 {
+        let logs: Vec<f64> = self
+            .values
+            .iter()
+            .filter(|&&v| v > 0.0)
+            .map(|v| v.ln())
+            .collect();
+        (logs.iter().sum::<f64>() / logs.len() as f64).exp()
     }
 
     /// The `q` quantile (`0..=1`, nearest rank; NaN when empty).
@@ -79,6 +92,10 @@ pub struct Stats {
     pub positives: [usize; 3],
     /// Ignored objects per class.
     pub ignored: [usize; 3],
+    /// Positive objects per class and range bucket ([`stalefusion_geom::range`]).
+    pub positives_by_range: [[usize; RANGE_BUCKETS]; 3],
+    /// Depth `z` of the positive objects' centres per class, metres (camera frame).
+    pub depth_m: [Summary; 3],
     /// LiDAR points in view per sample.
     pub lidar_points: Summary,
     /// Radar points in view per sample.
@@ -108,6 +125,9 @@ impl Stats {
                 self.ignored[c] += 1;
             } else {
                 self.positives[c] += 1;
+                let centre = &t.box3.center;
+                self.positives_by_range[c][range_bucket(ground_range_m(centre))] += 1;
+                self.depth_m[c].add(centre.z);
             }
         }
         self.lidar_points.add(s.lidar.len() as f64);
@@ -139,11 +159,20 @@ impl fmt::Display for Stats {
         )?;
         for c in Class::ALL {
             let i = c.index();
-            writeln!(
+            write!(
                 f,
-                "  {c}: {} objects ({} ignored)",
+                "  {c}: {} objects ({} ignored); positives by range:",
                 self.positives[i] + self.ignored[i],
                 self.ignored[i]
+            )?;
+            for (b, n) in self.positives_by_range[i].iter().enumerate() {
+                write!(f, " {} {n},", range_label(b))?;
+            }
+            writeln!(
+                f,
+                " depth z (m) {}, geometric mean {:.1}",
+                self.depth_m[i],
+                self.depth_m[i].geometric_mean()
             )?;
         }
         writeln!(f, "LiDAR points / sample: {}", self.lidar_points)?;
@@ -188,6 +217,7 @@ mod tests {
         assert_eq!(s.quantile(0.5), 3.0);
         assert_eq!(s.quantile(1.0), 5.0);
         assert_eq!(s.fraction_above(3.5), 0.4);
+        assert!((s.geometric_mean() - 120f64.powf(0.2)).abs() < 1e-12);
         assert_eq!(Summary::default().to_string(), "-");
     }
 }

@@ -75,7 +75,7 @@ pub struct DecoderConfig {
     #[config(default = "Center3d::Absolute")]
     pub center3d: Center3d,
     /// The depth prior `z_0` of [`Center3d::Reference`], metres.
-    #[config(default = 20.0)]
+    #[config(default = 40.0)]
     pub depth_prior_m: f32,
 }
 

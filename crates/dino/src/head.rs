@@ -124,8 +124,9 @@ pub struct DinoHeadConfig {
     /// field meant; the model presets choose [`Center3d::Reference`].
     #[config(default = "Center3d::Absolute")]
     pub center3d: Center3d,
-    /// Depth prior `z_0` of [`Center3d::Reference`], metres.
-    #[config(default = 20.0)]
+    /// Depth prior `z_0` of [`Center3d::Reference`], metres: by default about the geometric
+    /// mean depth of the default simulated data's positive objects (`dataset stats`: 39 m).
+    #[config(default = 40.0)]
     pub depth_prior_m: f32,
 }
 

@@ -10,6 +10,7 @@
 //! it (lateral); the larger one names the cause.
 
 use serde::{Deserialize, Serialize};
+use stalefusion_geom::range::{RANGE_BUCKETS, ground_range_m, range_bucket, range_label};
 use stalefusion_geom::{Class, Detection};
 
 use crate::criterion::MatchCriterion;
@@ -19,10 +20,6 @@ use crate::matching::{GroundTruth, Outcome, match_frame};
 pub const FOUND_IOU: f64 = 0.5;
 /// The 2D IoU below which a detection does not overlap an object at all.
 pub const OVERLAP_IOU: f64 = 0.1;
-/// Upper edges of the range buckets, metres of ground-plane distance from the camera (the last
-/// bucket is open).
-pub const RANGE_EDGES_M: [f64; 2] = [20.0, 40.0];
-
 /// Why a non-ignored object was not matched.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -126,28 +123,7 @@ pub fn depth_lateral_error(det: &Detection, gt: &GroundTruth) -> (f64, f64) {
 
 /// Ground-plane distance of an object from the camera, metres.
 pub fn range_m(gt: &GroundTruth) -> f64 {
-    gt.box3.center.x.hypot(gt.box3.center.z)
-}
-
-/// The range bucket of a distance: an index into [`RANGE_EDGES_M`] plus one open bucket.
-pub fn range_bucket(range_m: f64) -> usize {
-    RANGE_EDGES_M
-        .iter()
-        .position(|&edge| range_m < edge)
-        .unwrap_or(RANGE_EDGES_M.len())
-}
-
-/// A bucket's label, e.g. `0-20 m` or `>40 m`.
-pub fn range_label(bucket: usize) -> String {
-    let lo = if bucket == 0 {
-        0.0
-    } else {
-        RANGE_EDGES_M[bucket - 1]
-    };
-    match RANGE_EDGES_M.get(bucket) {
-        Some(hi) => format!("{lo}-{hi} m"),
-        None => format!(">{lo} m"),
-    }
+    ground_range_m(&gt.box3.center)
 }
 
 /// Objects and true positives of one range bucket.
@@ -269,8 +245,8 @@ struct Accum {
     depth_rel: Vec<f64>,
     lateral: Vec<f64>,
     depth_signed: f64,
-    range_gt: [usize; RANGE_EDGES_M.len() + 1],
-    range_tp: [usize; RANGE_EDGES_M.len() + 1],
+    range_gt: [usize; RANGE_BUCKETS],
+    range_tp: [usize; RANGE_BUCKETS],
 }
 
 /// Accumulates frames into a [`Diagnosis`] at one criterion and score threshold.
@@ -476,7 +452,7 @@ impl Diagnoser {
                     } else {
                         0.0
                     },
-                    by_range: (0..=RANGE_EDGES_M.len())
+                    by_range: (0..RANGE_BUCKETS)
                         .map(|b| RangeRow {
                             range: range_label(b),
                             n_gt: a.range_gt[b],
@@ -562,12 +538,11 @@ pub fn markdown_diagnosis(sets: &[(String, Diagnosis)]) -> String {
             );
         }
         s += "\nRecall per range (matched / objects):\n\n| class |";
-        let buckets = RANGE_EDGES_M.len() + 1;
-        for b in 0..buckets {
+        for b in 0..RANGE_BUCKETS {
             s += &format!(" {} |", range_label(b));
         }
         s += "\n|---|";
-        s += &"---:|".repeat(buckets);
+        s += &"---:|".repeat(RANGE_BUCKETS);
         s += "\n";
         for c in &d.classes {
             s += &format!("| {} |", c.class);
@@ -727,15 +702,5 @@ mod tests {
         assert_eq!(rows, vec![(0, 0), (5, 2), (1, 0)]);
         let md = markdown_diagnosis(&[("synchronized".into(), d.clone())]);
         assert!(md.contains("| Car | 6 | 2 | 4 |"), "{md}");
-    }
-
-    #[test]
-    fn range_buckets_have_closed_lower_edges() {
-        assert_eq!(range_bucket(0.0), 0);
-        assert_eq!(range_bucket(19.99), 0);
-        assert_eq!(range_bucket(20.0), 1);
-        assert_eq!(range_bucket(40.0), 2);
-        assert_eq!(range_label(0), "0-20 m");
-        assert_eq!(range_label(2), ">40 m");
     }
 }

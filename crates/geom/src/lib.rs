@@ -12,6 +12,7 @@ pub mod camera;
 pub mod class;
 pub mod detection;
 pub mod pose;
+pub mod range;
 pub mod time;
 
 pub use boxes::{Box2, Box3};
