@@ -135,6 +135,11 @@ fn train_resume_eval_and_infer() {
     let (a, b) = (losses(&run_a), losses(&run_b));
     assert_eq!(a.len(), 6);
     assert_eq!(a, b, "a resumed run follows the uninterrupted curve");
+    // The training curves: one PNG of four panels side by side.
+    let out = ok(&["plot", "--run", p(&run_a), "--smooth", "3"]);
+    assert!(out.contains("6 logged steps"), "{out}");
+    let curves = image::open(run_a.join("curves.png")).expect("curves.png");
+    assert_eq!((curves.width(), curves.height()), (4 * 420, 340));
 
     // Data parallel over a device list (the CPU device twice) trains and logs every step.
     let run_dp = s.dir.path().join("run_dp");
@@ -210,7 +215,11 @@ fn train_resume_eval_and_infer() {
             .find(|c| c["class"] == r["class"])
             .expect("class");
         assert_eq!(sum(&c["misses"]), r["fn"].as_u64().expect("fn"), "{r}");
-        assert_eq!(sum(&c["false_positives"]), r["fp"].as_u64().expect("fp"), "{r}");
+        assert_eq!(
+            sum(&c["false_positives"]),
+            r["fp"].as_u64().expect("fp"),
+            "{r}"
+        );
     }
     // The evaluated frames do not depend on which other sets are listed: the synchronized
     // rows alone equal those of the evaluation of every set.

@@ -28,6 +28,8 @@ enum Command {
     Train(cmd::train::Args),
     /// Evaluate a trained model into the paper's precision / recall / F1 table.
     Eval(cmd::eval::Args),
+    /// Draw a run's training curves (loss terms, learning rate, throughput) as a PNG.
+    Plot(cmd::plot::Args),
     /// Run the detector over a log as on the vehicle and write the detections as a log.
     Infer(cmd::infer::Args),
     /// Benchmarks of whole stages (model presets: latency, throughput, GFLOP/s).
@@ -47,6 +49,7 @@ fn main() -> anyhow::Result<()> {
         Command::Dataset(args) => cmd::dataset::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Eval(args) => cmd::eval::run(args),
+        Command::Plot(args) => cmd::plot::run(args),
         Command::Infer(args) => cmd::infer::run(args),
         Command::Bench(args) => cmd::bench::run(args),
         Command::Table(args) => cmd::report::table(args),

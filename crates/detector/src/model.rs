@@ -123,14 +123,12 @@ impl Detector {
     ) -> Result<DinoOutput, DetectorError> {
         let inputs = self.backbone_features(batch, opts)?;
         let f = self.neck.forward(inputs);
-        Ok(self
-            .head
-            .forward(
-                vec![f.s8, f.s16, f.s32],
-                batch.intrinsics.clone(),
-                opts.targets,
-                opts.seed,
-            ))
+        Ok(self.head.forward(
+            vec![f.s8, f.s16, f.s32],
+            batch.intrinsics.clone(),
+            opts.targets,
+            opts.seed,
+        ))
     }
 
     /// One training forward pass and its losses: modality dropout drawn from `seed`,

@@ -527,10 +527,20 @@ mod tests {
                 let e = &b3[q * BOX3_ENCODED..(q + 1) * BOX3_ENCODED];
                 let u = b[0] + b[2] * o[0];
                 let v = b[1] + b[3] * o[1];
-                assert!((e[0] - (u - cx) / fx).abs() < 1e-5, "layer {l} query {q}: x/z");
-                assert!((e[1] - (v - cy) / fy).abs() < 1e-5, "layer {l} query {q}: y/z");
+                assert!(
+                    (e[0] - (u - cx) / fx).abs() < 1e-5,
+                    "layer {l} query {q}: x/z"
+                );
+                assert!(
+                    (e[1] - (v - cy) / fy).abs() < 1e-5,
+                    "layer {l} query {q}: y/z"
+                );
                 let ln_z = prior.ln() + o[2] * (l + 1) as f32;
-                assert!((e[2] - ln_z).abs() < 1e-5, "layer {l} query {q}: ln z {}", e[2]);
+                assert!(
+                    (e[2] - ln_z).abs() < 1e-5,
+                    "layer {l} query {q}: ln z {}",
+                    e[2]
+                );
                 assert_eq!(e[3..], bias[3..]);
             }
         }
@@ -576,7 +586,11 @@ mod tests {
         check_shapes(&out.layers[0], 1, 170, true);
         // No denoising when disabled or when every object is ignored.
         let off = tiny().with_dn_number(0).init(&device);
-        assert!(off.forward(levels(2, 1, &device), camera(2, &device), Some(&t), 0).dn.is_none());
+        assert!(
+            off.forward(levels(2, 1, &device), camera(2, &device), Some(&t), 0)
+                .dn
+                .is_none()
+        );
         let ignored: Vec<ImageTargets> = t
             .iter()
             .map(|t| ImageTargets {
@@ -643,9 +657,15 @@ mod tests {
         let mut head = perturbed(tiny().init(&device), 0.1, 4);
         let t = targets();
         head.denoising.set_dn_number(4);
-        let one = head.forward(levels(2, 5, &device), camera(2, &device), Some(&t), 3).dn.unwrap();
+        let one = head
+            .forward(levels(2, 5, &device), camera(2, &device), Some(&t), 3)
+            .dn
+            .unwrap();
         head.denoising.set_dn_number(12);
-        let three = head.forward(levels(2, 5, &device), camera(2, &device), Some(&t), 3).dn.unwrap();
+        let three = head
+            .forward(levels(2, 5, &device), camera(2, &device), Some(&t), 3)
+            .dn
+            .unwrap();
         assert_eq!((one.meta.groups, three.meta.groups), (1, 3));
         for (a, b) in one.layers.iter().zip(&three.layers) {
             let gs = one.meta.group_size();

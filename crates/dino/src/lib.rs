@@ -33,8 +33,8 @@ pub mod postprocess;
 pub mod query_selection;
 
 pub use criterion::{Criterion, CriterionConfig, Losses};
-pub use deform_attn::{LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused};
 pub use decoder::Center3d;
+pub use deform_attn::{LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused};
 pub use head::{DinoConfigError, DinoHead, DinoHeadConfig};
 pub use matcher::{HungarianMatcher, MatcherConfig};
 pub use output::{BOX3_ENCODED, DinoOutput, DnMeta, DnOutput, HeadOutput, ImageTargets};

@@ -82,7 +82,9 @@ impl Mlp {
         let [d_in, d_out] = last.weight.val().dims();
         assert_eq!(output.len(), d_out, "mlp: output width");
         last.weight = Param::from_tensor(Tensor::zeros([d_in, d_out], &device));
-        last.bias = Some(Param::from_tensor(Tensor::<1>::from_floats(output, &device)));
+        last.bias = Some(Param::from_tensor(Tensor::<1>::from_floats(
+            output, &device,
+        )));
         self
     }
 }

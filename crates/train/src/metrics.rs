@@ -135,9 +135,70 @@ pub fn read(path: &Path) -> Result<Vec<MetricsRecord>, TrainError> {
     Ok(records)
 }
 
+/// The loss terms of every record summed by kind: a term `<part>/<kind>` (e.g. `aux0/giou`,
+/// `dn/3d`) counts towards `<kind>`, a term without `/` is its own kind. Per kind, `(step,
+/// sum)` in record order.
+pub fn loss_by_kind(records: &[MetricsRecord]) -> BTreeMap<String, Vec<(u64, f64)>> {
+    let mut kinds: BTreeMap<String, Vec<(u64, f64)>> = BTreeMap::new();
+    for r in records {
+        let mut sums: BTreeMap<&str, f64> = BTreeMap::new();
+        for (name, value) in &r.terms {
+            let kind = name.rsplit_once('/').map_or(name.as_str(), |(_, k)| k);
+            *sums.entry(kind).or_default() += value;
+        }
+        for (kind, sum) in sums {
+            kinds
+                .entry(kind.to_string())
+                .or_default()
+                .push((r.step, sum));
+        }
+    }
+    kinds
+}
+
+/// The centred moving average of `points` over `window` points (shrunk at the ends); a window
+/// of 0 or 1 returns the points as they are.
+pub fn moving_average(points: &[(u64, f64)], window: usize) -> Vec<(u64, f64)> {
+    if window <= 1 {
+        return points.to_vec();
+    }
+    let half = window / 2;
+    (0..points.len())
+        .map(|i| {
+            let lo = i.saturating_sub(half);
+            let hi = (i + half + 1).min(points.len());
+            let mean = points[lo..hi].iter().map(|p| p.1).sum::<f64>() / (hi - lo) as f64;
+            (points[i].0, mean)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn terms_sum_by_kind_and_smooth() {
+        let mut a = record(1);
+        a.terms = BTreeMap::from([
+            ("final/giou".to_string(), 1.0),
+            ("aux0/giou".to_string(), 2.0),
+            ("dn/3d".to_string(), 0.5),
+            ("l1".to_string(), 4.0),
+        ]);
+        let mut b = record(2);
+        b.terms = BTreeMap::from([("final/giou".to_string(), 0.25)]);
+        let kinds = loss_by_kind(&[a, b]);
+        assert_eq!(kinds["giou"], vec![(1, 3.0), (2, 0.25)]);
+        assert_eq!(kinds["3d"], vec![(1, 0.5)]);
+        assert_eq!(kinds["l1"], vec![(1, 4.0)]);
+        let pts = [(1, 1.0), (2, 2.0), (3, 6.0), (4, 3.0)];
+        assert_eq!(
+            moving_average(&pts, 3),
+            vec![(1, 1.5), (2, 3.0), (3, 11.0 / 3.0), (4, 4.5)]
+        );
+        assert_eq!(moving_average(&pts, 1), pts.to_vec());
+    }
 
     fn record(step: u64) -> MetricsRecord {
         MetricsRecord {

@@ -5,6 +5,7 @@ pub mod bench_layers;
 pub mod dataset;
 pub mod eval;
 pub mod infer;
+pub mod plot;
 pub mod profile;
 pub mod report;
 pub mod show;
