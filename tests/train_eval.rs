@@ -245,6 +245,45 @@ fn train_resume_eval_and_infer() {
         .collect();
     let alone: Vec<&Value> = alone.as_array().expect("records").iter().collect();
     assert_eq!(alone, with_all);
+    // Range buckets: rows `synchronized <range>` after the set's own, and every object falls
+    // in exactly one bucket.
+    let range_dir = s.dir.path().join("eval-range");
+    ok(&[
+        "eval",
+        "--config",
+        cfg,
+        "--checkpoint",
+        p(&run_a),
+        "--out",
+        p(&range_dir),
+        "--sets",
+        "synchronized",
+        "--by-range",
+    ]);
+    let ranged: Value = serde_json::from_str(
+        &std::fs::read_to_string(range_dir.join("metrics.json")).expect("json"),
+    )
+    .expect("metrics.json");
+    let ranged = ranged.as_array().expect("records");
+    assert_eq!(ranged.len(), 4 * 3);
+    assert_eq!(ranged[..3].iter().collect::<Vec<_>>(), with_all);
+    for r in &with_all {
+        let buckets: Vec<&Value> = ranged[3..]
+            .iter()
+            .filter(|b| b["class"] == r["class"])
+            .collect();
+        let names: Vec<&str> = buckets.iter().filter_map(|b| b["set"].as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "synchronized 0-20 m",
+                "synchronized 20-40 m",
+                "synchronized >40 m"
+            ]
+        );
+        let n_gt: u64 = buckets.iter().filter_map(|b| b["n_gt"].as_u64()).sum();
+        assert_eq!(Some(n_gt), r["n_gt"].as_u64(), "{r}");
+    }
     // The staleness curve: F1 per class at -200, -100, 0, 100, 200 ms for each modality.
     let curve_dir = s.dir.path().join("curve");
     ok(&[

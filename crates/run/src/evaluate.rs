@@ -12,6 +12,8 @@ use rayon::prelude::*;
 use stalefusion_data::{Dataset, Mode, Sample, SampleConfig, SampleKey, sample_seed, to_tensors};
 use stalefusion_detector::{Detector, DetectorConfig};
 use stalefusion_eval::{Diagnoser, Diagnosis, EvalResult, Evaluator, GroundTruth, MatchCriterion};
+use stalefusion_geom::Detection;
+use stalefusion_geom::range::{RANGE_BUCKETS, ground_range_m, range_bucket, range_label};
 
 use crate::config::EvalSet;
 use crate::error::RunError;
@@ -32,6 +34,9 @@ pub struct EvalOptions {
     pub batch_size: usize,
     /// The assembly config (its mode is replaced by each set's).
     pub sample: SampleConfig,
+    /// Also evaluate each range bucket ([`stalefusion_geom::range`]) on its own: objects by
+    /// their true distance, detections by their predicted one.
+    pub by_range: bool,
 }
 
 /// The result of one set.
@@ -43,6 +48,8 @@ pub struct SetResult {
     pub result: EvalResult,
     /// Where the misses and false positives at the threshold come from.
     pub diagnosis: Diagnosis,
+    /// With [`EvalOptions::by_range`]: per range bucket, its label (`0-20 m`) and metrics.
+    pub by_range: Vec<(String, EvalResult)>,
     /// Samples evaluated.
     pub samples: usize,
     /// Samples that failed to assemble (damaged messages), left out.
@@ -131,6 +138,12 @@ pub fn evaluate(
             .collect();
         let mut evaluator = Evaluator::new(opts.criterion)?;
         let mut diagnoser = Diagnoser::new(opts.criterion, opts.score_threshold);
+        let mut ranges = Vec::new();
+        if opts.by_range {
+            for _ in 0..RANGE_BUCKETS {
+                ranges.push(Evaluator::new(opts.criterion)?);
+            }
+        }
         let mut failed = 0;
         let mut done = 0;
         for chunk in set_keys.chunks(opts.batch_size.max(1)) {
@@ -155,6 +168,20 @@ pub fn evaluate(
                 let gt = ground_truth(sample);
                 evaluator.add_frame(dets, &gt);
                 diagnoser.add_frame(dets, &gt);
+                for (bucket, ev) in ranges.iter_mut().enumerate() {
+                    let in_bucket = |p| range_bucket(ground_range_m(p)) == bucket;
+                    let d: Vec<Detection> = dets
+                        .iter()
+                        .filter(|d| in_bucket(&d.box3.center))
+                        .copied()
+                        .collect();
+                    let g: Vec<GroundTruth> = gt
+                        .iter()
+                        .filter(|g| in_bucket(&g.box3.center))
+                        .copied()
+                        .collect();
+                    ev.add_frame(&d, &g);
+                }
             }
             progress(&set.name, done, set_keys.len());
         }
@@ -162,6 +189,11 @@ pub fn evaluate(
             set: set.name.clone(),
             result: evaluator.finish(opts.score_threshold),
             diagnosis: diagnoser.finish(),
+            by_range: ranges
+                .iter()
+                .enumerate()
+                .map(|(b, ev)| (range_label(b), ev.finish(opts.score_threshold)))
+                .collect(),
             samples: evaluator.frames(),
             failed,
             unassembled: keys.len() - set_keys.len(),

@@ -44,6 +44,10 @@ pub struct Args {
     /// Match by 2D IoU >= 0.5 instead of the BEV centre distance.
     #[arg(long)]
     iou: bool,
+    /// Also evaluate each range bucket (0-20, 20-40, > 40 m) on its own: extra rows
+    /// `<set> <range>` (objects by their true distance, detections by their predicted one).
+    #[arg(long)]
+    by_range: bool,
     /// Score threshold of precision, recall and F1 [default: the config's].
     #[arg(long)]
     score_threshold: Option<f32>,
@@ -74,6 +78,7 @@ impl Args {
             out: None,
             sets: None,
             iou: false,
+            by_range: false,
             score_threshold: None,
             max_samples: None,
             model_name: None,
@@ -97,7 +102,13 @@ fn bar() -> ProgressBar {
 pub fn records(results: &[SetResult], name: &str) -> Vec<EvalRecord> {
     results
         .iter()
-        .flat_map(|r| r.result.records(&r.set, name))
+        .flat_map(|r| {
+            let ranges = r
+                .by_range
+                .iter()
+                .flat_map(|(range, res)| res.records(&format!("{} {range}", r.set), name));
+            r.result.records(&r.set, name).into_iter().chain(ranges)
+        })
         .collect()
 }
 
@@ -143,6 +154,7 @@ pub fn run(args: Args) -> Result<()> {
         batch_size: cfg.eval.batch_size,
         // Evaluation sets are never augmented: their modes replace the training mode.
         sample: cfg.data.sample.clone(),
+        by_range: args.by_range,
     };
     let name = args
         .model_name
@@ -237,6 +249,7 @@ fn staleness_curve(
             .collect::<Result<Vec<_>>>()?;
         let opts = EvalOptions {
             sets,
+            by_range: false,
             ..base.clone()
         };
         let report = |set: &str, done: usize, total: usize| {
