@@ -53,11 +53,34 @@ pub fn save(model: &Detector, cfg: &DetectorConfig, dir: &Path) -> Result<(), De
     Ok(())
 }
 
-/// Reads the config saved in the model directory `dir`.
+/// Reads the config saved in the model directory `dir`; configs saved before a field existed
+/// get the value that meant what they were trained with ([`parse_config`]).
 pub fn load_config(dir: &Path) -> Result<DetectorConfig, DetectorError> {
     let path = dir.join(CONFIG_FILE);
     let text = fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| io_err(&path, format!("not a model config: {e}")))
+    parse_config(&text).map_err(|e| io_err(&path, format!("not a model config: {e}")))
+}
+
+/// Fields added to the saved config after models were trained without them, with the value
+/// that reproduces those models: `(section, field, value)`. Burn's configs require every
+/// field when read, so these are filled in before parsing.
+const LEGACY_FIELDS: &[(&str, &str, &str)] = &[
+    // The 3D head regressed its centre from the query state alone.
+    ("head", "center3d", r#""absolute""#),
+    ("head", "depth_prior_m", "40.0"),
+];
+
+/// Parses a saved model config (`model.json`), filling in [`LEGACY_FIELDS`] that are absent.
+pub fn parse_config(text: &str) -> Result<DetectorConfig, serde_json::Error> {
+    let mut value: serde_json::Value = serde_json::from_str(text)?;
+    for (section, field, legacy) in LEGACY_FIELDS {
+        if let Some(obj) = value.get_mut(*section).and_then(|s| s.as_object_mut())
+            && !obj.contains_key(*field)
+        {
+            obj.insert(field.to_string(), serde_json::from_str(legacy)?);
+        }
+    }
+    serde_json::from_value(value)
 }
 
 /// Loads burnpack `bytes` into `model`; every tensor must be present and fit.

@@ -12,6 +12,7 @@ use stalefusion_detector::{
     DetectorConfig, DetectorError, ForwardOptions, InputLayout, ModelConfig, PRESETS, flops,
     image_targets, io,
 };
+use stalefusion_dino::Center3d;
 use stalefusion_fusion::Modality;
 use stalefusion_testkit::{params_without_gradient, uniform};
 
@@ -174,6 +175,20 @@ fn save_and_load_round_trip_bit_exactly_and_refuse_another_preset() {
             .expect("f32")
     };
     assert_eq!(logits(&loaded), logits(&model));
+    assert_eq!(loaded_cfg.head.center3d, Center3d::Reference);
+
+    // A config saved before the anchored 3D centre existed loads as the head it was.
+    let json = serde_json::to_string(&cfg).expect("json");
+    let mut old: serde_json::Value = serde_json::from_str(&json).expect("value");
+    let head = old["head"].as_object_mut().expect("head");
+    head.remove("center3d");
+    head.remove("depth_prior_m");
+    let legacy = io::parse_config(&old.to_string()).expect("legacy config");
+    assert_eq!(legacy.head.center3d, Center3d::Absolute);
+    assert_eq!(
+        io::parse_config(&json).expect("config").head.center3d,
+        Center3d::Reference
+    );
 
     let small = resolved("small");
     match io::load(&path, Some(&small), &device) {
