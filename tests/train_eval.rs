@@ -27,6 +27,27 @@ fn run(args: &[&str]) -> Output {
         .expect("the stalefusion binary runs")
 }
 
+/// A JSON result file, parsed.
+fn json_file(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// `stalefusion eval` of the model in `run` into `out`, with more arguments; its output.
+fn eval(cfg: &str, run: &Path, out: &Path, more: &[&str]) -> String {
+    let mut args = vec![
+        "eval",
+        "--config",
+        cfg,
+        "--checkpoint",
+        p(run),
+        "--out",
+        p(out),
+    ];
+    args.extend_from_slice(more);
+    ok(&args)
+}
+
 fn ok(args: &[&str]) -> String {
     let out = run(args);
     assert!(
@@ -166,22 +187,11 @@ fn train_resume_eval_and_infer() {
 
     // Evaluation: every set and class, values in range.
     let eval_dir = s.dir.path().join("eval");
-    let table = ok(&[
-        "eval",
-        "--config",
-        cfg,
-        "--checkpoint",
-        p(&run_a),
-        "--out",
-        p(&eval_dir),
-    ]);
+    let table = eval(cfg, &run_a, &eval_dir, &[]);
     for set in SETS {
         assert!(table.contains(set), "{set} missing from\n{table}");
     }
-    let records: Value = serde_json::from_str(
-        &std::fs::read_to_string(eval_dir.join("metrics.json")).expect("json"),
-    )
-    .expect("metrics.json");
+    let records: Value = json_file(&eval_dir.join("metrics.json"));
     let records = records.as_array().expect("an array of records");
     assert_eq!(records.len(), SETS.len() * 3);
     for r in records {
@@ -194,10 +204,7 @@ fn train_resume_eval_and_infer() {
     assert!(eval_dir.join("table.md").is_file() && eval_dir.join("metrics.csv").is_file());
     // The miss decomposition: per set and class, the causes add up to the table's fn and fp.
     assert!(eval_dir.join("diagnosis.md").is_file());
-    let diagnosis: Value = serde_json::from_str(
-        &std::fs::read_to_string(eval_dir.join("diagnosis.json")).expect("diagnosis.json"),
-    )
-    .expect("diagnosis.json");
+    let diagnosis: Value = json_file(&eval_dir.join("diagnosis.json"));
     let sum = |pairs: &Value| -> u64 {
         let pairs = pairs.as_array().expect("(cause, count) pairs");
         pairs.iter().map(|p| p[1].as_u64().expect("count")).sum()
@@ -224,21 +231,8 @@ fn train_resume_eval_and_infer() {
     // The evaluated frames do not depend on which other sets are listed: the synchronized
     // rows alone equal those of the evaluation of every set.
     let sync_dir = s.dir.path().join("eval-sync");
-    ok(&[
-        "eval",
-        "--config",
-        cfg,
-        "--checkpoint",
-        p(&run_a),
-        "--out",
-        p(&sync_dir),
-        "--sets",
-        "synchronized",
-    ]);
-    let alone: Value = serde_json::from_str(
-        &std::fs::read_to_string(sync_dir.join("metrics.json")).expect("json"),
-    )
-    .expect("metrics.json");
+    eval(cfg, &run_a, &sync_dir, &["--sets", "synchronized"]);
+    let alone: Value = json_file(&sync_dir.join("metrics.json"));
     let with_all: Vec<&Value> = records
         .iter()
         .filter(|r| r["set"] == "synchronized")
@@ -248,22 +242,13 @@ fn train_resume_eval_and_infer() {
     // Range buckets: rows `synchronized <range>` after the set's own, and every object falls
     // in exactly one bucket.
     let range_dir = s.dir.path().join("eval-range");
-    ok(&[
-        "eval",
-        "--config",
+    eval(
         cfg,
-        "--checkpoint",
-        p(&run_a),
-        "--out",
-        p(&range_dir),
-        "--sets",
-        "synchronized",
-        "--by-range",
-    ]);
-    let ranged: Value = serde_json::from_str(
-        &std::fs::read_to_string(range_dir.join("metrics.json")).expect("json"),
-    )
-    .expect("metrics.json");
+        &run_a,
+        &range_dir,
+        &["--sets", "synchronized", "--by-range"],
+    );
+    let ranged: Value = json_file(&range_dir.join("metrics.json"));
     let ranged = ranged.as_array().expect("records");
     assert_eq!(ranged.len(), 4 * 3);
     assert_eq!(ranged[..3].iter().collect::<Vec<_>>(), with_all);
@@ -286,22 +271,20 @@ fn train_resume_eval_and_infer() {
     }
     // The staleness curve: F1 per class at -200, -100, 0, 100, 200 ms for each modality.
     let curve_dir = s.dir.path().join("curve");
-    ok(&[
-        "eval",
-        "--config",
+    eval(
         cfg,
-        "--checkpoint",
-        p(&run_a),
-        "--out",
-        p(&curve_dir),
-        "--sets",
-        "synchronized",
-        "--max-samples",
-        "2",
-        "--staleness-curve",
-        "--curve-step-ms",
-        "100",
-    ]);
+        &run_a,
+        &curve_dir,
+        &[
+            "--sets",
+            "synchronized",
+            "--max-samples",
+            "2",
+            "--staleness-curve",
+            "--curve-step-ms",
+            "100",
+        ],
+    );
     let curve = std::fs::read_to_string(curve_dir.join("staleness_curve.csv")).expect("curve csv");
     assert_eq!(curve.lines().count(), 1 + 3 * 5 * 3, "{curve}");
     assert!(
