@@ -99,13 +99,25 @@ fn two_devices_give_the_combined_chunk_losses_and_gradients() {
     assert_eq!(dp_value.to_bits(), value.to_bits(), "{dp_value} vs {value}");
     assert_eq!(dp_grads.len(), grads.len());
     assert!(dp_grads.len() > 100);
+    // Summed in another order, an element that cancels to near zero keeps an absolute error of
+    // the order of its tensor's other elements: compare each element to its tensor's scale.
     let worst = dp_grads
         .iter()
-        .flatten()
-        .zip(grads.iter().flatten())
-        .map(|(a, b)| (a - b).abs() / (1e-6 + a.abs().max(b.abs())))
+        .zip(&grads)
+        .map(|(a, b)| {
+            let scale = a.iter().chain(b).fold(0.0f32, |m, v| m.max(v.abs()));
+            let diff = a
+                .iter()
+                .zip(b)
+                .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+            diff / (scale + 1e-12)
+        })
         .fold(0.0f32, f32::max);
-    assert!(worst < 1e-4, "largest relative gradient difference {worst}");
+    eprintln!("largest gradient difference: {worst} of its tensor's scale");
+    assert!(
+        worst < 1e-4,
+        "largest gradient difference {worst} of its tensor's scale"
+    );
     // Every named term is the weighted mix of the chunks' terms and is finite.
     assert!(dp.terms.iter().all(|(_, v)| v.is_finite()) && !dp.terms.is_empty());
 }
