@@ -1,5 +1,6 @@
 //! Dataset statistics (for `stalefusion dataset stats`): samples, objects per class (with their
-//! range buckets and depths), points per sample, staleness per modality, and the `T_C - T_L` / `T_R - T_L` offsets of paper Fig. 2.
+//! range buckets and depths), points per sample, staleness per modality, and the
+//! `T_C - T_L` / `T_R - T_L` offsets of paper Fig. 2.
 
 use std::fmt;
 

@@ -142,7 +142,7 @@ pub struct HeadSection {
 }
 
 fn default_center3d() -> Center3d {
-    Center3d::Reference
+    DinoHeadConfig::new(0).center3d
 }
 fn default_depth_prior_m() -> f64 {
     f64::from(DinoHeadConfig::new(0).depth_prior_m)

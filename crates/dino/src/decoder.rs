@@ -72,7 +72,7 @@ pub struct DecoderConfig {
     /// Object classes `K_c`.
     pub num_classes: usize,
     /// How the 3D centre is placed.
-    #[config(default = "Center3d::Absolute")]
+    #[config(default = "Center3d::Reference")]
     pub center3d: Center3d,
     /// The depth prior `z_0` of [`Center3d::Reference`], metres.
     #[config(default = 40.0)]

@@ -120,9 +120,9 @@ pub struct DinoHeadConfig {
     /// Groups of the input projections' GroupNorm (must divide `d_model`).
     #[config(default = 32)]
     pub norm_groups: usize,
-    /// How the 3D head places a box's centre. The default is what configs saved without this
-    /// field meant; the model presets choose [`Center3d::Reference`].
-    #[config(default = "Center3d::Absolute")]
+    /// How the 3D head places a box's centre (configs saved before this field are read as
+    /// [`Center3d::Absolute`] by the detector's config loader).
+    #[config(default = "Center3d::Reference")]
     pub center3d: Center3d,
     /// Depth prior `z_0` of [`Center3d::Reference`], metres: by default about the geometric
     /// mean depth of the default simulated data's positive objects (`dataset stats`: 39 m).

@@ -321,9 +321,9 @@ impl Diagnoser {
                 acc.tp += 1;
                 acc.range_tp[bucket] += 1;
             }
-            let found = best_iou(&kept, above.iter().filter(|i| same(gt, i)), gt, FOUND_IOU);
-            if let Some(i) = found {
-                let (depth, lateral) = depth_lateral_error(&kept[i], gt);
+            let found = best_iou(&kept, above.iter().filter(|i| same(gt, i)), gt, FOUND_IOU)
+                .map(|i| (i, depth_lateral_error(&kept[i], gt)));
+            if let Some((i, (depth, lateral))) = found {
                 acc.found_2d += 1;
                 acc.found_2d_and_3d += usize::from(fits(i, gt));
                 acc.depth.push(depth.abs());
@@ -336,8 +336,7 @@ impl Diagnoser {
             }
             let cause = if above.iter().filter(|i| same(gt, i)).any(|&i| fits(i, gt)) {
                 MissCause::Taken
-            } else if let Some(i) = found {
-                let (depth, lateral) = depth_lateral_error(&kept[i], gt);
+            } else if let Some((_, (depth, lateral))) = found {
                 if depth.abs() >= lateral.abs() {
                     MissCause::Depth
                 } else {
