@@ -68,7 +68,7 @@ struct Setup {
     config: PathBuf,
 }
 
-/// A run config over two simulated 1.5 s segments (one trains, one validates).
+/// A run config over three simulated 1.5 s segments (two train, one validates).
 fn setup() -> &'static Setup {
     static SETUP: OnceLock<Setup> = OnceLock::new();
     SETUP.get_or_init(|| {
@@ -76,7 +76,7 @@ fn setup() -> &'static Setup {
         let sim = dir.path().join("sim.toml");
         std::fs::write(
             &sim,
-            "seed = 5\nsegments = 2\nduration_s = 1.5\n[latency]\nprofile = \"busy\"\n",
+            "seed = 5\nsegments = 3\nduration_s = 1.5\n[latency]\nprofile = \"busy\"\n",
         )
         .expect("write");
         let config = dir.path().join("smoke.toml");
@@ -85,7 +85,7 @@ fn setup() -> &'static Setup {
             format!(
                 r#"name = "smoke"
 [data]
-val_every = 2
+val_every = 3
 batch_size = 2
 workers = 1
 [[data.sim]]
@@ -114,6 +114,14 @@ max_samples = 6
             ),
         )
         .expect("write");
+        // Simulated here, once: tests running in parallel must not both simulate on first use.
+        ok(&[
+            "simulate",
+            "--config",
+            p(&sim),
+            "--out",
+            p(&dir.path().join("logs")),
+        ]);
         Setup { dir, config }
     })
 }
@@ -180,6 +188,95 @@ fn train_resume_eval_and_infer() {
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("data parallel over 2 devices"));
     assert_eq!(losses(&run_dp).len(), 6);
+
+    // A run initialized from another: every tensor taken; a checkpoint is not a model.
+    let run_init = s.dir.path().join("run_init");
+    let from = format!("model.init_from=\"{}\"", p(&run_a));
+    let out = run(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&run_init),
+        "--set",
+        &from,
+        "--set",
+        "train.steps=1",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && err.contains("initialized"), "{err}");
+    assert!(err.contains("0 kept their initialization"), "{err}");
+    let from = format!(
+        "model.init_from=\"{}\"",
+        p(&run_a.join("checkpoints/step_00000003"))
+    );
+    let refused = run(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&s.dir.path().join("run_init2")),
+        "--set",
+        &from,
+    ]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("checkpoint"),
+        "{err}"
+    );
+
+    // Camera pre-training, then a detector that takes its backbone and camera head only.
+    let run_cam = s.dir.path().join("run_cam");
+    let out = run(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&run_cam),
+        "--set",
+        r#"stage="camera""#,
+        "--set",
+        "train.steps=2",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && err.contains("camera pre-training"),
+        "{err}"
+    );
+    let terms: Vec<String> = std::fs::read_to_string(run_cam.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .flat_map(|l| {
+            let v: Value = serde_json::from_str(l).expect("json");
+            v["terms"]
+                .as_object()
+                .expect("terms")
+                .keys()
+                .cloned()
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert!(
+        !terms.is_empty() && terms.iter().all(|t| t.starts_with("dense_cam/")),
+        "{terms:?}"
+    );
+    let from = format!("model.init_from=\"{}\"", p(&run_cam));
+    let out = run(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&s.dir.path().join("run_after_cam")),
+        "--set",
+        &from,
+        "--set",
+        r#"model.init_only=["backbone","dense_camera"]"#,
+        "--set",
+        "train.steps=1",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && err.contains("initialized"), "{err}");
+    assert!(!err.contains(" 0 kept their initialization"), "{err}");
 
     // A fresh run into a used directory is refused, naming --resume.
     let refused = run(&["train", "--config", cfg, "--out", p(&run_b)]);
@@ -335,6 +432,76 @@ fn train_resume_eval_and_infer() {
     let frames = std::fs::read_to_string(format!("{}.frames.csv", p(&det))).expect("csv");
     assert_eq!(frames.lines().count(), 1 + 4, "{frames}");
     assert_eq!(std::fs::read_dir(&png).expect("png dir").count(), 4);
+}
+
+#[test]
+fn calibrate_chooses_thresholds_on_held_out_logs_only() {
+    let s = setup();
+    let cfg = p(&s.config);
+    let held_out = ["--set", "data.calib_every=2"];
+    // Without calibration logs, or with logs the model trained on, calibration is refused.
+    let run_plain = s.dir.path().join("run_plain");
+    ok(&[
+        "train",
+        "--config",
+        cfg,
+        "--out",
+        p(&run_plain),
+        "--set",
+        "train.steps=2",
+    ]);
+    let refused = run(&["calibrate", "--config", cfg, "--checkpoint", p(&run_plain)]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("data.calib_every"),
+        "{err}"
+    );
+    let mut args = vec!["calibrate", "--config", cfg, "--checkpoint", p(&run_plain)];
+    args.extend_from_slice(&held_out);
+    let refused = run(&args);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("was a training log"),
+        "{err}"
+    );
+
+    // Trained with segment 1 held out, `train --eval` calibrates on it, then evaluates.
+    let run_c = s.dir.path().join("run_calib");
+    let mut args = vec!["train", "--config", cfg, "--out", p(&run_c), "--eval"];
+    args.extend_from_slice(&held_out);
+    args.extend_from_slice(&[
+        "--set",
+        "train.steps=2",
+        "--set",
+        r#"eval.sets=["synchronized"]"#,
+    ]);
+    let out = ok(&args);
+    assert!(out.contains("score thresholds chosen on"), "{out}");
+    let logs = json_file(&run_c.join("logs.json"));
+    assert_eq!(logs["calib"].as_array().map(Vec::len), Some(1), "{logs}");
+    assert_eq!(logs["train"].as_array().map(Vec::len), Some(1), "{logs}");
+    let calib = logs["calib"][0].as_str().expect("path");
+    assert!(calib.ends_with("segment_0001.mcap"), "{calib}");
+    let model = json_file(&run_c.join("model/model.json"));
+    let stored: Vec<f64> = model["postprocess"]["class_score_thresholds"]
+        .as_array()
+        .expect("thresholds")
+        .iter()
+        .map(|t| t.as_f64().expect("number"))
+        .collect();
+    assert_eq!(stored.len(), 3);
+    let choice = json_file(&run_c.join("model/calibration.json"));
+    assert_eq!(choice["logs"][0].as_str(), Some(calib));
+    // The evaluation reports F1 at the stored threshold of each class.
+    let records = json_file(&run_c.join("eval/metrics.json"));
+    for r in records.as_array().expect("records") {
+        let k = ["Car", "Cyc", "Ped"]
+            .iter()
+            .position(|c| r["class"] == *c)
+            .expect("class");
+        let t = r["score_threshold"].as_f64().expect("threshold");
+        assert!((t - stored[k]).abs() < 1e-6, "{r} vs {stored:?}");
+    }
 }
 
 #[test]

@@ -26,6 +26,8 @@ enum Command {
     Dataset(cmd::dataset::Args),
     /// Train a detector from a run config (simulating missing data first); resumable.
     Train(cmd::train::Args),
+    /// Choose a trained model's per-class score thresholds on the calibration logs.
+    Calibrate(cmd::calibrate::Args),
     /// Evaluate a trained model into the paper's precision / recall / F1 table.
     Eval(cmd::eval::Args),
     /// Draw a run's training curves (loss terms, learning rate, throughput) as a PNG.
@@ -48,6 +50,7 @@ fn main() -> anyhow::Result<()> {
         Command::Show(args) => cmd::show::run(args),
         Command::Dataset(args) => cmd::dataset::run(args),
         Command::Train(args) => cmd::train::run(args),
+        Command::Calibrate(args) => cmd::calibrate::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Plot(args) => cmd::plot::run(args),
         Command::Infer(args) => cmd::infer::run(args),

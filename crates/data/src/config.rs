@@ -165,8 +165,12 @@ impl Mode {
 pub struct IgnoreRule {
     /// Smallest width and height of the clipped 2D box, pixels.
     pub min_box_px: f64,
-    /// Fewest LiDAR + radar points of the sample inside the 3D box.
-    pub min_points: usize,
+    /// Fewest LiDAR points of the sample inside the 3D box. Three, as KITTI-style benchmarks
+    /// use: an object with one or two returns cannot be localized, so it is not counted as a
+    /// miss.
+    pub min_lidar_points: usize,
+    /// Fewest radar points of the sample inside the 3D box (0: radar does not decide).
+    pub min_radar_points: usize,
     /// Smallest fraction of the unclipped 2D box area inside the image (truncation).
     pub min_visible_fraction: f64,
     /// Slack around the 3D box when counting points inside it, metres.
@@ -177,7 +181,8 @@ impl Default for IgnoreRule {
     fn default() -> Self {
         Self {
             min_box_px: 4.0,
-            min_points: 1,
+            min_lidar_points: 3,
+            min_radar_points: 0,
             min_visible_fraction: 0.1,
             box_margin_m: 0.2,
         }
@@ -364,6 +369,23 @@ pub const RADAR_FEATURES: [&str; 8] = [
 /// and to the cell centre (u, v, pixels).
 pub const PILLAR_EXTRA_FEATURES: [&str; 5] =
     ["dx_mean", "dy_mean", "dz_mean", "du_cell", "dv_cell"];
+
+/// The fixed factor a point feature named `name` (of [`LIDAR_FEATURES`], [`RADAR_FEATURES`]
+/// or [`PILLAR_EXTRA_FEATURES`]) is multiplied by before the pillar encoder, so that all enter
+/// at a comparable scale (docs/data.md): lateral and vertical positions per 10 m, depth and
+/// range per 40 m, `dt` per 0.1 s (one LiDAR period), RCS and SNR per 10 dB(sm), Doppler per
+/// 10 m/s, the cell offsets per 4 px (half a stride-8 cell); intensity and the offsets to the
+/// pillar mean (metres, small) as they are. An unknown name keeps its value (1).
+pub fn point_feature_scale(name: &str) -> f32 {
+    match name {
+        "x" | "y" => 0.1,
+        "z" | "range" => 1.0 / 40.0,
+        "dt" => 10.0,
+        "rcs" | "snr" | "doppler" | "doppler_interval" => 0.1,
+        "du_cell" | "dv_cell" => 0.25,
+        _ => 1.0,
+    }
+}
 
 #[cfg(test)]
 mod tests {

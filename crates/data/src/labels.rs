@@ -23,8 +23,10 @@ pub struct Target {
     pub box3: Box3,
     /// KITTI `rotation_y` of `box3`, radians.
     pub rotation_y: f64,
-    /// LiDAR + radar points of the sample inside the box (see the ignore rule).
-    pub visible_points: usize,
+    /// LiDAR points of the sample inside the box (see the ignore rule).
+    pub lidar_points: usize,
+    /// Radar points of the sample inside the box.
+    pub radar_points: usize,
     /// Fraction of the unclipped 2D box area inside the image.
     pub visible_fraction: f64,
     /// Neither a positive nor a negative for the loss.
@@ -119,6 +121,16 @@ impl Counter {
     }
 }
 
+/// The point sets whose returns inside a box decide whether it is findable; a missing set
+/// counts zero points.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Evidence<'a> {
+    /// The sample's LiDAR points.
+    pub lidar: Option<&'a PointSet>,
+    /// The sample's radar points.
+    pub radar: Option<&'a PointSet>,
+}
+
 /// The targets of a sample: every labelled object moved from the label time to `T_C`
 /// (constant velocity, world frame), into the camera frame, with its clipped 2D box; objects
 /// whose box misses the image are dropped, the others are marked ignore by `rule`, counting
@@ -127,7 +139,7 @@ pub fn targets_at(
     labels: &LabelSet,
     cam: &CameraAtTc,
     rule: &IgnoreRule,
-    points: &[&PointSet],
+    points: Evidence<'_>,
 ) -> Vec<Target> {
     let dt = secs_between(cam.t_c, labels.t);
     let mut out = Vec::new();
@@ -143,10 +155,12 @@ pub fn targets_at(
             0.0
         };
         let counter = Counter::new(&box3, rule.box_margin_m);
-        let visible_points = points.iter().map(|s| counter.count(s)).sum();
+        let lidar_points = points.lidar.map_or(0, |s| counter.count(s));
+        let radar_points = points.radar.map_or(0, |s| counter.count(s));
         let ignore = box2.width() < rule.min_box_px
             || box2.height() < rule.min_box_px
-            || visible_points < rule.min_points
+            || lidar_points < rule.min_lidar_points
+            || radar_points < rule.min_radar_points
             || visible_fraction < rule.min_visible_fraction;
         out.push(Target {
             class: l.class,
@@ -154,7 +168,8 @@ pub fn targets_at(
             box2,
             rotation_y: box3.rotation_y(),
             box3,
-            visible_points,
+            lidar_points,
+            radar_points,
             visible_fraction,
             ignore,
         });
@@ -166,6 +181,77 @@ pub fn targets_at(
 mod tests {
     use super::*;
     use nalgebra::{Point3, UnitQuaternion};
+
+    /// One 2 m car 10 m ahead of an identity camera, with `n_lidar` LiDAR and `n_radar` radar
+    /// returns inside its box (and one far outside, which must not count).
+    fn car_with_points(n_lidar: usize, n_radar: usize, rule: &IgnoreRule) -> Target {
+        let model = CameraModel::from_fov(200, 100, std::f64::consts::FRAC_PI_2, 0.0, 0.0);
+        let cam = CameraAtTc {
+            t_c: 0,
+            model,
+            camera_from_world: stalefusion_geom::Pose::identity(),
+        };
+        let labels = LabelSet {
+            t: 0,
+            objects: vec![stalefusion_logs::types::Label {
+                track_id: 7,
+                class: Class::Car,
+                box3: Box3 {
+                    center: Point3::new(0.0, 0.0, 10.0),
+                    size: Vector3::new(2.0, 2.0, 2.0),
+                    rotation: UnitQuaternion::identity(),
+                    velocity: Vector3::zeros(),
+                },
+            }],
+        };
+        let set = |n: usize, names: &'static [&'static str]| {
+            let f = names.len();
+            let mut features = Vec::new();
+            for i in 0..=n {
+                let mut row = vec![0.0f32; f];
+                // The last point lies 20 m behind the box.
+                row[0] = 0.1 * i as f32;
+                row[2] = if i == n { 30.0 } else { 10.0 };
+                features.extend(row);
+            }
+            PointSet {
+                feature_names: names,
+                features,
+                uv: vec![[0.0, 0.0]; n + 1],
+                dt: vec![0.0; n + 1],
+            }
+        };
+        let lidar = set(n_lidar, &crate::LIDAR_FEATURES);
+        let radar = set(n_radar, &crate::RADAR_FEATURES);
+        let ev = Evidence {
+            lidar: Some(&lidar),
+            radar: Some(&radar),
+        };
+        let mut t = targets_at(&labels, &cam, rule, ev);
+        assert_eq!(t.len(), 1);
+        t.remove(0)
+    }
+
+    #[test]
+    fn findable_needs_three_lidar_points_by_default() {
+        let rule = IgnoreRule::default();
+        let two = car_with_points(2, 0, &rule);
+        assert_eq!((two.lidar_points, two.radar_points), (2, 0));
+        assert!(two.ignore);
+        // Radar returns alone do not make an object findable by default.
+        assert!(car_with_points(2, 5, &rule).ignore);
+        let three = car_with_points(3, 0, &rule);
+        assert_eq!(three.lidar_points, 3);
+        assert!(!three.ignore);
+        // Both thresholds are configurable.
+        let strict = IgnoreRule {
+            min_lidar_points: 0,
+            min_radar_points: 2,
+            ..rule
+        };
+        assert!(car_with_points(0, 1, &strict).ignore);
+        assert!(!car_with_points(0, 2, &strict).ignore);
+    }
 
     #[test]
     fn unclipped_hull_extends_past_the_image() {

@@ -58,7 +58,8 @@
 //! - **dropped** when its projection misses the image (entirely behind the camera, or its
 //!   hull outside the image);
 //! - **ignore** when its clipped 2D box is narrower or lower than `ignore.min_box_px`, or fewer
-//!   than `ignore.min_points` LiDAR + radar points of the sample lie in its 3D box grown by
+//!   than `ignore.min_lidar_points` LiDAR points (or `ignore.min_radar_points` radar points)
+//!   of the sample lie in its 3D box grown by
 //!   `ignore.box_margin_m` (each point tested against the box where the object was at the
 //!   point's own capture time, `centre - v dt_i`, so stale points of a moving object still
 //!   count), or less than `ignore.min_visible_fraction` of its unclipped 2D box is inside the
@@ -92,12 +93,12 @@ pub mod stats;
 pub use batcher::{BOX3_VALUES, SampleBatch, SampleBatcher, to_tensors};
 pub use config::{
     IgnoreRule, LIDAR_FEATURES, Mode, Normalization, PILLAR_EXTRA_FEATURES, RADAR_FEATURES,
-    SampleConfig,
+    SampleConfig, point_feature_scale,
 };
 pub use dataset::{DEFAULT_OPEN_READERS, Dataset};
 pub use error::{DataError, Result};
 pub use image::{ImageArray, decode_jpeg};
-pub use labels::{Target, targets_at};
+pub use labels::{Evidence, Target, targets_at};
 pub use loader::{Batch, Loader, LoaderConfig, epoch_order, epoch_order_windowed, sample_seed};
 pub use pillars::{Pillars, bin_points, grid_size};
 pub use points::{CameraAtTc, PointSet, PointStats, project_sweep};

@@ -209,7 +209,8 @@ impl Sample {
             h.f32s(&t.box2_array());
             h.f32s(&t.box3_array());
             h.u64(t.ignore as u64);
-            h.u64(t.visible_points as u64);
+            h.u64(t.lidar_points as u64);
+            h.u64(t.radar_points as u64);
         }
         for w in &self.warnings {
             h.bytes(w.as_bytes());

@@ -210,10 +210,10 @@ fn labels_at_t_c_equal_the_truth_at_t_c() {
         // Evidence: track 2 has no points (ignored), the others do.
         for t in &s.targets {
             if t.track_id == 2 {
-                assert!(t.ignore && t.visible_points == 0);
+                assert!(t.ignore && t.lidar_points == 0 && t.radar_points == 0);
             } else {
                 assert!(!t.ignore, "track {} ignored: {t:?}", t.track_id);
-                assert!(t.visible_points >= 20, "{t:?}");
+                assert!(t.lidar_points >= 20, "{t:?}");
             }
         }
     }
@@ -271,7 +271,7 @@ fn stale_camera_is_one_frame_older_and_dt_shifts_by_a_period() {
     assert!((shift - 0.1).abs() < 0.01, "dt shift {shift}");
     // Stale LiDAR points of a moving object still count as its evidence.
     let car = b.targets.iter().find(|t| t.track_id == 1).expect("car");
-    assert!(!car.ignore && car.visible_points >= 20, "{car:?}");
+    assert!(!car.ignore && car.lidar_points >= 20, "{car:?}");
     // Stale radar: the buffer ends at least radar_s earlier.
     let stale_r = open(
         &path,

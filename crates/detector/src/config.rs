@@ -23,7 +23,9 @@ use std::path::Path;
 use burn::config::Config;
 use serde::{Deserialize, Serialize};
 use stalefusion_config::ConfigError;
-use stalefusion_data::SampleConfig;
+use stalefusion_data::{
+    LIDAR_FEATURES, PILLAR_EXTRA_FEATURES, RADAR_FEATURES, SampleConfig, point_feature_scale,
+};
 use stalefusion_dino::{
     Center3d, CriterionConfig, DinoHeadConfig, MatcherConfig, PostprocessConfig,
 };
@@ -31,6 +33,7 @@ use stalefusion_fusion::{FusionNeckConfig, ModalityDropoutConfig};
 use stalefusion_pillars::PillarEncoderConfig;
 use stalefusion_yolox::{YoloxConfig, YoloxPreset};
 
+use crate::dense::DenseAuxConfig;
 use crate::error::DetectorError;
 
 /// Extra per-point features the pillar binning appends (pillar-centre offsets and the like,
@@ -88,6 +91,17 @@ pub struct PillarsSection {
     pub lidar_widths: Vec<usize>,
     /// PFN widths of the radar encoder; the last is `C_R`.
     pub radar_widths: Vec<usize>,
+    /// Multiply every point feature by its fixed scale
+    /// ([`stalefusion_data::point_feature_scale`], docs/data.md) before the first PFN layer.
+    #[serde(default = "yes")]
+    pub scale_features: bool,
+    /// PFN batch-norm statistics over the real points only, not the padding.
+    #[serde(default = "yes")]
+    pub real_point_norm: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// The fusion neck's section.
@@ -187,6 +201,11 @@ pub struct LossSection {
     pub encoder_loss: bool,
     /// The denoising queries' loss.
     pub dn_loss: bool,
+    /// Weight of the dense auxiliary head on the fused stride-8 map (training only,
+    /// [`crate::dense`]); 0 builds no such head.
+    pub dense_fused_weight: f32,
+    /// Weight of the dense auxiliary head on the camera's stride-8 features; 0: none.
+    pub dense_camera_weight: f32,
 }
 
 impl Default for LossSection {
@@ -203,6 +222,8 @@ impl Default for LossSection {
             aux_loss: true,
             encoder_loss: true,
             dn_loss: true,
+            dense_fused_weight: 1.0,
+            dense_camera_weight: 1.0,
         }
     }
 }
@@ -255,6 +276,26 @@ pub struct ModelConfig {
 
 fn default_dropout() -> f64 {
     0.2
+}
+
+/// The scale of each of the `features` pillar input columns of a modality whose point
+/// features are `base` (the data pipeline drops only trailing columns, e.g. `dt`, and appends
+/// [`PILLAR_EXTRA_FEATURES`]).
+fn point_feature_scales(base: &[&str], features: usize) -> Result<Vec<f32>, DetectorError> {
+    let own = features
+        .checked_sub(PILLAR_EXTRA_FEATURES.len())
+        .filter(|&n| n <= base.len())
+        .ok_or_else(|| {
+            DetectorError::Invalid(format!(
+                "{features} pillar features do not fit the point features {base:?} plus {:?}",
+                PILLAR_EXTRA_FEATURES
+            ))
+        })?;
+    Ok(base[..own]
+        .iter()
+        .chain(PILLAR_EXTRA_FEATURES.iter())
+        .map(|name| point_feature_scale(name))
+        .collect())
 }
 
 /// What the data pipeline feeds the model: image size and point features.
@@ -343,10 +384,30 @@ impl ModelConfig {
             )));
         }
         let (grid_h, grid_w) = layout.grid();
-        let lidar = PillarEncoderConfig::new(layout.lidar_features, grid_h, grid_w)
-            .with_widths(self.pillars.lidar_widths.clone());
-        let radar = PillarEncoderConfig::new(layout.radar_features, grid_h, grid_w)
-            .with_widths(self.pillars.radar_widths.clone());
+        let pillars = &self.pillars;
+        let encoder = |base: &[&str], features: usize, widths: &[usize]| {
+            let scale = if pillars.scale_features {
+                point_feature_scales(base, features)?
+            } else {
+                Vec::new()
+            };
+            Ok::<_, DetectorError>(
+                PillarEncoderConfig::new(features, grid_h, grid_w)
+                    .with_widths(widths.to_vec())
+                    .with_input_scale(scale)
+                    .with_real_point_norm(pillars.real_point_norm),
+            )
+        };
+        let lidar = encoder(
+            &LIDAR_FEATURES,
+            layout.lidar_features,
+            &pillars.lidar_widths,
+        )?;
+        let radar = encoder(
+            &RADAR_FEATURES,
+            layout.radar_features,
+            &pillars.radar_widths,
+        )?;
         let backbone = self.yolox()?;
         let camera_channels = backbone.channels().map_err(invalid)?.out;
         let h = &self.head;
@@ -405,6 +466,10 @@ impl ModelConfig {
             criterion,
             dropout: ModalityDropoutConfig::new().with_prob(self.modality_dropout),
             postprocess,
+            dense: DenseAuxConfig::new()
+                .with_fused_weight(l.dense_fused_weight)
+                .with_camera_weight(l.dense_camera_weight)
+                .with_depth_prior_m(self.head.depth_prior_m as f32),
         };
         cfg.validate()?;
         Ok(cfg)
@@ -439,6 +504,8 @@ pub struct DetectorConfig {
     pub dropout: ModalityDropoutConfig,
     /// Post-processing.
     pub postprocess: PostprocessConfig,
+    /// Dense one-to-many auxiliary heads (training only).
+    pub dense: DenseAuxConfig,
 }
 
 impl DetectorConfig {

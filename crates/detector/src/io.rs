@@ -7,7 +7,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
-use burn::store::{BurnpackStore, ModuleSnapshot};
+use burn::store::{BurnpackStore, ModuleSnapshot, ModuleStore};
 
 use crate::config::DetectorConfig;
 use crate::error::DetectorError;
@@ -43,14 +43,22 @@ pub fn to_bytes(model: &Detector) -> Result<Vec<u8>, DetectorError> {
 pub fn save(model: &Detector, cfg: &DetectorConfig, dir: &Path) -> Result<(), DetectorError> {
     fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
     let weights = to_bytes(model)?;
+    write_atomic(dir, WEIGHTS_FILE, &weights)?;
+    save_config(cfg, dir)
+}
+
+/// Writes `cfg` as the config of the model directory `dir` (replaced atomically), e.g. after
+/// its score thresholds were calibrated.
+pub fn save_config(cfg: &DetectorConfig, dir: &Path) -> Result<(), DetectorError> {
     let json = serde_json::to_string_pretty(cfg).map_err(|e| io_err(dir, e))?;
-    for (name, bytes) in [(WEIGHTS_FILE, weights), (CONFIG_FILE, json.into_bytes())] {
-        let path = dir.join(name);
-        let tmp = dir.join(format!("{name}.tmp"));
-        fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
-        fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))?;
-    }
-    Ok(())
+    write_atomic(dir, CONFIG_FILE, json.as_bytes())
+}
+
+fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), DetectorError> {
+    let path = dir.join(name);
+    let tmp = dir.join(format!("{name}.tmp"));
+    fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
+    fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))
 }
 
 /// Reads the config saved in the model directory `dir`; configs saved before a field existed
@@ -62,19 +70,38 @@ pub fn load_config(dir: &Path) -> Result<DetectorConfig, DetectorError> {
 }
 
 /// Fields added to the saved config after models were trained without them, with the value
-/// that reproduces those models: `(section, field, value)`. Burn's configs require every
+/// that reproduces those models: `(section, field, value)`, section `""` for the top level. Burn's configs require every
 /// field when read, so these are filled in before parsing.
 const LEGACY_FIELDS: &[(&str, &str, &str)] = &[
     // The 3D head regressed its centre from the query state alone.
     ("head", "center3d", r#""absolute""#),
     ("head", "depth_prior_m", "40.0"),
+    // Raw point features, batch-norm statistics over every pillar row.
+    ("lidar", "input_scale", "[]"),
+    ("lidar", "real_point_norm", "false"),
+    ("radar", "input_scale", "[]"),
+    ("radar", "real_point_norm", "false"),
+    // No dense auxiliary heads.
+    (
+        "",
+        "dense",
+        r#"{"fused_weight": 0.0, "camera_weight": 0.0, "hidden": 64, "depth_prior_m": 40.0}"#,
+    ),
+    // One score threshold for all classes.
+    ("postprocess", "class_score_thresholds", "[]"),
 ];
 
 /// Parses a saved model config (`model.json`), filling in [`LEGACY_FIELDS`] that are absent.
 pub fn parse_config(text: &str) -> Result<DetectorConfig, serde_json::Error> {
     let mut value: serde_json::Value = serde_json::from_str(text)?;
     for (section, field, legacy) in LEGACY_FIELDS {
-        if let Some(obj) = value.get_mut(*section).and_then(|s| s.as_object_mut())
+        // An empty section names the top level.
+        let parent = if section.is_empty() {
+            Some(&mut value)
+        } else {
+            value.get_mut(*section)
+        };
+        if let Some(obj) = parent.and_then(|s| s.as_object_mut())
             && !obj.contains_key(*field)
         {
             obj.insert(field.to_string(), serde_json::from_str(legacy)?);
@@ -107,6 +134,111 @@ pub fn load_bytes(
         ));
     }
     Ok(model)
+}
+
+/// What [`init_from`] loaded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InitReport {
+    /// Tensors taken from the source.
+    pub loaded: usize,
+    /// Tensors of the model the source lacks (left as initialized), by name.
+    pub kept: Vec<String>,
+    /// Tensors of the source the model lacks (ignored), by name.
+    pub unused: Vec<String>,
+}
+
+/// Initializes `model` from the model directory `dir` (e.g. a camera pre-training run's
+/// `model/`): every tensor whose name exists in both (and, when `only` is not empty, starts
+/// with one of its prefixes) is taken, the rest of `model` keeps its initialization. A tensor
+/// of both names with another shape (or type) is an error that lists every such tensor, and
+/// then nothing is loaded.
+pub fn init_from(
+    model: Detector,
+    dir: &Path,
+    only: &[String],
+) -> Result<(Detector, InitReport), DetectorError> {
+    let path = dir.join(WEIGHTS_FILE);
+    let bytes = fs::read(&path).map_err(|e| io_err(&path, e))?;
+    let mut trial = model.clone();
+    let mut store = BurnpackStore::from_bytes(Some(burn::tensor::Bytes::from_bytes_vec(bytes)))
+        .allow_partial(true);
+    if !only.is_empty() {
+        let prefixes: Vec<String> = only.iter().map(|p| regex_escape(p)).collect();
+        store = store.with_regex(&format!("^({})", prefixes.join("|")));
+    }
+    // Shapes first, so that every mismatch is named (and nothing is applied).
+    let mine: std::collections::BTreeMap<String, Vec<usize>> = trial
+        .collect(None, None, false)
+        .into_iter()
+        .map(|t| (t.name.clone(), t.shape.to_vec()))
+        .collect();
+    let wanted = |name: &str| only.is_empty() || only.iter().any(|p| name.starts_with(p.as_str()));
+    let theirs = store
+        .get_all_tensors()
+        .map_err(|e| io_err(&path, format!("{e:?}")))?;
+    let mismatched: Vec<String> = theirs
+        .iter()
+        .filter(|(name, _)| wanted(name))
+        .filter_map(|(name, t)| {
+            let have = mine.get(name)?;
+            let found = t.shape.to_vec();
+            (*have != found)
+                .then(|| format!("  {name}: the model has {have:?}, the source {found:?}"))
+        })
+        .collect();
+    if !mismatched.is_empty() {
+        return Err(io_err(
+            &path,
+            format!(
+                "{} tensors do not fit the model, nothing loaded:\n{}",
+                mismatched.len(),
+                mismatched.join("\n")
+            ),
+        ));
+    }
+    let result = trial
+        .load_from(&mut store)
+        .map_err(|e| io_err(&path, format!("{e:?}")))?;
+    if !result.errors.is_empty() {
+        let list: Vec<String> = result.errors.iter().map(|e| format!("  {e}")).collect();
+        return Err(io_err(
+            &path,
+            format!(
+                "{} tensors do not fit the model, nothing loaded:\n{}",
+                list.len(),
+                list.join("\n")
+            ),
+        ));
+    }
+    if result.applied.is_empty() {
+        return Err(io_err(
+            &path,
+            "no tensor of it fits the model: nothing to load",
+        ));
+    }
+    let report = InitReport {
+        loaded: result.applied.len(),
+        kept: result
+            .missing
+            .iter()
+            .map(|m| m.0.clone())
+            .chain(result.skipped.iter().cloned())
+            .collect(),
+        unused: result.unused.clone(),
+    };
+    Ok((trial, report))
+}
+
+/// `text` with every regular-expression metacharacter escaped.
+fn regex_escape(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for c in text.chars() {
+        if "\\.+*?()|[]{}^$".contains(c) {
+            out.push('\\');
+        }
+        out.push(c);
+    }
+    out
 }
 
 /// Loads the model in `dir` onto `device`. With `expected`, the saved config must equal it

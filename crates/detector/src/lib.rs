@@ -12,6 +12,7 @@
 //! weights with their config; [`flops`] counts the multiply-adds of a forward pass.
 
 pub mod config;
+pub mod dense;
 pub mod error;
 pub mod flops;
 pub mod io;

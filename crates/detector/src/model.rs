@@ -8,6 +8,7 @@
 
 use burn::prelude::*;
 use stalefusion_data::SampleBatch;
+use stalefusion_dino::criterion::{LossKind, LossSource, LossTerm};
 use stalefusion_dino::{Criterion, DinoHead, DinoOutput, ImageTargets, Losses, postprocess};
 use stalefusion_fusion::{CameraFeatures, FusionInputs, FusionNeck, Modality, ModalityDropout};
 use stalefusion_geom::Detection;
@@ -15,6 +16,7 @@ use stalefusion_pillars::PillarEncoder;
 use stalefusion_yolox::Yolox;
 
 use crate::config::DetectorConfig;
+use crate::dense::DenseAuxHead;
 use crate::error::DetectorError;
 use crate::targets::image_targets;
 
@@ -28,12 +30,21 @@ impl DetectorConfig {
         if let Err(err) = self.validate() {
             panic!("{err}");
         }
+        let k = self.head.num_classes;
         Detector {
             lidar: self.lidar.init(device),
             radar: self.radar.init(device),
             backbone: self.backbone.init(device),
             neck: self.neck.init(device),
             head: self.head.init(device),
+            dense_fused: (self.dense.fused_weight > 0.0).then(|| {
+                let d = &self.dense;
+                d.init_head(self.neck.out_channels, k, d.fused_weight, device)
+            }),
+            dense_camera: (self.dense.camera_weight > 0.0).then(|| {
+                let d = &self.dense;
+                d.init_head(self.neck.camera_channels[0], k, d.camera_weight, device)
+            }),
         }
     }
 
@@ -75,6 +86,18 @@ pub struct Detector {
     pub neck: FusionNeck,
     /// DINO head.
     pub head: DinoHead,
+    /// Dense auxiliary head on the fused stride-8 map (training only).
+    pub dense_fused: Option<DenseAuxHead>,
+    /// Dense auxiliary head on the camera's stride-8 features (training only).
+    pub dense_camera: Option<DenseAuxHead>,
+}
+
+/// A forward pass's output with the stride-8 maps the dense heads read.
+struct Forward {
+    out: DinoOutput,
+    fused_s8: Tensor<4>,
+    /// The camera's stride-8 features before any modality dropout.
+    camera_s8: Tensor<4>,
 }
 
 impl Detector {
@@ -84,6 +107,15 @@ impl Detector {
         batch: &SampleBatch,
         opts: &ForwardOptions,
     ) -> Result<FusionInputs, DetectorError> {
+        Ok(self.features(batch, opts)?.0)
+    }
+
+    /// [`Self::backbone_features`] and the camera's stride-8 map before the dropout.
+    fn features(
+        &self,
+        batch: &SampleBatch,
+        opts: &ForwardOptions,
+    ) -> Result<(FusionInputs, Tensor<4>), DetectorError> {
         let (gh, gw) = self.lidar.grid();
         if batch.grid != (gh, gw) {
             return Err(DetectorError::Batch(format!(
@@ -93,6 +125,7 @@ impl Detector {
             )));
         }
         let image = self.backbone.forward(batch.image.clone());
+        let camera_s8 = image.s8.clone();
         let mut inputs = FusionInputs {
             lidar: self
                 .lidar
@@ -112,7 +145,7 @@ impl Detector {
         for &m in opts.drop {
             inputs = inputs.drop_modality(m);
         }
-        Ok(inputs)
+        Ok((inputs, camera_s8))
     }
 
     /// The full forward pass.
@@ -121,14 +154,28 @@ impl Detector {
         batch: &SampleBatch,
         opts: &ForwardOptions,
     ) -> Result<DinoOutput, DetectorError> {
-        let inputs = self.backbone_features(batch, opts)?;
+        Ok(self.forward_all(batch, opts)?.out)
+    }
+
+    fn forward_all(
+        &self,
+        batch: &SampleBatch,
+        opts: &ForwardOptions,
+    ) -> Result<Forward, DetectorError> {
+        let (inputs, camera_s8) = self.features(batch, opts)?;
         let f = self.neck.forward(inputs);
-        Ok(self.head.forward(
+        let fused_s8 = f.s8.clone();
+        let out = self.head.forward(
             vec![f.s8, f.s16, f.s32],
             batch.intrinsics.clone(),
             opts.targets,
             opts.seed,
-        ))
+        );
+        Ok(Forward {
+            out,
+            fused_s8,
+            camera_s8,
+        })
     }
 
     /// One training forward pass and its losses: modality dropout drawn from `seed`,
@@ -148,8 +195,64 @@ impl Detector {
             targets: Some(&targets),
             seed: seed ^ 0x9e37_79b9_7f4a_7c15,
         };
-        let out = self.forward(batch, &opts)?;
-        Ok(criterion.forward(&out, &targets))
+        let f = self.forward_all(batch, &opts)?;
+        let mut losses = criterion.forward(&f.out, &targets);
+        let dense = [
+            (&self.dense_fused, f.fused_s8, LossSource::DenseFused),
+            (&self.dense_camera, f.camera_s8, LossSource::DenseCamera),
+        ];
+        for (head, map, source) in dense {
+            let Some(head) = head else { continue };
+            let (focal, l1, weight) = head.losses(map, &targets, batch.image_size);
+            losses.total = losses.total + (focal.clone() + l1.clone()).mul_scalar(weight);
+            losses.terms.push(LossTerm {
+                source,
+                kind: LossKind::Class,
+                value: focal,
+            });
+            losses.terms.push(LossTerm {
+                source,
+                kind: LossKind::Bbox,
+                value: l1,
+            });
+        }
+        Ok(losses)
+    }
+
+    /// The camera pre-training loss: the image backbone and the dense camera head alone
+    /// (LiDAR, radar, fusion and DINO are not run). Errors without a dense camera head.
+    pub fn camera_loss(&self, batch: &SampleBatch) -> Result<Losses, DetectorError> {
+        let head = self.dense_camera.as_ref().ok_or_else(|| {
+            DetectorError::Invalid(
+                "camera pre-training needs the dense camera head ([loss] dense_camera_weight \
+                 > 0)"
+                    .into(),
+            )
+        })?;
+        let targets = image_targets(batch)?;
+        let image = self.backbone.forward(batch.image.clone());
+        let (focal, l1, weight) = head.losses(image.s8, &targets, batch.image_size);
+        let num_boxes = targets
+            .iter()
+            .map(|t| t.ignore.iter().filter(|&&i| !i).count())
+            .sum::<usize>()
+            .max(1) as f32;
+        Ok(Losses {
+            total: (focal.clone() + l1.clone()).mul_scalar(weight),
+            terms: vec![
+                LossTerm {
+                    source: LossSource::DenseCamera,
+                    kind: LossKind::Class,
+                    value: focal,
+                },
+                LossTerm {
+                    source: LossSource::DenseCamera,
+                    kind: LossKind::Bbox,
+                    value: l1,
+                },
+            ],
+            num_boxes,
+        })
     }
 
     /// Detections per image (pixels, camera frame), optionally with a modality dropped.

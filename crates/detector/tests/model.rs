@@ -214,6 +214,51 @@ fn save_and_load_round_trip_bit_exactly_and_refuse_another_preset() {
 }
 
 #[test]
+fn init_from_takes_every_tensor_of_the_same_name_or_refuses_them_all() {
+    let device = Device::flex();
+    let dir = tempfile::tempdir().expect("tempdir");
+    // The source: a tiny model without dense heads (as a pre-training of the parts).
+    let mut without = resolved("tiny");
+    without.dense = without.dense.with_fused_weight(0.0).with_camera_weight(0.0);
+    let source = without.init(&device);
+    let src_dir = dir.path().join("source");
+    io::save(&source, &without, &src_dir).expect("save");
+    // Into a tiny model with the heads: the shared tensors are the source's, the heads keep
+    // their initialization.
+    let cfg = resolved("tiny");
+    let fresh = cfg.init(&device);
+    let (model, report) = io::init_from(fresh.clone(), &src_dir, &[]).expect("init_from");
+    assert_eq!(report.loaded, tensor_bits(&source).len());
+    assert!(!report.kept.is_empty() && report.kept.iter().all(|k| k.starts_with("dense")));
+    assert!(report.unused.is_empty(), "{:?}", report.unused);
+    let (a, b) = (tensor_bits(&model.lidar), tensor_bits(&source.lidar));
+    assert!(a == b, "the LiDAR encoder is the source's");
+    let (a, b) = (
+        tensor_bits(&model.dense_camera),
+        tensor_bits(&fresh.dense_camera),
+    );
+    assert!(a == b, "the camera head kept its initialization");
+    // Another preset: same names, other shapes; the error lists them and nothing loads.
+    let small = resolved("small").init(&device);
+    // Only the named parts: the LiDAR encoder's tensors and nothing else.
+    let (part, report) =
+        io::init_from(fresh.clone(), &src_dir, &["lidar".to_string()]).expect("init_only");
+    assert_eq!(report.loaded, tensor_bits(&source.lidar).len());
+    assert!(tensor_bits(&part.lidar) == tensor_bits(&source.lidar));
+    assert!(tensor_bits(&part.radar) == tensor_bits(&fresh.radar));
+    let err = io::init_from(small, &src_dir, &[]).expect_err("shapes differ");
+    let message = err.to_string();
+    assert!(
+        message.contains("do not fit") && message.contains("nothing loaded"),
+        "{message}"
+    );
+    assert!(
+        message.lines().count() > 3,
+        "every mismatch listed: {message}"
+    );
+}
+
+#[test]
 fn a_wrong_key_in_a_model_config_names_the_key_and_the_file() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("mine.toml");

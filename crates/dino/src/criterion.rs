@@ -86,6 +86,10 @@ pub enum LossSource {
     Denoising,
     /// The denoising queries of decoder layer `i` (of all but the last).
     DenoisingAux(usize),
+    /// A dense one-to-many auxiliary head on the fused stride-8 map (training only).
+    DenseFused,
+    /// A dense one-to-many auxiliary head on the camera's own stride-8 features.
+    DenseCamera,
 }
 
 impl fmt::Display for LossSource {
@@ -96,6 +100,8 @@ impl fmt::Display for LossSource {
             LossSource::Encoder => f.write_str("enc"),
             LossSource::Denoising => f.write_str("dn"),
             LossSource::DenoisingAux(i) => write!(f, "dn_aux{i}"),
+            LossSource::DenseFused => f.write_str("dense"),
+            LossSource::DenseCamera => f.write_str("dense_cam"),
         }
     }
 }

@@ -16,9 +16,24 @@ pub struct PostprocessConfig {
     /// Detections kept per image: the highest scores over all queries × classes.
     #[config(default = 100)]
     pub top_k: usize,
-    /// Smallest score kept (applied after the top-K).
+    /// Smallest score kept (applied after the top-K), for classes without an entry in
+    /// `class_score_thresholds`.
     #[config(default = 0.0)]
     pub score_threshold: f32,
+    /// Smallest score kept per class index (the order of [`Class::ALL`]), e.g. chosen for the
+    /// best F1 on a calibration split; empty (or shorter than the classes): `score_threshold`.
+    #[config(default = "Vec::new()")]
+    pub class_score_thresholds: Vec<f32>,
+}
+
+impl PostprocessConfig {
+    /// The smallest score kept for class index `k`.
+    pub fn threshold(&self, k: usize) -> f32 {
+        self.class_score_thresholds
+            .get(k)
+            .copied()
+            .unwrap_or(self.score_threshold)
+    }
 }
 
 /// One detection before conversion to pixels and [`Box3`].
@@ -61,7 +76,7 @@ pub fn postprocess(out: &HeadOutput, cfg: &PostprocessConfig) -> Vec<Vec<RawDete
             order.sort_unstable_by(by_score);
             order
                 .into_iter()
-                .filter(|&i| scores[i] >= cfg.score_threshold)
+                .filter(|&i| scores[i] >= cfg.threshold(i % k))
                 .map(|i| {
                     let (query, class_index) = (i / k, i % k);
                     let row = bi * q + query;
@@ -198,6 +213,15 @@ mod tests {
         let dets = postprocess(&out, &cfg);
         assert_eq!(dets[0].len(), 2);
         assert_eq!(dets[1].len(), 1);
+        // Per class: class 0 at σ(2.5) keeps only 3.0; class 1 falls back to σ(1.5).
+        let cfg = cfg.with_class_score_thresholds(vec![sigmoid(2.5)]);
+        let got: Vec<(usize, usize)> = postprocess(&out, &cfg)[0]
+            .iter()
+            .map(|d| (d.query, d.class_index))
+            .collect();
+        assert_eq!(got, vec![(1, 0), (1, 1)]);
+        let cfg = cfg.with_class_score_thresholds(vec![sigmoid(2.5), sigmoid(2.5)]);
+        assert_eq!(postprocess(&out, &cfg)[0].len(), 1);
         // All of them when top_k exceeds Q·K; none with top_k 0.
         assert_eq!(postprocess(&out, &PostprocessConfig::new())[0].len(), 6);
         let none = postprocess(&out, &PostprocessConfig::new().with_top_k(0));

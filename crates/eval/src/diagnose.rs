@@ -218,8 +218,8 @@ impl ClassDiagnosis {
 pub struct Diagnosis {
     /// The criterion's name.
     pub criterion: String,
-    /// The score threshold.
-    pub score_threshold: f32,
+    /// The score threshold per class, in [`Class::ALL`] order.
+    pub score_thresholds: [f32; 3],
     /// Frames.
     pub frames: usize,
     /// Per class, in [`Class::ALL`] order.
@@ -253,7 +253,7 @@ struct Accum {
 #[derive(Debug, Clone)]
 pub struct Diagnoser {
     criterion: MatchCriterion,
-    score_threshold: f32,
+    score_thresholds: [f32; 3],
     frames: usize,
     classes: [Accum; 3],
 }
@@ -276,11 +276,12 @@ fn best_iou<'a>(
 }
 
 impl Diagnoser {
-    /// An empty diagnoser. The criterion is assumed valid (as [`crate::Evaluator::new`] checks).
-    pub fn new(criterion: MatchCriterion, score_threshold: f32) -> Self {
+    /// An empty diagnoser at one threshold per class index ([`Class::ALL`] order). The
+    /// criterion is assumed valid (as [`crate::Evaluator::new`] checks).
+    pub fn new(criterion: MatchCriterion, score_thresholds: [f32; 3]) -> Self {
         Self {
             criterion,
-            score_threshold,
+            score_thresholds,
             frames: 0,
             classes: Default::default(),
         }
@@ -295,10 +296,10 @@ impl Diagnoser {
             .copied()
             .collect();
         let above: Vec<usize> = (0..kept.len())
-            .filter(|&i| kept[i].score >= self.score_threshold)
+            .filter(|&i| kept[i].score >= self.score_thresholds[kept[i].class.index()])
             .collect();
         let below: Vec<usize> = (0..kept.len())
-            .filter(|&i| kept[i].score < self.score_threshold)
+            .filter(|&i| kept[i].score < self.score_thresholds[kept[i].class.index()])
             .collect();
         // Thresholding is a prefix of the matching order, so matching the kept detections
         // above the threshold gives the evaluator's outcomes.
@@ -463,11 +464,23 @@ impl Diagnoser {
             .collect();
         Diagnosis {
             criterion: self.criterion.name(),
-            score_threshold: self.score_threshold,
+            score_thresholds: self.score_thresholds,
             frames: self.frames,
             classes,
         }
     }
+}
+
+/// One threshold as itself, several as `Car 0.31, Cyc 0.2, Ped 0.25`.
+pub fn thresholds_text(t: &[f32; 3]) -> String {
+    if t.iter().all(|&x| x == t[0]) {
+        return t[0].to_string();
+    }
+    Class::ALL
+        .iter()
+        .map(|c| format!("{} {}", c.name(), t[c.index()]))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// The decompositions of several sets as Markdown: misses and false positives per cause, the
@@ -477,7 +490,9 @@ pub fn markdown_diagnosis(sets: &[(String, Diagnosis)]) -> String {
     for (set, d) in sets {
         s += &format!(
             "### {set}\n\n{} frames, {}, score ≥ {}\n\n",
-            d.frames, d.criterion, d.score_threshold
+            d.frames,
+            d.criterion,
+            thresholds_text(&d.score_thresholds)
         );
         s += "| class | objects | found | missed |";
         for c in MissCause::ALL {
@@ -607,7 +622,7 @@ mod tests {
     #[test]
     fn each_miss_and_false_positive_gets_its_cause() {
         let c = MatchCriterion::bev_center();
-        let mut diag = Diagnoser::new(c, 0.5);
+        let mut diag = Diagnoser::new(c, [0.5; 3]);
         let mut eval = Evaluator::new(c).expect("criterion");
         let frames: Vec<(Vec<Detection>, Vec<GroundTruth>)> = vec![
             // Found in 2D, 3 m too far: a depth miss and a depth false positive.

@@ -45,6 +45,7 @@ pub use error::EvalError;
 pub use matching::{FrameMatch, GroundTruth, Outcome, match_frame};
 pub use metrics::{
     BOOTSTRAP_RESAMPLES, ClassMetrics, EvalResult, Evaluator, PrPoint, average_precision,
+    best_f1_threshold,
 };
 pub use report::{
     CSV_COLUMNS, EvalRecord, markdown_f1_intervals, markdown_table, read_csv, read_json, write_csv,

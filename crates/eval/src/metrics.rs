@@ -62,6 +62,8 @@ pub struct ClassMetrics {
     pub r#fn: usize,
     /// Non-ignored ground-truth boxes.
     pub n_gt: usize,
+    /// Detections of this class with `score >= score_threshold` were counted.
+    pub score_threshold: f32,
     /// 95 % bootstrap interval of `f1` over frames; `None` without ground truth.
     #[serde(default)]
     pub f1_interval: Option<[f64; 2]>,
@@ -77,8 +79,6 @@ pub const BOOTSTRAP_SEED: u64 = 0x005e_edf1;
 pub struct EvalResult {
     /// [`MatchCriterion::name`] of the criterion used.
     pub criterion: String,
-    /// Detections with `score >= score_threshold` were counted.
-    pub score_threshold: f32,
     /// Number of frames evaluated.
     pub frames: usize,
     /// Detections dropped because their score was NaN.
@@ -111,7 +111,7 @@ impl EvalResult {
                 n_gt: m.n_gt,
                 f1_lo: m.f1_interval.map(|i| i[0]),
                 f1_hi: m.f1_interval.map(|i| i[1]),
-                score_threshold: self.score_threshold,
+                score_threshold: m.score_threshold,
                 criterion: self.criterion.clone(),
             })
             .collect()
@@ -188,10 +188,17 @@ impl Evaluator {
 
     /// Metrics per class counting the detections with `score >= score_threshold`.
     pub fn finish(&self, score_threshold: f32) -> EvalResult {
+        self.finish_at([score_threshold; 3])
+    }
+
+    /// Metrics per class counting the detections of class index `k` with
+    /// `score >= thresholds[k]` (the order of [`Class::ALL`]).
+    pub fn finish_at(&self, thresholds: [f32; 3]) -> EvalResult {
         let classes = Class::ALL
             .into_iter()
             .map(|class| {
                 let k = class.index();
+                let score_threshold = thresholds[k];
                 let n_gt = self.n_gt[k];
                 let (mut tp, mut fp) = (0, 0);
                 let kept = self.scored[k]
@@ -216,13 +223,13 @@ impl Evaluator {
                     fp,
                     r#fn: n_gt - tp,
                     n_gt,
+                    score_threshold,
                     f1_interval: (n_gt > 0).then(|| self.f1_interval(k, score_threshold)),
                 }
             })
             .collect();
         EvalResult {
             criterion: self.criterion.name(),
-            score_threshold,
             frames: self.frames,
             nan_scores: self.nan_scores,
             classes,
@@ -296,6 +303,28 @@ impl Evaluator {
         }
         curve
     }
+}
+
+/// The threshold of the best F1 of a precision-recall curve (descending scores, as
+/// [`Evaluator::pr_curve`] returns it) and that F1: halfway between the score of the best
+/// point and the next lower score (so a detection scored like the last one kept is kept on
+/// new data too), or that score itself at the curve's end. Of equal F1 the higher threshold
+/// wins (fewer detections). `None` without a detection or when F1 is 0 everywhere.
+pub fn best_f1_threshold(curve: &[PrPoint]) -> Option<(f32, f64)> {
+    let mut best: Option<(usize, f64)> = None;
+    for (i, p) in curve.iter().enumerate() {
+        let f = f1(p.precision, p.recall);
+        if f > 0.0 && best.is_none_or(|(_, b)| f > b) {
+            best = Some((i, f));
+        }
+    }
+    let (i, f) = best?;
+    let at = curve[i].score;
+    let threshold = match curve.get(i + 1) {
+        Some(next) => 0.5 * (at + next.score),
+        None => at,
+    };
+    Some((threshold, f))
 }
 
 /// All-point interpolated average precision (PASCAL VOC 2010 and later) of a curve given by
@@ -602,6 +631,44 @@ mod tests {
             assert_eq!((curve[0].tp, curve[0].fp), (1, 1));
             assert!((e.finish(0.5).class(Class::Cyc).ap - 0.25).abs() < EPS);
         }
+    }
+
+    #[test]
+    fn best_f1_threshold_and_per_class_thresholds() {
+        // Car: scores 0.9 TP, 0.8 TP, 0.6 FP, 0.5 FP, 0.45 FP, 0.4 TP of 4 objects in one
+        // frame. F1 by cut: 0.9 -> 2/5, 0.8 -> 2/3, 0.6 -> 4/7, 0.5 -> 1/2, 0.45 -> 4/9,
+        // 0.4 -> 3/5.
+        let mut e = eval();
+        let gts: Vec<GroundTruth> = (0..4)
+            .map(|i| gt(Class::Car, 0.0, 10.0 * (i + 1) as f64))
+            .collect();
+        let dets = [
+            det(Class::Car, 0.9, 0.0, 10.0),
+            det(Class::Car, 0.8, 0.0, 20.0),
+            det(Class::Car, 0.6, 20.0, 50.0),
+            det(Class::Car, 0.5, -20.0, 50.0),
+            det(Class::Car, 0.45, -40.0, 50.0),
+            det(Class::Car, 0.4, 0.0, 30.0),
+            det(Class::Ped, 0.2, 0.0, 10.0),
+        ];
+        e.add_frame(&dets, &gts);
+        let (t, f) = best_f1_threshold(&e.pr_curve(Class::Car)).expect("car");
+        assert!((t - 0.7).abs() < 1e-6, "threshold {t}");
+        assert!((f - 2.0 / 3.0).abs() < EPS, "F1 {f}");
+        // The chosen threshold reproduces that F1; another class keeps its own threshold.
+        let r = e.finish_at([t, 0.3, 0.1]);
+        let car = r.class(Class::Car);
+        assert_eq!((car.tp, car.fp, car.score_threshold), (2, 0, t));
+        let ped = r.class(Class::Ped);
+        assert_eq!((ped.fp, ped.score_threshold), (1, 0.1));
+        assert_eq!(r.records("s", "m")[0].score_threshold, t);
+        // No TP anywhere (Ped) or no detection (Cyc): no threshold.
+        assert!(best_f1_threshold(&e.pr_curve(Class::Ped)).is_none());
+        assert!(best_f1_threshold(&e.pr_curve(Class::Cyc)).is_none());
+        // The best point is the curve's last: its own score.
+        let mut e = eval();
+        e.add_frame(&[det(Class::Car, 0.4, 0.0, 10.0)], &gts[..1]);
+        assert_eq!(best_f1_threshold(&e.pr_curve(Class::Car)), Some((0.4, 1.0)));
     }
 
     #[test]

@@ -269,16 +269,33 @@ pub fn markdown_table(records: &[EvalRecord]) -> String {
         out.push('\n');
     }
     let criteria: BTreeSet<&str> = records.iter().map(|r| r.criterion.as_str()).collect();
-    let mut thresholds: Vec<f32> = records.iter().map(|r| r.score_threshold).collect();
-    thresholds.sort_by(f32::total_cmp);
-    thresholds.dedup();
+    // One threshold for all: "score threshold: 0.3"; per class (calibrated): each class's.
+    let per_class = |class: Option<Class>| {
+        let mut t: Vec<f32> = records
+            .iter()
+            .filter(|r| class.is_none_or(|c| r.class == c))
+            .map(|r| r.score_threshold)
+            .collect();
+        t.sort_by(f32::total_cmp);
+        t.dedup();
+        t.iter().map(f32::to_string).collect::<Vec<_>>().join("/")
+    };
     if !records.is_empty() {
-        let thresholds: Vec<String> = thresholds.iter().map(f32::to_string).collect();
+        let all = per_class(None);
+        let thresholds = if all.contains('/') {
+            let each: Vec<String> = Class::ALL
+                .iter()
+                .filter(|c| records.iter().any(|r| r.class == **c))
+                .map(|c| format!("{} {}", c.name(), per_class(Some(*c))))
+                .collect();
+            format!("score thresholds: {}", each.join(", "))
+        } else {
+            format!("score threshold: {all}")
+        };
         let _ = write!(
             out,
-            "\nMatching: {}; score threshold: {}.\n",
+            "\nMatching: {}; {thresholds}.\n",
             criteria.into_iter().collect::<Vec<_>>().join(", "),
-            thresholds.join(", ")
         );
     }
     out

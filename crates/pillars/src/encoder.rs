@@ -1,6 +1,7 @@
 //! The perspective-view PointPillar encoder: PFN layers, masked max per pillar, stride-8 grid.
 
 use burn::prelude::*;
+use burn::tensor::IndexingUpdateOp;
 
 use crate::error::PillarsConfigError;
 use crate::pfn::{PfnLayer, PfnLayerConfig, masked_max};
@@ -18,6 +19,16 @@ pub struct PillarEncoderConfig {
     pub grid_h: usize,
     /// Pillar grid columns, `W/8` of the camera image.
     pub grid_w: usize,
+    /// Fixed factor per input feature, applied before the first layer, so that every feature
+    /// enters at a comparable scale (metres and seconds differ by orders of magnitude; see
+    /// docs/data.md). Empty: the features as they come.
+    #[config(default = "Vec::new()")]
+    pub input_scale: Vec<f32>,
+    /// Batch-norm statistics over the real points only (PointPillars' PFN): the padding,
+    /// most of the dense `[B, P, N]` rows, then neither shifts the statistics nor costs a
+    /// linear map. `false`: over every row, the padding as zeros.
+    #[config(default = false)]
+    pub real_point_norm: bool,
 }
 
 impl PillarEncoderConfig {
@@ -36,6 +47,12 @@ impl PillarEncoderConfig {
             return Err(PillarsConfigError::EmptyGrid {
                 grid_h: self.grid_h,
                 grid_w: self.grid_w,
+            });
+        }
+        if !self.input_scale.is_empty() && self.input_scale.len() != self.in_features {
+            return Err(PillarsConfigError::InputScale {
+                got: self.input_scale.len(),
+                in_features: self.in_features,
             });
         }
         Ok(())
@@ -78,6 +95,8 @@ impl PillarEncoderConfig {
             layers,
             grid_h: self.grid_h,
             grid_w: self.grid_w,
+            input_scale: self.input_scale.clone(),
+            real_point_norm: self.real_point_norm,
         }
     }
 }
@@ -95,6 +114,10 @@ pub struct PillarEncoder {
     layers: Vec<PfnLayer>,
     grid_h: usize,
     grid_w: usize,
+    /// [`PillarEncoderConfig::input_scale`]: a constant of the config, not a weight.
+    #[module(skip)]
+    input_scale: Vec<f32>,
+    real_point_norm: bool,
 }
 
 impl PillarEncoder {
@@ -116,6 +139,26 @@ impl PillarEncoder {
         );
         assert_eq!(mask.dims(), [b, p, n], "pillar encoder: mask shape");
 
+        let points = if self.input_scale.is_empty() {
+            points
+        } else {
+            let scale = Tensor::<1>::from_floats(self.input_scale.as_slice(), &points.device());
+            points * scale.reshape([1, 1, 1, _d])
+        };
+        let pooled = if self.real_point_norm {
+            self.forward_real_rows(points, mask)
+        } else {
+            self.forward_dense(points, mask)
+        };
+        let [_, _, c] = pooled.dims();
+        pooled
+            .reshape([b, self.grid_h, self.grid_w, c])
+            .permute([0, 3, 1, 2])
+    }
+
+    /// Every `[B, P, N]` row through every layer, the padding zeroed: `[B, P, C]`.
+    fn forward_dense(&self, points: Tensor<4>, mask: Tensor<3>) -> Tensor<3> {
+        let [b, p, n, _] = points.dims();
         let (last, hidden) = self
             .layers
             .split_last()
@@ -129,11 +172,54 @@ impl PillarEncoder {
                 .expand([b, p, n, c]);
             x = Tensor::cat(vec![y, pooled], 3);
         }
-        let pooled = masked_max(last.forward(x, mask.clone()), mask);
-        let [_, _, c] = pooled.dims();
-        pooled
-            .reshape([b, self.grid_h, self.grid_w, c])
-            .permute([0, 3, 1, 2])
+        masked_max(last.forward(x, mask.clone()), mask)
+    }
+
+    /// The real points alone through the layers (so the batch norm sees only them), scattered
+    /// back into the dense layout for the pillar max: `[B, P, C]`, zero for empty pillars.
+    fn forward_real_rows(&self, points: Tensor<4>, mask: Tensor<3>) -> Tensor<3> {
+        let [b, p, n, d] = points.dims();
+        let device = points.device();
+        let rows = b * p * n;
+        let real = mask
+            .clone()
+            .reshape([rows])
+            .greater_elem(0.5)
+            .nonzero()
+            .into_iter()
+            .next()
+            .unwrap_or_else(|| Tensor::empty([0], &device));
+        if real.dims()[0] == 0 {
+            // No point at all: every pillar is empty (and a batch norm of nothing is NaN).
+            return Tensor::zeros([b, p, self.out_channels()], &device);
+        }
+        let dense = |y: Tensor<2>| {
+            let [_, c] = y.dims();
+            Tensor::<2>::zeros([rows, c], &device)
+                .select_assign(0, real.clone(), y, IndexingUpdateOp::Add)
+                .reshape([b, p, n, c])
+        };
+        let (last, hidden) = self
+            .layers
+            .split_last()
+            .expect("a validated encoder has at least one layer");
+        let mut x = points.reshape([rows, d]).select(0, real.clone());
+        for layer in hidden {
+            let y = layer.forward_rows(x);
+            let [_, c] = y.dims();
+            let pooled = masked_max(dense(y.clone()), mask.clone())
+                .unsqueeze_dim::<4>(2)
+                .expand([b, p, n, c])
+                .reshape([rows, c])
+                .select(0, real.clone());
+            x = Tensor::cat(vec![y, pooled], 1);
+        }
+        masked_max(dense(last.forward_rows(x)), mask)
+    }
+
+    /// Output channels `C`.
+    pub fn out_channels(&self) -> usize {
+        self.layers.last().map_or(0, PfnLayer::out_features)
     }
 
     /// Pillar grid `(rows, cols)`.
@@ -145,7 +231,8 @@ impl PillarEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{params_without_gradient, uniform};
+    use crate::testing::{assert_close, params_without_gradient, uniform};
+    use burn::nn::Relu;
     use burn::store::{BurnpackStore, ModuleSnapshot};
 
     const B: usize = 2;
@@ -209,9 +296,15 @@ mod tests {
 
     #[test]
     fn padded_points_never_affect_the_output() {
-        // Both in inference (running statistics) and training (batch statistics) mode.
-        for device in [Device::flex(), Device::flex().autodiff()] {
-            let enc = config(vec![8, 16]).init(&device);
+        // Both in inference (running statistics) and training (batch statistics) mode, with
+        // statistics over every row and over the real points.
+        for (device, real) in [
+            (Device::flex(), false),
+            (Device::flex().autodiff(), false),
+            (Device::flex(), true),
+            (Device::flex().autodiff(), true),
+        ] {
+            let enc = config(vec![8, 16]).with_real_point_norm(real).init(&device);
             let m = mask(&device);
             let points = uniform([B, GH * GW, N, D], -1.0, 1.0, 3, &device);
             // Padded points get large values that would win every max if they were counted.
@@ -224,6 +317,119 @@ mod tests {
             let b = enc.forward(changed, m).into_data();
             assert_eq!(a, b);
         }
+    }
+
+    /// The reference of a one-layer encoder with real-point statistics: Burn's linear, batch
+    /// norm and ReLU on the real rows alone, the pillar max on the host.
+    fn real_rows_reference(enc: &PillarEncoder, points: Tensor<4>, mask: Tensor<3>) -> Vec<f32> {
+        let [b, p, n, d] = points.dims();
+        let m: Vec<f32> = mask.into_data().try_into_vec().unwrap();
+        let x: Vec<f32> = points.into_data().try_into_vec().unwrap();
+        let real: Vec<usize> = (0..b * p * n).filter(|&i| m[i] > 0.5).collect();
+        let rows: Vec<f32> = real
+            .iter()
+            .flat_map(|&i| x[i * d..(i + 1) * d].to_vec())
+            .collect();
+        let device = Device::flex().autodiff();
+        let rows = Tensor::<2>::from_data(TensorData::new(rows, [real.len(), d]), &device);
+        let layer = &enc.layers[0];
+        let y = Relu::new().forward(layer.norm.forward(layer.linear.forward(rows)));
+        let c = layer.out_features();
+        let y: Vec<f32> = y.into_data().try_into_vec().unwrap();
+        let mut out = vec![0.0f32; b * p * c];
+        let mut seen = vec![false; b * p];
+        for (k, &i) in real.iter().enumerate() {
+            let pillar = i / n;
+            for ch in 0..c {
+                let v = y[k * c + ch];
+                let o = &mut out[pillar * c + ch];
+                *o = if seen[pillar] { o.max(v) } else { v };
+            }
+            seen[pillar] = true;
+        }
+        // [B, P, C] → [B, C, P] as the encoder writes its grid.
+        let mut grid = vec![0.0f32; b * p * c];
+        for bi in 0..b {
+            for pi in 0..p {
+                for ch in 0..c {
+                    grid[(bi * c + ch) * p + pi] = out[(bi * p + pi) * c + ch];
+                }
+            }
+        }
+        grid
+    }
+
+    #[test]
+    fn real_point_statistics_ignore_the_padding_rows() {
+        let device = Device::flex().autodiff();
+        let enc = config(vec![8]).with_real_point_norm(true).init(&device);
+        let points = uniform([B, GH * GW, N, D], -1.0, 2.0, 11, &device);
+        let got: Vec<f32> = enc
+            .forward(points.clone(), mask(&device))
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let want = real_rows_reference(&enc, points.clone(), mask(&device));
+        assert_close(
+            "real-point statistics",
+            TensorData::new(got.clone(), [got.len()]),
+            TensorData::new(want, [got.len()]),
+            1e-5,
+        );
+        // Over every row (padding as zeros) the statistics, so the output, differ.
+        let dense = config(vec![8]).init(&device);
+        let dense = dense.load_record(enc.clone().into_record());
+        let other: Vec<f32> = dense
+            .forward(points, mask(&device))
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let diff = got
+            .iter()
+            .zip(&other)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(diff > 1e-2, "padding rows changed nothing: {diff}");
+    }
+
+    #[test]
+    fn no_point_at_all_gives_zeros_not_nan() {
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            let enc = config(vec![8, 16]).with_real_point_norm(true).init(&device);
+            let points = uniform([B, GH * GW, N, D], -1.0, 1.0, 12, &device);
+            let out = enc.forward(points, Tensor::zeros([B, GH * GW, N], &device));
+            let v: Vec<f32> = out.into_data().try_into_vec().unwrap();
+            assert!(v.iter().all(|&x| x == 0.0));
+        }
+    }
+
+    #[test]
+    fn input_scale_multiplies_each_feature() {
+        let device = Device::flex();
+        let scale: Vec<f32> = (0..D).map(|i| 0.5 + i as f32).collect();
+        let plain = config(vec![8, 16]).init(&device);
+        let scaled = config(vec![8, 16])
+            .with_input_scale(scale.clone())
+            .init(&device)
+            .load_record(plain.clone().into_record());
+        let points = uniform([B, GH * GW, N, D], -1.0, 1.0, 13, &device);
+        let by_hand = points.clone()
+            * Tensor::<1>::from_floats(scale.as_slice(), &device).reshape([1, 1, 1, D]);
+        assert_close(
+            "scaled input",
+            scaled.forward(points, mask(&device)).into_data(),
+            plain.forward(by_hand, mask(&device)).into_data(),
+            1e-6,
+        );
+        assert_eq!(
+            config(vec![8])
+                .with_input_scale(vec![1.0; D - 1])
+                .validate(),
+            Err(PillarsConfigError::InputScale {
+                got: D - 1,
+                in_features: D
+            })
+        );
     }
 
     #[test]

@@ -25,4 +25,12 @@ pub enum PillarsConfigError {
         /// Grid columns (`W/8`).
         grid_w: usize,
     },
+    /// `input_scale` is neither empty nor one factor per input feature.
+    #[error("pillar encoder: input_scale has {got} factors for {in_features} input features")]
+    InputScale {
+        /// Factors given.
+        got: usize,
+        /// Input features `D`.
+        in_features: usize,
+    },
 }

@@ -52,8 +52,8 @@ impl PfnLayerConfig {
 /// the channel is its contiguous axis, which the op's rows layout reads without a transpose.
 #[derive(Module, Debug)]
 pub struct PfnLayer {
-    linear: Linear,
-    norm: BatchNorm,
+    pub(crate) linear: Linear,
+    pub(crate) norm: BatchNorm,
     /// Always ReLU, applied with `norm` by the fused op; kept as a field so the module's
     /// record (and so saved models) is unchanged.
     activation: Relu,
@@ -68,6 +68,17 @@ impl PfnLayer {
         let x = batch_norm_act(&self.norm, x, Activation::Relu);
         let [_, c] = x.dims();
         x.reshape([b, p, n, c])
+    }
+
+    /// Applies the layer to rows of real points `[R, D_in]` → `[R, D_out]`: the batch-norm
+    /// statistics are those of these rows alone.
+    pub fn forward_rows(&self, rows: Tensor<2>) -> Tensor<2> {
+        batch_norm_act(&self.norm, self.linear.forward(rows), Activation::Relu)
+    }
+
+    /// Features per output point.
+    pub fn out_features(&self) -> usize {
+        self.linear.weight.dims()[1]
     }
 }
 

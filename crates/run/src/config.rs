@@ -7,6 +7,7 @@
 //!
 //! [data]
 //! val_every = 5                    # every 5th log (sorted by path) is validation
+//! calib_every = 8                  # every 8th of the others calibrates the thresholds
 //! batch_size = 4
 //! [[data.sim]]                     # simulated data: generated on first use
 //! config = "configs/sim/default.toml"
@@ -72,6 +73,11 @@ pub struct DataSection {
     /// rest train. With one log only, it is used for both (and a warning says so).
     #[serde(default = "default_val_every")]
     pub val_every: usize,
+    /// Of the remaining logs, every `calib_every`-th (counting from 1) is a calibration log:
+    /// not trained on, used by `stalefusion calibrate` to choose the per-class score
+    /// thresholds, so that nothing is chosen on the validation logs. 0: no calibration logs.
+    #[serde(default)]
+    pub calib_every: usize,
     /// Assembly of training samples (mode, augmentation, dt feature, pillars, ignore rule).
     #[serde(default)]
     pub sample: SampleConfig,
@@ -105,6 +111,16 @@ pub struct ModelSection {
     /// Keys replacing the preset's (same layout as the model TOML).
     #[serde(default, rename = "override")]
     pub overrides: toml::Table,
+    /// Start from the weights of this model: a finished run's directory (its `model/`) or a
+    /// model directory, e.g. a camera pre-training. Every tensor of the same name is taken
+    /// (the rest keeps its initialization); one of another shape is an error listing all of
+    /// them. Only a fresh run loads it; a resumed run continues from its checkpoint.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
+    /// With `init_from`: take only the tensors whose name starts with one of these (e.g.
+    /// `["backbone", "dense_camera"]` after a camera pre-training); empty: all.
+    #[serde(default)]
+    pub init_only: Vec<String>,
 }
 
 /// The `[eval]` table: what `stalefusion eval` measures by default.
@@ -177,6 +193,9 @@ pub struct RunConfig {
     /// first holds the model), e.g. `["cuda:0", "cuda:1"]`; empty: `device` alone.
     #[serde(default)]
     pub devices: Vec<String>,
+    /// What the run trains: the whole detector, or the camera pre-training stage.
+    #[serde(default)]
+    pub stage: Stage,
     /// Data.
     pub data: DataSection,
     /// Model.
@@ -186,6 +205,19 @@ pub struct RunConfig {
     /// Evaluation.
     #[serde(default)]
     pub eval: EvalSection,
+}
+
+/// A training stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// The whole detector on its losses.
+    #[default]
+    Detector,
+    /// Camera pre-training: the image backbone and the dense camera head alone, on the
+    /// images (LiDAR and radar are not read by the loss). A later run takes the weights with
+    /// `[model] init_from` (and `init_only = ["backbone", "dense_camera"]`).
+    Camera,
 }
 
 /// Sets `dotted.key` in `table`, creating tables on the way; a number selects an array

@@ -11,9 +11,11 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use stalefusion_data::{Dataset, Mode, Sample, SampleConfig, SampleKey, sample_seed, to_tensors};
 use stalefusion_detector::{Detector, DetectorConfig};
-use stalefusion_eval::{Diagnoser, Diagnosis, EvalResult, Evaluator, GroundTruth, MatchCriterion};
-use stalefusion_geom::Detection;
+use stalefusion_eval::{
+    Diagnoser, Diagnosis, EvalResult, Evaluator, GroundTruth, MatchCriterion, best_f1_threshold,
+};
 use stalefusion_geom::range::{RANGE_BUCKETS, ground_range_m, range_bucket, range_label};
+use stalefusion_geom::{Class, Detection};
 
 use crate::config::EvalSet;
 use crate::error::RunError;
@@ -25,8 +27,9 @@ pub struct EvalOptions {
     pub sets: Vec<EvalSet>,
     /// The matching rule.
     pub criterion: MatchCriterion,
-    /// Score threshold of precision, recall and F1.
-    pub score_threshold: f32,
+    /// Score threshold of precision, recall and F1 per class ([`Class::ALL`] order). The model
+    /// itself keeps every detection of its top-K here, so AP covers all scores.
+    pub score_thresholds: [f32; 3],
     /// At most this many samples per set: the synchronized keys of the validation logs,
     /// evenly spread, less those a set's mode cannot assemble.
     pub max_samples: usize,
@@ -50,6 +53,9 @@ pub struct SetResult {
     pub diagnosis: Diagnosis,
     /// With [`EvalOptions::by_range`]: per range bucket, its label (`0-20 m`) and metrics.
     pub by_range: Vec<(String, EvalResult)>,
+    /// Per class ([`Class::ALL`] order): the score threshold of the best F1 over all scores
+    /// and that F1 ([`best_f1_threshold`]); `None` without a true positive.
+    pub best_f1: [Option<(f32, f64)>; 3],
     /// Samples evaluated.
     pub samples: usize,
     /// Samples that failed to assemble (damaged messages), left out.
@@ -128,6 +134,10 @@ pub fn evaluate(
             .map_err(|e| RunError::Data(format!("set {}: {e}", set.name)))?;
         datasets.push(ds);
     }
+    // The thresholds are the evaluation's: the model keeps its whole top-K.
+    let mut unthresholded = cfg.clone();
+    unthresholded.postprocess.score_threshold = 0.0;
+    unthresholded.postprocess.class_score_thresholds.clear();
     let mut out = Vec::with_capacity(opts.sets.len());
     for (set, ds) in opts.sets.iter().zip(&datasets) {
         let assemblable: HashSet<SampleKey> = ds.keys().iter().copied().collect();
@@ -137,7 +147,7 @@ pub fn evaluate(
             .filter(|k| assemblable.contains(k))
             .collect();
         let mut evaluator = Evaluator::new(opts.criterion)?;
-        let mut diagnoser = Diagnoser::new(opts.criterion, opts.score_threshold);
+        let mut diagnoser = Diagnoser::new(opts.criterion, opts.score_thresholds);
         let mut ranges = Vec::new();
         if opts.by_range {
             for _ in 0..RANGE_BUCKETS {
@@ -163,7 +173,7 @@ pub fn evaluate(
                 continue;
             }
             let batch = to_tensors(&samples, device).map_err(|e| RunError::Data(e.to_string()))?;
-            let detections = model.detect(&batch, &set.drop, cfg)?;
+            let detections = model.detect(&batch, &set.drop, &unthresholded)?;
             for (sample, dets) in samples.iter().zip(&detections) {
                 let gt = ground_truth(sample);
                 evaluator.add_frame(dets, &gt);
@@ -187,12 +197,13 @@ pub fn evaluate(
         }
         out.push(SetResult {
             set: set.name.clone(),
-            result: evaluator.finish(opts.score_threshold),
+            result: evaluator.finish_at(opts.score_thresholds),
+            best_f1: Class::ALL.map(|c| best_f1_threshold(&evaluator.pr_curve(c))),
             diagnosis: diagnoser.finish(),
             by_range: ranges
                 .iter()
                 .enumerate()
-                .map(|(b, ev)| (range_label(b), ev.finish(opts.score_threshold)))
+                .map(|(b, ev)| (range_label(b), ev.finish_at(opts.score_thresholds)))
                 .collect(),
             samples: evaluator.frames(),
             failed,

@@ -13,7 +13,7 @@ pub mod model;
 pub mod sources;
 pub mod task;
 
-pub use config::{EvalSet, RunConfig};
+pub use config::{EvalSet, RunConfig, Stage};
 pub use error::RunError;
 pub use evaluate::{EvalOptions, SetResult, evaluate};
 pub use task::DetectorTask;

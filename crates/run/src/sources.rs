@@ -16,6 +16,8 @@ pub struct Logs {
     pub train: Vec<PathBuf>,
     /// Validation logs.
     pub val: Vec<PathBuf>,
+    /// Calibration logs (held out of training; thresholds are chosen on them).
+    pub calib: Vec<PathBuf>,
     /// Remarks for the user (e.g. a single log used for both).
     pub notes: Vec<String>,
 }
@@ -43,7 +45,7 @@ pub fn expand(path: &Path) -> Result<Vec<PathBuf>, RunError> {
 
 /// Resolves the sources of `data`, simulating what is missing (`progress(done_s, total_s)`
 /// reports simulated seconds), and splits them: sorted by path, every `val_every`-th log is a
-/// validation log.
+/// validation log, and every `calib_every`-th of the others a calibration log.
 pub fn resolve(data: &DataSection, progress: &(dyn Fn(f64, f64) + Sync)) -> Result<Logs, RunError> {
     let mut all = Vec::new();
     for source in &data.sim {
@@ -61,11 +63,13 @@ pub fn resolve(data: &DataSection, progress: &(dyn Fn(f64, f64) + Sync)) -> Resu
     }
     all.sort();
     all.dedup();
-    split(all, data.val_every)
+    split(all, data.val_every, data.calib_every)
 }
 
-/// Splits sorted logs: log `i` (counting from 1) is validation when `i % val_every == 0`.
-pub fn split(all: Vec<PathBuf>, val_every: usize) -> Result<Logs, RunError> {
+/// Splits sorted logs: log `i` (counting from 1) is validation when `i % val_every == 0`;
+/// of the others, the `j`-th is calibration when `calib_every > 0` and
+/// `j % calib_every == 0`, as long as a training log is left.
+pub fn split(all: Vec<PathBuf>, val_every: usize, calib_every: usize) -> Result<Logs, RunError> {
     let mut notes = Vec::new();
     match all.len() {
         0 => return Err(RunError::Data("no logs".into())),
@@ -77,6 +81,7 @@ pub fn split(all: Vec<PathBuf>, val_every: usize) -> Result<Logs, RunError> {
             return Ok(Logs {
                 train: all.clone(),
                 val: all,
+                calib: Vec::new(),
                 notes,
             });
         }
@@ -100,7 +105,34 @@ pub fn split(all: Vec<PathBuf>, val_every: usize) -> Result<Logs, RunError> {
             val.push(p);
         }
     }
-    Ok(Logs { train, val, notes })
+    let mut calib = Vec::new();
+    if calib_every > 0 {
+        let mut kept = Vec::with_capacity(train.len());
+        for (j, p) in train.into_iter().enumerate() {
+            if (j + 1) % calib_every == 0 {
+                calib.push(p);
+            } else {
+                kept.push(p);
+            }
+        }
+        train = kept;
+        if train.is_empty()
+            && let Some(p) = calib.pop()
+        {
+            train.push(p);
+        }
+        if calib.is_empty() {
+            notes.push(format!(
+                "data.calib_every = {calib_every} leaves no calibration log: too few logs"
+            ));
+        }
+    }
+    Ok(Logs {
+        train,
+        val,
+        calib,
+        notes,
+    })
 }
 
 #[cfg(test)]
@@ -115,18 +147,46 @@ mod tests {
 
     #[test]
     fn every_nth_log_validates() {
-        let l = split(logs(10), 5).expect("split");
+        let l = split(logs(10), 5, 0).expect("split");
         assert_eq!(
             l.val,
             vec![PathBuf::from("s_04.mcap"), PathBuf::from("s_09.mcap")]
         );
         assert_eq!(l.train.len(), 8);
-        let l = split(logs(3), 5).expect("split");
+        let l = split(logs(3), 5, 0).expect("split");
         assert_eq!(l.val, vec![PathBuf::from("s_02.mcap")]);
         assert_eq!(l.train.len(), 2);
         assert_eq!(l.notes.len(), 1);
-        let l = split(logs(1), 5).expect("split");
+        let l = split(logs(1), 5, 0).expect("split");
         assert_eq!(l.train, l.val);
-        assert!(split(Vec::new(), 5).is_err());
+        assert!(split(Vec::new(), 5, 0).is_err());
+        assert!(l.calib.is_empty());
+    }
+
+    #[test]
+    fn every_nth_other_log_calibrates_and_is_not_trained_on() {
+        // 10 logs: s_04, s_09 validate; of the other 8, the 4th and 8th calibrate.
+        let l = split(logs(10), 5, 4).expect("split");
+        assert_eq!(
+            l.calib,
+            vec![PathBuf::from("s_03.mcap"), PathBuf::from("s_08.mcap")]
+        );
+        assert_eq!(l.train.len(), 6);
+        assert!(
+            l.train
+                .iter()
+                .all(|p| !l.calib.contains(p) && !l.val.contains(p))
+        );
+        // Never the last training log: 3 logs, 2 for training at most, one stays.
+        let l = split(logs(3), 5, 1).expect("split");
+        assert_eq!((l.train.len(), l.calib.len()), (1, 1));
+        // Too few logs for a calibration log: a note says so.
+        let l = split(logs(2), 5, 4).expect("split");
+        assert!(l.calib.is_empty());
+        assert!(
+            l.notes.iter().any(|n| n.contains("calib_every")),
+            "{:?}",
+            l.notes
+        );
     }
 }

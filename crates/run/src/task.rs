@@ -19,6 +19,7 @@ use stalefusion_detector::{Detector, DetectorConfig};
 use stalefusion_dino::Criterion;
 use stalefusion_fusion::ModalityDropout;
 
+use crate::config::Stage;
 use stalefusion_train::{GradGroup, StepInfo, StepLoss, TrainError, TrainTask, split_by_path};
 
 /// Trains a [`Detector`] on a dataset.
@@ -36,6 +37,7 @@ pub struct DetectorTask {
     replicas: Vec<Device>,
     backbone_lr_factor: f64,
     fingerprint: String,
+    stage: Stage,
     /// Samples that failed to assemble so far (damaged messages), for the summary.
     pub failed_samples: usize,
 }
@@ -70,8 +72,15 @@ impl DetectorTask {
             replicas: Vec::new(),
             backbone_lr_factor,
             fingerprint,
+            stage: Stage::Detector,
             failed_samples: 0,
         })
+    }
+
+    /// Trains `stage` (default: the whole detector).
+    pub fn with_stage(mut self, stage: Stage) -> Self {
+        self.stage = stage;
+        self
     }
 
     /// Splits every step's batch over the model's device and `devices` (autodiff devices),
@@ -140,6 +149,7 @@ impl TrainTask for DetectorTask {
             &self.criterion,
             &self.dropout,
             info.seed_for(1),
+            self.stage,
         )
     }
 
@@ -164,7 +174,8 @@ impl TrainTask for DetectorTask {
 }
 
 /// The loss of `samples` split over `devices` (the first is the model's), see the
-/// [module docs](self); `seed` drives dropout and denoising (mixed with the chunk index).
+/// [module docs](self); `seed` drives dropout and denoising (mixed with the chunk index);
+/// `stage` picks the detector's losses or the camera pre-training's.
 pub fn data_parallel_loss(
     model: &Detector,
     samples: &[stalefusion_data::Sample],
@@ -172,6 +183,7 @@ pub fn data_parallel_loss(
     criterion: &Criterion,
     dropout: &ModalityDropout,
     seed: u64,
+    stage: Stage,
 ) -> Result<StepLoss, TrainError> {
     let Some(home) = devices.first() else {
         return Err(TrainError::task("no device"));
@@ -198,9 +210,11 @@ pub fn data_parallel_loss(
             &replica
         };
         let chunk_seed = seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let losses = m
-            .loss(&batch, criterion, dropout, chunk_seed)
-            .map_err(|e| TrainError::task(e.to_string()))?;
+        let losses = match stage {
+            Stage::Detector => m.loss(&batch, criterion, dropout, chunk_seed),
+            Stage::Camera => m.camera_loss(&batch),
+        }
+        .map_err(|e| TrainError::task(e.to_string()))?;
         let w = objects(chunk) / all;
         for (name, v) in losses.values().terms {
             match terms.iter_mut().find(|(n, _)| *n == name) {

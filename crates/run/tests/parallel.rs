@@ -5,6 +5,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::prelude::*;
 use stalefusion_data::{Dataset, Sample, SampleConfig, to_tensors};
 use stalefusion_detector::{InputLayout, ModelConfig};
+use stalefusion_run::Stage;
 use stalefusion_run::task::{data_parallel_loss, split_even};
 use stalefusion_sim::config::SimConfig;
 use stalefusion_sim::segment::simulate_segment;
@@ -64,8 +65,16 @@ fn two_devices_give_the_combined_chunk_losses_and_gradients() {
 
     // The CPU backend has one device: the same one twice exercises the split and the replica.
     let devices = [device.clone(), device.clone()];
-    let dp = data_parallel_loss(&model, &samples, &devices, &criterion, &dropout, 9)
-        .expect("data-parallel loss");
+    let dp = data_parallel_loss(
+        &model,
+        &samples,
+        &devices,
+        &criterion,
+        &dropout,
+        9,
+        Stage::Detector,
+    )
+    .expect("data-parallel loss");
     let dp_value: f32 = dp.total.clone().into_scalar();
     let dp_grads = gradients(&model, &dp.total.backward());
 

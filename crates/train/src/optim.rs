@@ -24,7 +24,7 @@ use crate::schedule::LrScheduleConfig;
 /// betas = [0.9, 0.999]
 /// eps = 1e-8
 /// grad_clip_norm = 0.1
-/// backbone_lr_factor = 0.1
+/// backbone_lr_factor = 1.0
 /// [schedule]
 /// lr = 1e-4
 /// kind = { type = "step", milestones = [11000] }
@@ -44,8 +44,9 @@ pub struct OptimConfig {
     /// Maximum global L2 norm of the gradients; absent: no clipping (DINO: 0.1).
     #[serde(default)]
     pub grad_clip_norm: Option<f64>,
-    /// Learning-rate factor of the backbone group (DINO: 0.1); the task applies it when it
-    /// names its groups.
+    /// Learning-rate factor of the backbone group; the task applies it when it names its
+    /// groups. 1 for a backbone trained from scratch, as ours is by default; DINO's 0.1 is
+    /// for an ImageNet-pretrained backbone and slows a random one tenfold.
     #[serde(default = "default_backbone_lr_factor")]
     pub backbone_lr_factor: f64,
     /// The learning-rate schedule.
@@ -63,7 +64,7 @@ fn default_eps() -> f64 {
     1e-8
 }
 fn default_backbone_lr_factor() -> f64 {
-    0.1
+    1.0
 }
 
 impl Default for OptimConfig {
@@ -346,11 +347,12 @@ mod tests {
     use std::path::Path;
 
     #[test]
-    fn defaults_follow_dino() {
+    fn defaults_follow_dino_but_for_a_backbone_trained_from_scratch() {
         let c: OptimConfig = stalefusion_config::from_str("", Path::new("o.toml")).unwrap();
         assert_eq!(c, OptimConfig::default());
         assert_eq!(c.weight_decay, 1e-4);
-        assert_eq!(c.backbone_lr_factor, 0.1);
+        // DINO's 0.1 is for an ImageNet backbone; ours starts from random weights.
+        assert_eq!(c.backbone_lr_factor, 1.0);
         assert_eq!(c.schedule.lr, 1e-4);
         assert!(c.validate().is_ok());
     }

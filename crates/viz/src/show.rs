@@ -143,7 +143,7 @@ pub fn render(reader: &LogReader, opts: &ShowOptions) -> Result<(RgbImage, ShowR
         && let Some(labels) = reader.labels_closest(t_l)?
     {
         let rule = stalefusion_data::IgnoreRule::default();
-        for t in targets_at(&labels, &cam_at, &rule, &[]) {
+        for t in targets_at(&labels, &cam_at, &rule, Default::default()) {
             draw_box3(&mut img, &info.model, &t.box3, class_color(t.class.index()));
             nboxes += 1;
         }

@@ -9,7 +9,7 @@ use stalefusion_eval::{
     write_csv, write_json,
 };
 use stalefusion_geom::Class;
-use stalefusion_run::model::{device, load, locate};
+use stalefusion_run::model::{ModelSource, device, load, locate};
 use stalefusion_run::{EvalOptions, EvalSet, RunConfig, SetResult, evaluate, sources};
 use stalefusion_viz::curves::{LinePanel, Series, save_line_panels};
 
@@ -48,7 +48,8 @@ pub struct Args {
     /// `<set> <range>` (objects by their true distance, detections by their predicted one).
     #[arg(long)]
     by_range: bool,
-    /// Score threshold of precision, recall and F1 [default: the config's].
+    /// Score threshold of precision, recall and F1, for all classes [default: the model's
+    /// calibrated per-class thresholds (`stalefusion calibrate`), else the config's].
     #[arg(long)]
     score_threshold: Option<f32>,
     /// At most this many samples per set [default: the config's].
@@ -89,7 +90,7 @@ impl Args {
     }
 }
 
-fn bar() -> ProgressBar {
+pub fn bar() -> ProgressBar {
     let bar = ProgressBar::new(1);
     bar.set_style(
         ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} samples, ETA {eta}")
@@ -112,28 +113,90 @@ pub fn records(results: &[SetResult], name: &str) -> Vec<EvalRecord> {
         .collect()
 }
 
-pub fn run(args: Args) -> Result<()> {
-    let cfg = RunConfig::load_with(&args.config, &args.overrides)?;
-    let run = run_dir(None, &cfg);
-    let checkpoint = args.checkpoint.clone().unwrap_or_else(|| run.clone());
-    let out = args.out.clone().unwrap_or_else(|| {
-        locate(&checkpoint)
-            .ok()
-            .and_then(|source| source.run_dir())
-            .unwrap_or_else(|| checkpoint.clone())
-            .join("eval")
-    });
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+/// A trained model with the config and logs of its run.
+pub struct Loaded {
+    /// The run config (with the overrides).
+    pub cfg: RunConfig,
+    /// The `--checkpoint` (or the run directory of the config).
+    pub checkpoint: PathBuf,
+    /// What the checkpoint is.
+    pub source: ModelSource,
+    /// The model.
+    pub model: stalefusion_detector::Detector,
+    /// Its config.
+    pub model_cfg: stalefusion_detector::DetectorConfig,
+    /// The run's logs, split.
+    pub logs: sources::Logs,
+    /// The plain device it runs on.
+    pub device: burn::prelude::Device,
+}
+
+/// Loads the model at `checkpoint` (default: the run directory of `config`) and resolves the
+/// logs of `config` (simulating what is missing).
+pub fn load_run(
+    config: &Path,
+    overrides: &[(String, String)],
+    checkpoint: Option<PathBuf>,
+) -> Result<Loaded> {
+    let cfg = RunConfig::load_with(config, overrides)?;
+    let checkpoint = checkpoint.unwrap_or_else(|| run_dir(None, &cfg));
+    let source = locate(&checkpoint)?;
     let device = device(&cfg.device)?;
     let (model, model_cfg) = load(&checkpoint, &device)
         .with_context(|| format!("loading the model from {}", checkpoint.display()))?;
-
     let sim_bar = simulation_bar();
     let logs = sources::resolve(&cfg.data, &|done, total| {
         sim_bar.set_length((total * 10.0) as u64);
         sim_bar.set_position((done * 10.0) as u64);
     })?;
     sim_bar.finish_and_clear();
+    Ok(Loaded {
+        cfg,
+        checkpoint,
+        source,
+        model,
+        model_cfg,
+        logs,
+        device,
+    })
+}
+
+/// The thresholds of precision, recall and F1 per class: `--score-threshold` for all, else
+/// the model's calibrated ones (`stalefusion calibrate`), else the config's
+/// `eval.score_threshold`.
+pub fn thresholds(
+    flag: Option<f32>,
+    model_cfg: &stalefusion_detector::DetectorConfig,
+    cfg: &RunConfig,
+) -> [f32; 3] {
+    if let Some(t) = flag {
+        return [t; 3];
+    }
+    let calibrated = &model_cfg.postprocess.class_score_thresholds;
+    Class::ALL.map(|c| {
+        calibrated
+            .get(c.index())
+            .copied()
+            .unwrap_or(cfg.eval.score_threshold)
+    })
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let loaded = load_run(&args.config, &args.overrides, args.checkpoint.clone())?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        let run = loaded.source.run_dir();
+        run.unwrap_or_else(|| loaded.checkpoint.clone())
+            .join("eval")
+    });
+    let Loaded {
+        cfg,
+        model,
+        model_cfg,
+        logs,
+        device,
+        ..
+    } = loaded;
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let names = args.sets.clone().unwrap_or_else(|| cfg.eval.sets.clone());
     let sets = names
         .iter()
@@ -149,7 +212,7 @@ pub fn run(args: Args) -> Result<()> {
         } else {
             cfg.eval.criterion
         },
-        score_threshold: args.score_threshold.unwrap_or(cfg.eval.score_threshold),
+        score_thresholds: thresholds(args.score_threshold, &model_cfg, &cfg),
         max_samples: args.max_samples.unwrap_or(cfg.eval.max_samples),
         batch_size: cfg.eval.batch_size,
         // Evaluation sets are never augmented: their modes replace the training mode.

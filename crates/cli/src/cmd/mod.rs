@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_layers;
+pub mod calibrate;
 pub mod dataset;
 pub mod eval;
 pub mod infer;

@@ -3,13 +3,13 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use indicatif::{ProgressBar, ProgressStyle};
 use stalefusion_data::Dataset;
 use stalefusion_detector::{InputLayout, io};
-use stalefusion_run::model::FINAL_MODEL_DIR;
-use stalefusion_run::{DetectorTask, RunConfig, sources};
+use stalefusion_run::model::{FINAL_MODEL_DIR, ModelSource, locate};
+use stalefusion_run::{DetectorTask, RunConfig, Stage, sources};
 use stalefusion_train::Trainer;
 
 /// Train a detector. Everything is in the run config (data, sample assembly and augmentation,
@@ -34,7 +34,8 @@ pub struct Args {
     /// Override a config value: `--set data.sample.mode.p_s=0.05` (TOML values; repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_set)]
     pub overrides: Vec<(String, String)>,
-    /// Evaluate the final model on the config's [eval] sets when training is done.
+    /// Evaluate the final model on the config's [eval] sets when training is done (after
+    /// `calibrate` when the config has calibration logs).
     #[arg(long)]
     pub eval: bool,
 }
@@ -100,14 +101,38 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::write(
         out.join("logs.json"),
         serde_json::to_string_pretty(&serde_json::json!({
-            "train": logs.train, "val": logs.val
+            "train": logs.train, "val": logs.val, "calib": logs.calib
         }))?,
     )?;
 
     let mut devices = cfg.training_devices()?.into_iter().map(|d| d.autodiff());
     let device = devices.next().context("no training device")?;
     let replicas: Vec<_> = devices.collect();
-    let model = model_cfg.init(&device);
+    let mut model = model_cfg.init(&device);
+    if let Some(source) = cfg.model.init_from.as_ref().filter(|_| !args.resume) {
+        let dir = match locate(source)? {
+            ModelSource::Model(dir) => dir,
+            ModelSource::Checkpoint { dir, .. } => bail!(
+                "model.init_from = {}: a trainer checkpoint ({}); name a finished run or a \
+                 model directory (model.json + model.bpk)",
+                source.display(),
+                dir.display()
+            ),
+        };
+        let (loaded, report) = io::init_from(model, &dir, &cfg.model.init_only)?;
+        model = loaded;
+        eprintln!(
+            "initialized {} tensors from {}; {} kept their initialization{}, {} of it unused",
+            report.loaded,
+            dir.display(),
+            report.kept.len(),
+            report
+                .kept
+                .first()
+                .map_or(String::new(), |k| format!(" (e.g. {k})")),
+            report.unused.len()
+        );
+    }
     let fingerprint = serde_json::to_string(&(&cfg.data, &model_json))?;
     let samples = train.len();
     let mut task = DetectorTask::new(
@@ -118,7 +143,8 @@ pub fn run(args: Args) -> Result<()> {
         device,
         fingerprint,
     )?
-    .with_data_parallel(replicas.clone());
+    .with_data_parallel(replicas.clone())
+    .with_stage(cfg.stage);
     if !replicas.is_empty() {
         eprintln!(
             "data parallel over {} devices: {:?}",
@@ -126,16 +152,25 @@ pub fn run(args: Args) -> Result<()> {
             cfg.devices
         );
     }
+    if cfg.stage == Stage::Camera {
+        eprintln!(
+            "camera pre-training: the image backbone and the dense camera head alone; start a \
+             detector from it with [model] init_from = \"{}\", init_only = [\"backbone\", \
+             \"dense_camera\"]",
+            out.display()
+        );
+    }
     eprintln!(
         "training {} ({} preset) on {samples} samples from {} logs, {} steps of {} samples \
-         ({} batches per epoch); validation: {} logs",
+         ({} batches per epoch); validation: {} logs, calibration: {} logs",
         cfg.name(),
         model_cfg.preset,
         logs.train.len(),
         cfg.train.steps,
         cfg.data.batch_size,
         task.batches_per_epoch(),
-        logs.val.len()
+        logs.val.len(),
+        logs.calib.len()
     );
     let mut trainer = Trainer::new(cfg.train.clone())
         .resume(args.resume)
@@ -169,6 +204,15 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     if args.eval && s.end_step >= s.total_steps {
+        if !logs.calib.is_empty() {
+            crate::cmd::calibrate::run(crate::cmd::calibrate::Args {
+                config: args.config.clone(),
+                checkpoint: Some(out.clone()),
+                iou: false,
+                max_samples: None,
+                overrides: args.overrides.clone(),
+            })?;
+        }
         crate::cmd::eval::run(crate::cmd::eval::Args::for_run(
             args.config.clone(),
             args.overrides.clone(),

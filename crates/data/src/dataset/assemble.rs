@@ -15,7 +15,7 @@ use super::scan::{LogMeta, closest_within, shift, sync_frame};
 use crate::config::Mode;
 use crate::error::{DataError, Result};
 use crate::image::decode_jpeg;
-use crate::labels::targets_at;
+use crate::labels::{Evidence, targets_at};
 use crate::pillars::bin_points;
 use crate::points::{
     CameraAtTc, CameraPoint, Layout, PointSet, PointStats, lidar_input, point_time, project_into,
@@ -447,7 +447,15 @@ impl Dataset {
             let t = Instant::now();
             if let Some(labels) = labels {
                 label_time = Some(labels.t);
-                targets = targets_at(&labels, &cam_tc, &cfg.ignore, &[&lidar, &radar]);
+                targets = targets_at(
+                    &labels,
+                    &cam_tc,
+                    &cfg.ignore,
+                    Evidence {
+                        lidar: Some(&lidar),
+                        radar: Some(&radar),
+                    },
+                );
             }
             times.labels += t.elapsed();
         }
