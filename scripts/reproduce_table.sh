@@ -3,8 +3,10 @@
 # P_S = 0) and an augmented model (stale-sensor augmentation, P_S = 1.25 %, t_J = 0.1 s),
 # both `small` presets with the dt feature, evaluated on the synchronized and the
 # camera-stale-100ms sets, the baseline also with the camera dropped at inference (Exp. 3),
-# plus LiDAR-stale and radar-stale rows. Writes docs/results.md with the table, the commands,
-# the seeds and the wall time.
+# plus LiDAR-stale and radar-stale rows. Stale sets are assembled under the run's reference
+# convention (the paper's `on-time` by default; docs/data.md), the camera-stale set also
+# under `capture` (the motion-update approach) beside it. Writes docs/results.md with the
+# table, the commands, the seeds and the wall time.
 #
 #   scripts/reproduce_table.sh [--bin <stalefusion>] [--curves] [-- --set train.steps=300 ...]
 #
@@ -69,10 +71,12 @@ base="$runs/baseline"
 aug="$runs/augmented"
 train "$base_cfg" "$base"
 train "$aug_cfg" "$aug"
-evaluate "$base_cfg" "$base" synchronized,camera-stale-100ms,camera-dropout,lidar-stale-100ms,radar-stale-100ms
-evaluate "$aug_cfg" "$aug" synchronized,camera-stale-100ms,lidar-stale-100ms,radar-stale-100ms
+base_sets=synchronized,camera-stale-100ms,camera-stale-100ms@capture,camera-dropout,lidar-stale-100ms,radar-stale-100ms
+aug_sets=synchronized,camera-stale-100ms,camera-stale-100ms@capture,lidar-stale-100ms,radar-stale-100ms
+evaluate "$base_cfg" "$base" "$base_sets"
+evaluate "$aug_cfg" "$aug" "$aug_sets"
 table=$("${bin[@]}" table --intervals --metrics "$base/eval/metrics.json" "$aug/eval/metrics.json" --rows \
-    synchronized:baseline,synchronized:augmented,camera-stale-100ms:baseline,camera-stale-100ms:augmented,camera-dropout:baseline,lidar-stale-100ms:baseline,lidar-stale-100ms:augmented,radar-stale-100ms:baseline,radar-stale-100ms:augmented)
+    synchronized:baseline,synchronized:augmented,camera-stale-100ms:baseline,camera-stale-100ms:augmented,camera-stale-100ms@capture:baseline,camera-stale-100ms@capture:augmented,camera-dropout:baseline,lidar-stale-100ms:baseline,lidar-stale-100ms:augmented,radar-stale-100ms:baseline,radar-stale-100ms:augmented)
 wall=$(( $(date +%s) - start ))
 # A hand-written discussion after a `<!-- discussion -->` line of the old file is kept.
 discussion=""
@@ -81,6 +85,7 @@ if [[ -f "$results" ]]; then
 fi
 # The seed each model was trained with, from the resolved config saved with the run.
 seed_of() { python3 -c "import sys,tomllib; print(tomllib.load(open(sys.argv[1],'rb'))['train']['seed'])" "$1/run.toml" 2>/dev/null || echo "?"; }
+reference_of() { python3 -c "import sys,tomllib; print(tomllib.load(open(sys.argv[1],'rb'))['data']['sample'].get('reference','on-time'))" "$1/run.toml" 2>/dev/null || echo "?"; }
 train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(round(r[-1]['wall_s']))" "$1/metrics.jsonl" 2>/dev/null || echo "?"; }
 {
     echo "# Results: Table 1 on the simulated benchmark"
@@ -91,6 +96,9 @@ train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv
     echo "100 ms, 3 the baseline with the camera dropped at inference; then LiDAR- and radar-stale"
     echo "sets. Both models: \`small\` preset, dt feature on, training seed $(seed_of "$base") / $(seed_of "$aug") (baseline / augmented, \`[train] seed\`),"
     echo "simulated data \`configs/sim/default.toml\` (its own seed), every 5th log for validation."
+    echo "Stale sets under the reference convention the models were trained with, \`$(reference_of "$base")\` / \`$(reference_of "$aug")\`"
+    echo "(\`on-time\`, the paper's: points and labels on time, only the pixels stale; docs/data.md);"
+    echo "\`@capture\` rows under the motion-update convention (everything at the stale frame's time)."
     echo
     echo "$table"
     echo
@@ -101,8 +109,8 @@ train_s() { python3 -c "import json,sys; r=[json.loads(l) for l in open(sys.argv
     echo "# which runs"
     echo "stalefusion train --config $base_cfg --out $base ${extra[*]:-}"
     echo "stalefusion train --config $aug_cfg --out $aug ${extra[*]:-}"
-    echo "stalefusion eval --config $base_cfg --checkpoint $base --sets synchronized,camera-stale-100ms,camera-dropout,lidar-stale-100ms,radar-stale-100ms"
-    echo "stalefusion eval --config $aug_cfg --checkpoint $aug --sets synchronized,camera-stale-100ms,lidar-stale-100ms,radar-stale-100ms"
+    echo "stalefusion eval --config $base_cfg --checkpoint $base --sets $base_sets"
+    echo "stalefusion eval --config $aug_cfg --checkpoint $aug --sets $aug_sets"
     echo '```'
     echo
     echo "Training wall time: baseline $(train_s "$base") s, augmented $(train_s "$aug") s; this invocation $wall s."

@@ -351,7 +351,27 @@ fn show_and_profile_write_pictures() {
         path(&sample_png),
     ]);
     assert!(stdout.contains("staleness camera 100 ms"), "{stdout}");
-    assert_eq!(image::open(&sample_png).expect("sample PNG").width(), 384);
+    assert!(stdout.contains("on-time | capture"), "{stdout}");
+    // Both conventions side by side, under their captions.
+    let row = image::open(&sample_png).expect("sample PNG");
+    assert_eq!((row.width(), row.height()), (2 * 384 + 8, 28 + 192));
+    let one = dir.path().join("one.png");
+    ok(&[
+        "show",
+        "--log",
+        path(&log),
+        "--time",
+        "1.8",
+        "--camera",
+        &cameras[0],
+        "--mode",
+        "camera-stale-100ms",
+        "--reference",
+        "capture",
+        "--out",
+        path(&one),
+    ]);
+    assert_eq!(image::open(&one).expect("sample PNG").width(), 384);
     // A camera that does not exist is a clear error.
     let out = run(&[
         "show",

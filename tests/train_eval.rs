@@ -10,13 +10,16 @@ use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 const BIN: &str = env!("CARGO_BIN_EXE_stalefusion");
-const SETS: [&str; 6] = [
+const SETS: [&str; 9] = [
     "synchronized",
     "camera-stale-100ms",
+    "camera-stale-100ms@capture",
     "lidar-stale-100ms",
     "radar-stale-100ms",
     "camera-dropout",
     "on-vehicle",
+    "on-vehicle+threshold-150ms",
+    "synchronized+drop",
 ];
 
 fn run(args: &[&str]) -> Output {
@@ -284,10 +287,16 @@ fn train_resume_eval_and_infer() {
 
     // Evaluation: every set and class, values in range.
     let eval_dir = s.dir.path().join("eval");
-    let table = eval(cfg, &run_a, &eval_dir, &[]);
+    let sets = SETS.join(",");
+    let table = eval(cfg, &run_a, &eval_dir, &["--sets", &sets]);
     for set in SETS {
         assert!(table.contains(set), "{set} missing from\n{table}");
     }
+    assert!(
+        table.contains("Samples per policy branch")
+            && table.contains("- on-vehicle+threshold-150ms: "),
+        "{table}"
+    );
     let records: Value = json_file(&eval_dir.join("metrics.json"));
     let records = records.as_array().expect("an array of records");
     assert_eq!(records.len(), SETS.len() * 3);
@@ -336,6 +345,17 @@ fn train_resume_eval_and_infer() {
         .collect();
     let alone: Vec<&Value> = alone.as_array().expect("records").iter().collect();
     assert_eq!(alone, with_all);
+    // Synchronized data are fresh: the policy drops nothing, the rows are the same.
+    let dropped: Vec<Value> = records
+        .iter()
+        .filter(|r| r["set"] == "synchronized+drop")
+        .map(|r| {
+            let mut r = r.clone();
+            r["set"] = Value::from("synchronized");
+            r
+        })
+        .collect();
+    assert_eq!(dropped.iter().collect::<Vec<_>>(), with_all);
     // Range buckets: rows `synchronized <range>` after the set's own, and every object falls
     // in exactly one bucket.
     let range_dir = s.dir.path().join("eval-range");
@@ -422,6 +442,8 @@ fn train_resume_eval_and_infer() {
         p(&png),
     ]);
     assert!(report.contains("latency"), "{report}");
+    // The convention the model was trained with, from its run.toml.
+    assert!(report.contains("reference convention: on-time"), "{report}");
     let reader = LogReader::open(&det).expect("detections log");
     let topics: Vec<String> = reader.topics().iter().map(|t| t.topic.clone()).collect();
     assert!(
@@ -431,6 +453,10 @@ fn train_resume_eval_and_infer() {
     );
     let frames = std::fs::read_to_string(format!("{}.frames.csv", p(&det))).expect("csv");
     assert_eq!(frames.lines().count(), 1 + 4, "{frames}");
+    assert!(
+        frames.starts_with("t_l_ns,camera,t_c_ns,t_ref_ns,"),
+        "{frames}"
+    );
     assert_eq!(std::fs::read_dir(&png).expect("png dir").count(), 4);
 }
 

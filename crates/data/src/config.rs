@@ -209,12 +209,54 @@ impl Default for Normalization {
     }
 }
 
+/// The time a sample's points and labels are placed at when its camera frame is not the
+/// on-time one (a stale mode, an augmented stale sample, a late frame on the vehicle).
+/// docs/data.md, "Reference convention".
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reference {
+    /// The paper's: LiDAR and radar points are motion-compensated to, and projected with, the
+    /// on-time camera time `T_C` of the sample's cycle (the phase-locked frame's) and its pose,
+    /// the labels are at that `T_C`, and only the camera pixels come from the other frame;
+    /// `dt = T_C - T_i` is measured against the capture time of the frame actually used, so it
+    /// tells the model that the image is stale. A stale or newer image is then misaligned
+    /// with the points by the ego motion between the two frames.
+    #[default]
+    OnTime,
+    /// Everything at the capture time of the frame used (points compensated and labels moved
+    /// to it): the "motion update" approach; only moving objects disagree with the image.
+    Capture,
+}
+
+impl Reference {
+    /// The name in configs and tables: `on-time` or `capture`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Reference::OnTime => "on-time",
+            Reference::Capture => "capture",
+        }
+    }
+
+    /// Parses [`Reference::name`].
+    pub fn from_name(name: &str) -> Result<Self, String> {
+        match name {
+            "on-time" => Ok(Reference::OnTime),
+            "capture" => Ok(Reference::Capture),
+            other => Err(format!(
+                "unknown reference convention {other:?}: expected on-time or capture"
+            )),
+        }
+    }
+}
+
 /// How samples are assembled from logs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SampleConfig {
     /// The assembly mode.
     pub mode: Mode,
+    /// Where points and labels are placed when the camera frame used is not the on-time one.
+    pub reference: Reference,
     /// Whether LiDAR and radar points carry the time offset feature `dt = T_C - T_i` (the
     /// paper's first contribution; `false` for the ablation without it).
     pub dt_feature: bool,
@@ -238,6 +280,7 @@ impl Default for SampleConfig {
     fn default() -> Self {
         Self {
             mode: Mode::default(),
+            reference: Reference::default(),
             dt_feature: true,
             radar_buffer_s: 1.0,
             cameras: Vec::new(),
@@ -472,6 +515,19 @@ mod tests {
         assert!(e.contains("stride"), "{e}");
         let e = parse("[mode]\nkind = \"sometimes\"\n").unwrap_err();
         assert!(e.contains("sometimes"), "{e}");
+    }
+
+    #[test]
+    fn the_reference_convention_defaults_to_the_papers() {
+        assert_eq!(SampleConfig::default().reference, Reference::OnTime);
+        let c = parse("reference = \"capture\"\n").unwrap();
+        assert_eq!(c.reference, Reference::Capture);
+        for r in [Reference::OnTime, Reference::Capture] {
+            assert_eq!(Reference::from_name(r.name()), Ok(r));
+        }
+        let e = parse("reference = \"camera\"\n").unwrap_err();
+        assert!(e.contains("camera") && e.contains("reference"), "{e}");
+        assert!(Reference::from_name("ontime").is_err());
     }
 
     #[test]

@@ -85,17 +85,21 @@ fn unclipped_hull(b: &Box3, model: &CameraModel) -> Option<Box2> {
 struct Counter {
     center: Vector3<f64>,
     velocity: Vector3<f64>,
+    /// `T_ref - T_frame`, seconds: a point's `dt` is against the image's time, the box is at
+    /// the reference time.
+    dt_offset: f64,
     local_from_frame: Matrix3<f64>,
     half: Vector3<f64>,
     radius2: f64,
 }
 
 impl Counter {
-    fn new(b: &Box3, margin: f64) -> Self {
+    fn new(b: &Box3, margin: f64, dt_offset: f64) -> Self {
         let half = b.size / 2.0 + Vector3::repeat(margin);
         Self {
             center: b.center.coords,
             velocity: b.velocity,
+            dt_offset,
             local_from_frame: *b.rotation.inverse().to_rotation_matrix().matrix(),
             half,
             radius2: half.norm_squared(),
@@ -106,7 +110,8 @@ impl Counter {
         let f = set.num_features();
         let mut n = 0;
         for (i, q) in set.features.chunks_exact(f.max(1)).enumerate() {
-            let dt = set.dt.get(i).copied().unwrap_or(0.0) as f64;
+            // Where the object was when the point was captured: `T_ref - T_i` before.
+            let dt = set.dt.get(i).copied().unwrap_or(0.0) as f64 + self.dt_offset;
             let c = self.center - self.velocity * dt;
             let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - c;
             if d.norm_squared() > self.radius2 {
@@ -154,7 +159,7 @@ pub fn targets_at(
         } else {
             0.0
         };
-        let counter = Counter::new(&box3, rule.box_margin_m);
+        let counter = Counter::new(&box3, rule.box_margin_m, secs_between(cam.t_c, cam.t_frame));
         let lidar_points = points.lidar.map_or(0, |s| counter.count(s));
         let radar_points = points.radar.map_or(0, |s| counter.count(s));
         let ignore = box2.width() < rule.min_box_px
@@ -188,6 +193,7 @@ mod tests {
         let model = CameraModel::from_fov(200, 100, std::f64::consts::FRAC_PI_2, 0.0, 0.0);
         let cam = CameraAtTc {
             t_c: 0,
+            t_frame: 0,
             model,
             camera_from_world: stalefusion_geom::Pose::identity(),
         };

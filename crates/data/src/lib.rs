@@ -93,7 +93,7 @@ pub mod stats;
 pub use batcher::{BOX3_VALUES, SampleBatch, SampleBatcher, to_tensors};
 pub use config::{
     IgnoreRule, LIDAR_FEATURES, Mode, Normalization, PILLAR_EXTRA_FEATURES, RADAR_FEATURES,
-    SampleConfig, point_feature_scale,
+    Reference, SampleConfig, point_feature_scale,
 };
 pub use dataset::{DEFAULT_OPEN_READERS, Dataset};
 pub use error::{DataError, Result};

@@ -97,8 +97,12 @@ impl PointStats {
 /// `T_i` into this camera frame.
 #[derive(Debug, Clone, Copy)]
 pub struct CameraAtTc {
-    /// Camera capture time `T_C`, ns.
+    /// Camera time `T_C` the geometry is at (pose, motion compensation, labels), ns.
     pub t_c: Nanos,
+    /// Capture time of the image the points are paired with, ns: `dt` is measured against it
+    /// (paper eq. 1's `T_C`). Equal to `t_c` unless that image is older or newer than the
+    /// geometry (a stale frame under the `on-time` reference convention).
+    pub t_frame: Nanos,
     /// Intrinsics.
     pub model: CameraModel,
     /// `camera <- world` at `T_C`.
@@ -117,9 +121,15 @@ impl CameraAtTc {
         let world_from_ego = track.at(t_c)?;
         Some(Self {
             t_c,
+            t_frame: t_c,
             model,
             camera_from_world: (world_from_ego * ego_from_camera).inverse(),
         })
+    }
+
+    /// The same geometry paired with the image captured at `t_frame`: only `dt` changes.
+    pub fn with_frame_time(self, t_frame: Nanos) -> Self {
+        Self { t_frame, ..self }
     }
 
     /// `camera(T_C) <- sensor(T_i)` = `camera <- ego` · `H(T_C <- T_i)` · `ego <- sensor`
@@ -133,9 +143,9 @@ impl CameraAtTc {
         Some(self.camera_from_world * track.at(t_i)? * ego_from_sensor)
     }
 
-    /// `dt = T_C - T_i`, seconds.
+    /// `dt = T_C - T_i` against the image's capture time, seconds.
     pub fn dt(&self, t_i: Nanos) -> f64 {
-        secs_between(self.t_c, t_i)
+        secs_between(self.t_frame, t_i)
     }
 }
 

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use stalefusion_geom::{CameraModel, Nanos};
 
+use crate::config::Reference;
 use crate::image::ImageArray;
 use crate::labels::Target;
 use crate::pillars::Pillars;
@@ -63,8 +64,13 @@ pub struct SampleMeta {
     pub mode: &'static str,
     /// `T_L` of the key's sweep (the sweep the sample is for), ns.
     pub t_l: Nanos,
-    /// `T_C` of the camera frame used, ns: points and labels are at this time.
+    /// `T_C` of the camera frame used (the image), ns; `dt` is measured against it.
     pub t_c: Nanos,
+    /// The time points and labels are at, ns: the on-time `T_C` of the key's cycle under
+    /// [`Reference::OnTime`], `t_c` under [`Reference::Capture`]. Detections are at this time.
+    pub t_ref: Nanos,
+    /// The reference convention the sample was assembled with.
+    pub reference: Reference,
     /// `T_C` of the on-time (synchronized) camera frame, ns.
     pub t_c_on_time: Nanos,
     /// `T_L` of the primary LiDAR sweep used, ns.
@@ -173,7 +179,8 @@ impl Sample {
         h.bytes(m.log.to_string_lossy().as_bytes());
         h.bytes(m.camera.as_bytes());
         h.bytes(m.mode.as_bytes());
-        for t in [m.t_l, m.t_c, m.t_c_on_time] {
+        h.bytes(m.reference.name().as_bytes());
+        for t in [m.t_l, m.t_c, m.t_ref, m.t_c_on_time] {
             h.u64(t);
         }
         for t in [m.lidar_t_l, m.t_r, m.label_time, m.decision_time] {

@@ -7,12 +7,17 @@ use common::*;
 use nalgebra::Point3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use stalefusion_data::{Dataset, Mode, Sample, SampleConfig, SampleKey};
+use stalefusion_data::{Dataset, Mode, Reference, Sample, SampleConfig, SampleKey};
 use stalefusion_geom::{Nanos, secs_between};
 
 fn open(path: &std::path::Path, mode: Mode) -> Dataset {
+    open_with(path, mode, Reference::default())
+}
+
+fn open_with(path: &std::path::Path, mode: Mode, reference: Reference) -> Dataset {
     let cfg = SampleConfig {
         mode,
+        reference,
         // The synthetic camera is 96 x 64: boxes of far objects are small.
         ignore: stalefusion_data::IgnoreRule {
             min_box_px: 1.0,
@@ -306,6 +311,98 @@ fn stale_camera_is_one_frame_older_and_dt_shifts_by_a_period() {
     assert!(b.meta.staleness.camera_s.abs() < 1e-9);
     let shift = mean(&b.lidar.dt) - mean(&a.lidar.dt);
     assert!((shift - 0.1).abs() < 0.01, "dt shift {shift}");
+}
+
+#[test]
+fn on_time_reference_keeps_points_and_labels_and_moves_only_the_image() {
+    let spec = Spec::default();
+    let (_dir, path) = log(&spec);
+    let sync = open(&path, Mode::Synchronized);
+    let stale = Mode::Stale {
+        camera_s: 0.1,
+        lidar_s: 0.0,
+        radar_s: 0.0,
+    };
+    let on_time = open(&path, stale);
+    let capture = open_with(&path, stale, Reference::Capture);
+    let model = camera_model();
+    let in_view = |cfw: &stalefusion_geom::Pose, w: &Point3<f64>| {
+        model
+            .project(&(cfw * w))
+            .ok()
+            .filter(|&(u, v)| u > 0.02 && v > 0.02 && u < 95.98 && v < 63.98)
+    };
+    for k in [3u32, 7] {
+        for name in ["front", "left"] {
+            let a = sample(&sync, k, name);
+            let b = sample(&on_time, k, name);
+            let c = sample(&capture, k, name);
+            assert_eq!(b.meta.reference, Reference::OnTime);
+            assert_eq!(b.meta.t_c, a.meta.t_c - PERIOD, "the older image");
+            assert_eq!((a.meta.t_ref, b.meta.t_ref), (a.meta.t_c, a.meta.t_c));
+            assert_eq!((c.meta.t_c, c.meta.t_ref), (b.meta.t_c, b.meta.t_c));
+            // On time: points and labels are the synchronized sample's, bit for bit, but for
+            // dt, which is measured against the older frame: one period less.
+            assert_eq!(b.targets, a.targets);
+            for (x, y) in [(&a.lidar, &b.lidar), (&a.radar, &b.radar)] {
+                assert_eq!(x.len(), y.len());
+                assert_eq!(x.uv, y.uv);
+                let dt = x.num_features() - 1;
+                for i in 0..x.len() {
+                    let (p, q) = (x.point(i), y.point(i));
+                    assert_eq!(p[..dt], q[..dt]);
+                    let want = p[dt] as f64 - 0.1;
+                    assert!((q[dt] as f64 - want).abs() < 1e-6, "{} vs {want}", q[dt]);
+                }
+            }
+            // Against the truth: a static point is where the on-time camera sees it, and
+            // where the stale image shows it only under `capture`; the two differ by the ego
+            // motion between the two capture times.
+            let cam = cam_spec(&spec, name);
+            let cfw_on = camera_from_world(&spec, cam, a.meta.t_c);
+            let cfw_stale = camera_from_world(&spec, cam, b.meta.t_c);
+            let (got_on, got_capture) = (inner(&b.lidar.uv), inner(&c.lidar.uv));
+            let mut moved: f64 = 0.0;
+            let mut n = 0;
+            for w in world_points(&spec) {
+                let (Some(on), Some(old)) = (in_view(&cfw_on, &w), in_view(&cfw_stale, &w)) else {
+                    continue;
+                };
+                let (on, old) = ([on.0, on.1], [old.0, old.1]);
+                assert!(worst_nearest(&[on], &got_on) < 0.01, "{name}: {on:?}");
+                assert!(
+                    worst_nearest(&[old], &got_capture) < 0.01,
+                    "{name}: {old:?}"
+                );
+                moved = moved.max((on[0] - old[0]).hypot(on[1] - old[1]));
+                n += 1;
+            }
+            assert!(n > 50, "{name}: {n} static points in view");
+            assert!(
+                moved > 0.5,
+                "{name}: ego motion moves the image by {moved} px"
+            );
+            // Labels: on time at the on-time T_C, under `capture` at the stale frame's.
+            let car = |s: &Sample| {
+                s.targets
+                    .iter()
+                    .find(|t| t.track_id == 1)
+                    .map(|t| t.box3.center)
+            };
+            if let (Some(on), Some(old)) = (car(&b), car(&c)) {
+                let agent = &spec.agents[0];
+                assert_eq!(agent.track_id, 1);
+                let truth = cfw_stale * agent.box_at(b.meta.t_c).center;
+                assert!((old - truth).norm() < 1e-3, "{old} vs {truth}");
+                let truth = cfw_on * agent.box_at(a.meta.t_c).center;
+                assert!((on - truth).norm() < 1e-3, "{on} vs {truth}");
+                assert!(
+                    (on - old).norm() > 0.1,
+                    "the conventions differ: {on} vs {old}"
+                );
+            }
+        }
+    }
 }
 
 #[test]

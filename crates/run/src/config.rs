@@ -36,7 +36,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use stalefusion_data::{LoaderConfig, Mode, SampleConfig};
+use stalefusion_data::{LoaderConfig, Mode, Reference, SampleConfig};
 use stalefusion_detector::ModelConfig;
 use stalefusion_eval::MatchCriterion;
 use stalefusion_fusion::Modality;
@@ -44,6 +44,7 @@ use stalefusion_fusion::Modality;
 use stalefusion_train::TrainerConfig;
 
 use crate::error::RunError;
+use crate::policy::Policy;
 
 /// A simulated data source: the simulator config and the directory of its logs (simulated
 /// there first if it holds no logs yet).
@@ -250,11 +251,18 @@ fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<
     Ok(())
 }
 
-/// Replaces the keys of `base` found in `over`, recursively through tables.
+/// Replaces the keys of `base` found in `over`, recursively through tables; a table that
+/// names another variant (its `kind` or `type` tag differs, e.g. `[data.sample.mode]`) is
+/// replaced whole, since the old variant's fields mean nothing to the new one.
 fn merge(base: &mut toml::Table, over: &toml::Table) {
+    let retagged = |b: &toml::Table, o: &toml::Table| {
+        ["kind", "type"]
+            .iter()
+            .any(|tag| o.get(*tag).is_some_and(|t| b.get(*tag) != Some(t)))
+    };
     for (k, v) in over {
         match (base.get_mut(k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) if !retagged(b, o) => merge(b, o),
             _ => {
                 base.insert(k.clone(), v.clone());
             }
@@ -262,11 +270,121 @@ fn merge(base: &mut toml::Table, over: &toml::Table) {
     }
 }
 
+/// The files of a run TOML's `base = "<file>"` chain with their tables, the deepest base
+/// first and the named file last (a base's path is relative to the file naming it).
+fn base_chain(path: &Path) -> Result<Vec<(PathBuf, toml::Table)>, RunError> {
+    let mut chain: Vec<(PathBuf, toml::Table)> = Vec::new();
+    let mut next = Some(path.to_path_buf());
+    while let Some(file) = next.take() {
+        if chain.iter().any(|(c, _)| same_file(c, &file)) {
+            let names: Vec<String> = chain.iter().map(|(c, _)| c.display().to_string()).collect();
+            return Err(RunError::Config(format!(
+                "{}: `base` makes a cycle: {} -> {}",
+                path.display(),
+                names.join(" -> "),
+                file.display()
+            )));
+        }
+        let mut table: toml::Table =
+            stalefusion_config::load(&file).map_err(|e| RunError::Config(e.to_string()))?;
+        match table.remove("base") {
+            None => {}
+            Some(toml::Value::String(b)) => {
+                next = Some(file.parent().unwrap_or(Path::new("")).join(b));
+            }
+            Some(other) => {
+                return Err(RunError::Config(format!(
+                    "invalid config {}: key `base`: a file name (string) expected, got {other}",
+                    file.display()
+                )));
+            }
+        }
+        chain.push((file, table));
+    }
+    chain.reverse();
+    Ok(chain)
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+/// Whether the dotted `key` (`data.sim[0].config`, as config errors name it) is written in
+/// `table`.
+fn has_key(table: &toml::Table, key: &str) -> bool {
+    let mut at: Option<&toml::Value> = None;
+    for part in key.split('.') {
+        let (name, indices) = match part.find('[') {
+            Some(i) => (&part[..i], &part[i..]),
+            None => (part, ""),
+        };
+        let found = match at {
+            None => table.get(name),
+            Some(toml::Value::Table(t)) => t.get(name),
+            Some(_) => None,
+        };
+        let Some(mut v) = found else {
+            return false;
+        };
+        for ix in indices.split(['[', ']']).filter(|x| !x.is_empty()) {
+            match (v, ix.parse::<usize>()) {
+                (toml::Value::Array(a), Ok(i)) if i < a.len() => v = &a[i],
+                _ => return false,
+            }
+        }
+        at = Some(v);
+    }
+    true
+}
+
 impl RunConfig {
-    /// Reads a run TOML; unknown keys are errors naming the key, the line and the file.
+    /// Reads a run TOML; unknown keys are errors naming the key, the line and the file. A
+    /// file may start from another with `base = "<file>"` (relative to it) and list only
+    /// what differs; an error then names the file whose key it is.
     pub fn load(path: &Path) -> Result<Self, RunError> {
-        let mut cfg: RunConfig =
-            stalefusion_config::load(path).map_err(|e| RunError::Config(e.to_string()))?;
+        let chain = base_chain(path)?;
+        let mut cfg: RunConfig = if chain.len() == 1 {
+            // No base: parse the file itself, so errors carry its lines and columns.
+            stalefusion_config::load(path).map_err(|e| RunError::Config(e.to_string()))?
+        } else {
+            let mut table = toml::Table::new();
+            for (_, t) in &chain {
+                merge(&mut table, t);
+            }
+            let text = toml::to_string(&table)
+                .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+            stalefusion_config::from_str(&text, path).map_err(|e| match e {
+                // Lines of the merged text would mislead: name the file that wrote the key.
+                stalefusion_config::ConfigError::Invalid { key, message, .. } => {
+                    let owner = chain
+                        .iter()
+                        .rev()
+                        .find(|(_, t)| has_key(t, &key))
+                        .map_or(path, |(f, _)| f.as_path());
+                    let role = if owner == path {
+                        let bases: Vec<String> = chain[..chain.len() - 1]
+                            .iter()
+                            .map(|(f, _)| f.display().to_string())
+                            .collect();
+                        format!("over its base {}", bases.join(", "))
+                    } else {
+                        format!("a base of {}", path.display())
+                    };
+                    RunError::Config(format!(
+                        "invalid config {} ({role}): key `{key}`: {message}",
+                        owner.display()
+                    ))
+                }
+                other => RunError::Config(other.to_string()),
+            })?
+        };
+        // A name is the file's own: a base's name is not inherited.
+        if chain.last().is_some_and(|(_, t)| !t.contains_key("name")) {
+            cfg.name = None;
+        }
         if cfg.name.is_none() {
             cfg.name = path.file_stem().map(|s| s.to_string_lossy().into_owned());
         }
@@ -395,14 +513,31 @@ pub struct EvalSet {
     /// The modalities dropped at inference (`<modality>-dropout` sets; LiDAR and radar for
     /// `camera-only`).
     pub drop: Vec<Modality>,
+    /// The reference convention, where the name gives one (`@on-time`, `@capture`); else the
+    /// run's `data.sample.reference`.
+    pub reference: Option<Reference>,
+    /// A policy for stale data applied to every sample (`+consume`, `+drop`,
+    /// `+threshold-<ms>ms`): the modality it drops is dropped at inference, on top of `drop`.
+    pub policy: Option<Policy>,
 }
 
 impl EvalSet {
     /// Parses a set name: `synchronized`, `camera-stale-<ms>ms`, `lidar-stale-<ms>ms`,
     /// `radar-stale-<ms>ms`, `on-vehicle`, `camera-dropout` / `lidar-dropout` /
     /// `radar-dropout` (synchronized samples, that modality dropped at inference) or
-    /// `camera-only` (synchronized samples, LiDAR and radar dropped).
-    pub fn parse(name: &str) -> Result<Self, String> {
+    /// `camera-only` (synchronized samples, LiDAR and radar dropped), optionally followed by
+    /// `+<policy>` to apply a policy for stale data to each sample (`on-vehicle+consume`,
+    /// `on-vehicle+drop`, `on-vehicle+threshold-150ms`; [`Policy`]) and by `@on-time` or
+    /// `@capture` to assemble it under that reference convention (`camera-stale-100ms@capture`).
+    pub fn parse(full: &str) -> Result<Self, String> {
+        let (name, reference) = match full.split_once('@') {
+            Some((name, r)) => (name, Some(Reference::from_name(r)?)),
+            None => (full, None),
+        };
+        let (name, policy) = match name.split_once('+') {
+            Some((name, p)) => (name, Some(parse_policy(p)?)),
+            None => (name, None),
+        };
         let drop = match name {
             "camera-dropout" => vec![Modality::Camera],
             "lidar-dropout" => vec![Modality::Lidar],
@@ -421,10 +556,31 @@ impl EvalSet {
             ));
         }
         Ok(Self {
-            name: name.to_string(),
+            name: full.to_string(),
             mode,
             drop,
+            reference,
+            policy,
         })
+    }
+}
+
+/// `consume`, `drop` or `threshold-<ms>ms`.
+fn parse_policy(name: &str) -> Result<Policy, String> {
+    if let Some(ms) = name
+        .strip_prefix("threshold-")
+        .and_then(|r| r.strip_suffix("ms"))
+    {
+        let ms: f64 = ms
+            .parse()
+            .map_err(|_| format!("policy {name:?}: {ms:?} is not a number of milliseconds"))?;
+        return Policy::from_name("threshold", ms / 1000.0);
+    }
+    match name {
+        "consume" | "drop" => Policy::from_name(name, 0.0),
+        _ => Err(format!(
+            "unknown policy {name:?}: expected consume, drop or threshold-<ms>ms"
+        )),
     }
 }
 
@@ -454,6 +610,91 @@ steps = 10
         let path = dir.path().join("run.toml");
         std::fs::write(&path, text).expect("write");
         (dir, path)
+    }
+
+    #[test]
+    fn a_run_config_inherits_its_base_and_errors_name_the_file_of_the_key() {
+        let (dir, base) = write(RUN);
+        let child = dir.path().join("child.toml");
+        std::fs::write(
+            &child,
+            "base = \"run.toml\"\nname = \"child\"\n[data.sample.mode]\nkind = \"synchronized\"\n",
+        )
+        .expect("write");
+        let parent = RunConfig::load(&base).expect("base");
+        assert!(matches!(parent.data.sample.mode, Mode::Augmented { .. }));
+        // Another mode replaces the base's mode table whole (its p_s would be unknown here).
+        let cfg = RunConfig::load(&child).expect("child");
+        assert_eq!(cfg.name(), "child");
+        assert_eq!(cfg.data.sample.mode, Mode::Synchronized);
+        // Everything else is the base's.
+        assert_eq!(cfg.model, parent.model);
+        assert_eq!(cfg.train, parent.train);
+        assert_eq!(cfg.data.sim, parent.data.sim);
+        // A grandchild in another directory: its base is relative to itself.
+        let sub = dir.path().join("sub");
+        std::fs::create_dir(&sub).expect("mkdir");
+        let grand = sub.join("grand.toml");
+        std::fs::write(&grand, "base = \"../child.toml\"\n[data]\nbatch_size = 3\n")
+            .expect("write");
+        let g = RunConfig::load(&grand).expect("grandchild");
+        assert_eq!((g.name(), g.data.batch_size), ("grand", 3));
+        assert_eq!(g.data.sample.mode, Mode::Synchronized);
+        // A wrong key names the file that wrote it.
+        std::fs::write(&grand, "base = \"../child.toml\"\n[data]\nbatch = 3\n").expect("write");
+        let e = RunConfig::load(&grand).unwrap_err().to_string();
+        assert!(e.contains("batch") && e.contains("grand.toml"), "{e}");
+        std::fs::write(&grand, "base = \"../child.toml\"\n").expect("write");
+        std::fs::write(
+            &child,
+            "base = \"run.toml\"\n[data.sample.mode]\nkind = \"augmented\"\np_ss = 1.0\n",
+        )
+        .expect("write");
+        let e = RunConfig::load(&grand).unwrap_err().to_string();
+        assert!(
+            e.contains("p_ss") && e.contains("child.toml") && e.contains("a base of"),
+            "{e}"
+        );
+        // A missing base and a cycle are errors naming the files.
+        std::fs::write(&child, "base = \"nope.toml\"\n").expect("write");
+        let e = RunConfig::load(&child).unwrap_err().to_string();
+        assert!(e.contains("nope.toml"), "{e}");
+        std::fs::write(&child, "base = \"sub/grand.toml\"\n").expect("write");
+        let e = RunConfig::load(&grand).unwrap_err().to_string();
+        assert!(e.contains("cycle") && e.contains("grand.toml"), "{e}");
+        std::fs::write(&child, "base = 3\n").expect("write");
+        let e = RunConfig::load(&child).unwrap_err().to_string();
+        assert!(e.contains("base") && e.contains("child.toml"), "{e}");
+    }
+
+    #[test]
+    fn every_shipped_run_config_loads_and_the_augmented_one_differs_in_its_mode_only() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).expect("configs/train") {
+            let path = entry.expect("entry").path();
+            if path.extension().is_some_and(|x| x == "toml") {
+                RunConfig::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 5, "{n} run configs");
+        let base = RunConfig::load(&dir.join("small-baseline.toml")).expect("baseline");
+        let aug = RunConfig::load(&dir.join("small-augmented.toml")).expect("augmented");
+        assert!(matches!(aug.data.sample.mode, Mode::Augmented { p_s, .. } if p_s == 0.0125));
+        assert_eq!(aug.name(), "augmented");
+        let same_but_mode = RunConfig {
+            name: aug.name.clone(),
+            data: DataSection {
+                sample: SampleConfig {
+                    mode: aug.data.sample.mode,
+                    ..base.data.sample.clone()
+                },
+                ..base.data.clone()
+            },
+            ..base.clone()
+        };
+        assert_eq!(aug, same_but_mode);
     }
 
     #[test]
@@ -509,6 +750,35 @@ steps = 10
         let s = EvalSet::parse("radar-stale-100ms").expect("set");
         assert!(matches!(s.mode, Mode::Stale { radar_s, .. } if (radar_s - 0.1).abs() < 1e-12));
         assert!(EvalSet::parse("augmented").is_err());
+        assert_eq!(
+            EvalSet::parse("radar-stale-100ms").expect("set").reference,
+            None
+        );
+        let s = EvalSet::parse("camera-stale-100ms@capture").expect("set");
+        assert_eq!(s.name, "camera-stale-100ms@capture");
+        assert_eq!(s.reference, Some(Reference::Capture));
+        assert_eq!(
+            s.mode,
+            EvalSet::parse("camera-stale-100ms").expect("set").mode
+        );
+        let e = EvalSet::parse("camera-stale-100ms@later").unwrap_err();
+        assert!(e.contains("later") && e.contains("capture"), "{e}");
+        let s = EvalSet::parse("on-vehicle+threshold-150ms@capture").expect("set");
+        assert_eq!(s.policy, Some(Policy::Threshold { threshold_s: 0.15 }));
+        assert_eq!(s.reference, Some(Reference::Capture));
+        assert!(matches!(s.mode, Mode::OnVehicle { .. }));
+        assert_eq!(
+            EvalSet::parse("on-vehicle+drop").expect("set").policy,
+            Some(Policy::Drop)
+        );
+        assert_eq!(EvalSet::parse("on-vehicle").expect("set").policy, None);
+        for bad in [
+            "on-vehicle+sometimes",
+            "on-vehicle+threshold-xms",
+            "on-vehicle+threshold--5ms",
+        ] {
+            assert!(EvalSet::parse(bad).is_err(), "{bad}");
+        }
         assert!(EvalSet::parse("camera-stale").is_err());
     }
 }

@@ -2,7 +2,7 @@
 //! in its mode (and may drop a modality at inference), the detections are matched to the
 //! ground truth, and precision / recall / F1 / AP come out per class.
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::path::PathBuf;
 
 use burn::prelude::*;
@@ -14,11 +14,13 @@ use stalefusion_detector::{Detector, DetectorConfig};
 use stalefusion_eval::{
     Diagnoser, Diagnosis, EvalResult, Evaluator, GroundTruth, MatchCriterion, best_f1_threshold,
 };
+use stalefusion_fusion::Modality;
 use stalefusion_geom::range::{RANGE_BUCKETS, ground_range_m, range_bucket, range_label};
 use stalefusion_geom::{Class, Detection};
 
 use crate::config::EvalSet;
 use crate::error::RunError;
+use crate::policy::{Branch, Policy};
 
 /// What to evaluate and how.
 #[derive(Debug, Clone)]
@@ -63,6 +65,9 @@ pub struct SetResult {
     /// Selected keys this set's mode cannot assemble (e.g. a frame 100 ms older than the
     /// log's first), left out.
     pub unassembled: usize,
+    /// With a policy: how many samples took each branch (`fresh`, `consume-stale-camera`,
+    /// `drop-lidar`, ...), by name.
+    pub branches: Vec<(String, usize)>,
 }
 
 /// The seed of a key's assembly draws: a function of the key alone, so a frame is assembled
@@ -128,6 +133,7 @@ pub fn evaluate(
     for set in &opts.sets {
         let sample_cfg = SampleConfig {
             mode: set.mode,
+            reference: set.reference.unwrap_or(opts.sample.reference),
             ..opts.sample.clone()
         };
         let ds = Dataset::open(val_logs, sample_cfg)
@@ -156,6 +162,7 @@ pub fn evaluate(
         }
         let mut failed = 0;
         let mut done = 0;
+        let mut branches: BTreeMap<String, usize> = BTreeMap::new();
         for chunk in set_keys.chunks(opts.batch_size.max(1)) {
             let samples: Vec<Result<Sample, String>> = chunk
                 .par_iter()
@@ -172,8 +179,27 @@ pub fn evaluate(
             if samples.is_empty() {
                 continue;
             }
-            let batch = to_tensors(&samples, device).map_err(|e| RunError::Data(e.to_string()))?;
-            let detections = model.detect(&batch, &set.drop, &unthresholded)?;
+            let detections = match &set.policy {
+                None => {
+                    let batch =
+                        to_tensors(&samples, device).map_err(|e| RunError::Data(e.to_string()))?;
+                    model.detect(&batch, &set.drop, &unthresholded)?
+                }
+                Some(policy) => {
+                    let (dets, chosen) = detect_by_policy(
+                        model,
+                        &samples,
+                        &set.drop,
+                        policy,
+                        &unthresholded,
+                        device,
+                    )?;
+                    for b in chosen {
+                        *branches.entry(b.name()).or_default() += 1;
+                    }
+                    dets
+                }
+            };
             for (sample, dets) in samples.iter().zip(&detections) {
                 let gt = ground_truth(sample);
                 evaluator.add_frame(dets, &gt);
@@ -208,9 +234,49 @@ pub fn evaluate(
             samples: evaluator.frames(),
             failed,
             unassembled: keys.len() - set_keys.len(),
+            branches: branches.into_iter().collect(),
         });
     }
     Ok(out)
+}
+
+/// Detects on `samples` with the modality `policy` drops for each sample dropped (on top of
+/// `drop`): the samples are run in groups of the same dropped modalities. Returns the
+/// detections in sample order and each sample's branch.
+fn detect_by_policy(
+    model: &Detector,
+    samples: &[Sample],
+    drop: &[Modality],
+    policy: &Policy,
+    cfg: &DetectorConfig,
+    device: &Device,
+) -> Result<(Vec<Vec<Detection>>, Vec<Branch>), RunError> {
+    let chosen: Vec<Branch> = samples
+        .iter()
+        .map(|s| policy.decide(&s.meta.staleness))
+        .collect();
+    let mut groups: Vec<(Vec<Modality>, Vec<usize>)> = Vec::new();
+    for (i, b) in chosen.iter().enumerate() {
+        let mut d = drop.to_vec();
+        if let Some(m) = b.dropped()
+            && !d.contains(&m)
+        {
+            d.push(m);
+        }
+        match groups.iter_mut().find(|(g, _)| *g == d) {
+            Some((_, members)) => members.push(i),
+            None => groups.push((d, vec![i])),
+        }
+    }
+    let mut out = vec![Vec::new(); samples.len()];
+    for (d, members) in groups {
+        let subset: Vec<Sample> = members.iter().map(|&i| samples[i].clone()).collect();
+        let batch = to_tensors(&subset, device).map_err(|e| RunError::Data(e.to_string()))?;
+        for (i, dets) in members.into_iter().zip(model.detect(&batch, &d, cfg)?) {
+            out[i] = dets;
+        }
+    }
+    Ok((out, chosen))
 }
 
 #[cfg(test)]

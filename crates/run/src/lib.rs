@@ -7,13 +7,16 @@
 pub mod bench;
 pub mod bench_layers;
 pub mod config;
+pub mod curve;
 mod error;
 pub mod evaluate;
 pub mod model;
+pub mod policy;
 pub mod sources;
 pub mod task;
 
 pub use config::{EvalSet, RunConfig, Stage};
 pub use error::RunError;
 pub use evaluate::{EvalOptions, SetResult, evaluate};
+pub use policy::{Branch, Policy};
 pub use task::DetectorTask;

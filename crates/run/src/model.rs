@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
+use stalefusion_data::Reference;
 use stalefusion_detector::{Detector, DetectorConfig, io};
 
 use crate::error::RunError;
@@ -38,6 +39,41 @@ impl ModelSource {
                 .then(|| dir.parent().map(Path::to_path_buf))
                 .flatten(),
             ModelSource::Checkpoint { config, .. } => config.parent().map(Path::to_path_buf),
+        }
+    }
+}
+
+impl ModelSource {
+    /// The reference convention the model was trained with: `data.sample.reference` of the
+    /// `run.toml` of its run (or beside a model directory of its own); `None` when there is
+    /// no such file, and the default (`on-time`) when the file predates the key.
+    pub fn trained_reference(&self) -> Result<Option<Reference>, RunError> {
+        let dir = match self {
+            ModelSource::Model(dir) => self.run_dir().unwrap_or_else(|| dir.clone()),
+            ModelSource::Checkpoint { .. } => match self.run_dir() {
+                Some(d) => d,
+                None => return Ok(None),
+            },
+        };
+        let path = dir.join("run.toml");
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            return Ok(None);
+        };
+        let value: toml::Value = toml::from_str(&text)
+            .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+        match value
+            .get("data")
+            .and_then(|d| d.get("sample"))
+            .and_then(|s| s.get("reference"))
+        {
+            None => Ok(Some(Reference::default())),
+            Some(toml::Value::String(name)) => Reference::from_name(name).map(Some).map_err(|m| {
+                RunError::Config(format!("{}: data.sample.reference: {m}", path.display()))
+            }),
+            Some(other) => Err(RunError::Config(format!(
+                "{}: data.sample.reference must be a string, got {other}",
+                path.display()
+            ))),
         }
     }
 }

@@ -171,3 +171,63 @@ mod tests {
         assert!(image::open(&path).unwrap().width() == 400);
     }
 }
+
+/// Images side by side on a white canvas, each under its caption (one line of text); images
+/// of different heights are top-aligned.
+pub fn captioned_row(panels: &[(&str, &image::RgbImage)]) -> Result<image::RgbImage, PlotError> {
+    if panels.is_empty() {
+        return Err(PlotError::Empty("no images to put side by side".into()));
+    }
+    ensure_font();
+    const CAPTION: u32 = 28;
+    const GAP: u32 = 8;
+    let width =
+        panels.iter().map(|(_, i)| i.width()).sum::<u32>() + GAP * (panels.len() as u32 - 1);
+    let height = CAPTION + panels.iter().map(|(_, i)| i.height()).max().unwrap_or(0);
+    let mut canvas = image::RgbImage::from_pixel(width, height, image::Rgb([255, 255, 255]));
+    let mut x = 0;
+    for (_, img) in panels {
+        image::imageops::replace(&mut canvas, *img, x as i64, CAPTION as i64);
+        x += img.width() + GAP;
+    }
+    {
+        let root = BitMapBackend::with_buffer(&mut canvas, (width, height)).into_drawing_area();
+        let mut x = 0;
+        for (caption, img) in panels {
+            root.draw(&Text::new(
+                caption.to_string(),
+                (x as i32 + 6, 5),
+                ("sans-serif", 18).into_font().color(&BLACK),
+            ))
+            .map_err(draw_err)?;
+            x += img.width() + GAP;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    Ok(canvas)
+}
+
+#[cfg(test)]
+mod row_tests {
+    use super::*;
+
+    #[test]
+    fn captioned_row_places_each_image_under_its_caption() {
+        let a = image::RgbImage::from_pixel(40, 30, image::Rgb([255, 0, 0]));
+        let b = image::RgbImage::from_pixel(50, 20, image::Rgb([0, 0, 255]));
+        let row = captioned_row(&[("on-time", &a), ("capture", &b)]).expect("row");
+        assert_eq!((row.width(), row.height()), (40 + 8 + 50, 28 + 30));
+        assert_eq!(row.get_pixel(10, 28 + 15).0, [255, 0, 0]);
+        assert_eq!(row.get_pixel(48 + 10, 28 + 10).0, [0, 0, 255]);
+        // Below the shorter image and in the gap: the white canvas.
+        assert_eq!(row.get_pixel(48 + 10, 28 + 25).0, [255, 255, 255]);
+        assert_eq!(row.get_pixel(44, 40).0, [255, 255, 255]);
+        // The captions left ink in the strip above.
+        let ink = (0..row.width())
+            .flat_map(|x| (0..28).map(move |y| (x, y)))
+            .filter(|&(x, y)| row.get_pixel(x, y).0 != [255, 255, 255])
+            .count();
+        assert!(ink > 50, "{ink} caption pixels");
+        assert!(captioned_row(&[]).is_err());
+    }
+}

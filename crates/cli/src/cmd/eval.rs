@@ -10,7 +10,7 @@ use stalefusion_eval::{
 };
 use stalefusion_geom::Class;
 use stalefusion_run::model::{ModelSource, device, load, locate};
-use stalefusion_run::{EvalOptions, EvalSet, RunConfig, SetResult, evaluate, sources};
+use stalefusion_run::{EvalOptions, EvalSet, RunConfig, SetResult, curve, evaluate, sources};
 use stalefusion_viz::curves::{LinePanel, Series, save_line_panels};
 
 use crate::cmd::train::{run_dir, simulation_bar};
@@ -24,8 +24,12 @@ use crate::cmd::train::{run_dir, simulation_bar};
 /// Sets: synchronized, camera-stale-<ms>ms, lidar-stale-<ms>ms, radar-stale-<ms>ms,
 /// camera-dropout (synchronized data, camera dropped at inference), lidar-dropout,
 /// radar-dropout, camera-only (LiDAR and radar dropped), on-vehicle (what had arrived at the
-/// decision time). The matching rule is
-/// in docs/evaluation.md.
+/// decision time). A set name may end in @on-time or @capture to assemble it under that
+/// reference convention (default: the config's data.sample.reference; docs/data.md), e.g.
+/// camera-stale-100ms@capture. A set name may also carry a policy for stale data applied to
+/// each sample before the convention, +consume, +drop or +threshold-<ms>ms (the paper's
+/// on-vehicle recommendation: on-vehicle+threshold-150ms); the table then lists how many
+/// samples took each branch. The matching rule is in docs/evaluation.md.
 #[derive(clap::Args)]
 pub struct Args {
     /// Run config (TOML) of the model: its validation logs and [eval] defaults.
@@ -247,12 +251,24 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     let recs = records(&results, &name);
+    // What each policy set did with its samples.
+    let policy_lines: String = results
+        .iter()
+        .filter(|r| !r.branches.is_empty())
+        .map(|r| {
+            let counts: Vec<String> = r.branches.iter().map(|(b, n)| format!("{b} {n}")).collect();
+            format!("- {}: {}\n", r.set, counts.join(", "))
+        })
+        .collect();
     // The paper's table, then F1 with its bootstrap interval over the evaluated frames.
-    let table = format!(
+    let mut table = format!(
         "{}\nF1 with its 95% bootstrap interval over the evaluated frames:\n\n{}",
         markdown_table(&recs),
         markdown_f1_intervals(&recs)
     );
+    if !policy_lines.is_empty() {
+        table.push_str(&format!("\nSamples per policy branch:\n\n{policy_lines}"));
+    }
     println!("{table}");
     std::fs::write(out.join("table.md"), &table)
         .with_context(|| format!("writing {}", out.join("table.md").display()))?;
@@ -298,64 +314,57 @@ fn staleness_curve(
     out: &Path,
     name: &str,
 ) -> Result<()> {
-    let step = args.curve_step_ms.max(1) as i64;
-    let offsets: Vec<i64> = (-200 / step..=200 / step).map(|i| i * step).collect();
-    let mut csv = String::from("modality,staleness_ms,class,precision,recall,f1,ap,f1_lo,f1_hi\n");
-    let mut panels = Vec::new();
     let progress = bar();
-    for modality in ["camera", "lidar", "radar"] {
-        let sets = offsets
-            .iter()
-            .map(|ms| {
-                EvalSet::parse(&format!("{modality}-stale-{ms}ms")).map_err(anyhow::Error::msg)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let opts = EvalOptions {
-            sets,
-            by_range: false,
-            ..base.clone()
-        };
-        let report = |set: &str, done: usize, total: usize| {
-            progress.set_message(format!("staleness curve: {set}"));
-            progress.set_length(total as u64);
-            progress.set_position(done as u64);
-        };
-        let results = evaluate(model, model_cfg, val, &opts, device, &report)?;
-        let mut series: Vec<Series> = Class::ALL
-            .iter()
-            .map(|c| Series {
-                name: c.name().to_string(),
-                points: Vec::new(),
-                error_bars: Vec::new(),
-            })
-            .collect();
-        for (ms, r) in offsets.iter().zip(&results) {
-            for (i, class) in Class::ALL.iter().enumerate() {
-                let m = r.result.class(*class);
-                let [lo, hi] = m.f1_interval.unwrap_or([f64::NAN; 2]);
-                csv.push_str(&format!(
-                    "{modality},{ms},{},{},{},{},{},{lo},{hi}\n",
-                    class.name(),
-                    m.precision,
-                    m.recall,
-                    m.f1,
-                    m.ap
-                ));
-                series[i].points.push((*ms as f64, m.f1));
-                series[i].error_bars.push((*ms as f64, lo, hi));
-            }
-        }
-        panels.push(LinePanel {
-            title: format!("{name}: {modality} staleness"),
-            x_label: format!("{modality} staleness (ms)"),
-            y_label: "F1".into(),
-            series,
-            reference_y: None,
-        });
-    }
+    let report = |set: &str, done: usize, total: usize| {
+        progress.set_message(format!("staleness curve: {set}"));
+        progress.set_length(total as u64);
+        progress.set_position(done as u64);
+    };
+    let points = curve::staleness_curve(
+        model,
+        model_cfg,
+        val,
+        base,
+        args.curve_step_ms,
+        device,
+        &report,
+    )?;
     progress.finish_and_clear();
+    let panels: Vec<LinePanel> = curve::CURVE_MODALITIES
+        .iter()
+        .map(|&modality| {
+            let mine: Vec<&curve::CurvePoint> =
+                points.iter().filter(|p| p.modality == modality).collect();
+            let series = Class::ALL
+                .iter()
+                .map(|&class| Series {
+                    name: class.name().to_string(),
+                    points: mine
+                        .iter()
+                        .map(|p| (p.staleness_ms as f64, p.result.class(class).f1))
+                        .collect(),
+                    error_bars: mine
+                        .iter()
+                        .map(|p| {
+                            let [lo, hi] =
+                                p.result.class(class).f1_interval.unwrap_or([f64::NAN; 2]);
+                            (p.staleness_ms as f64, lo, hi)
+                        })
+                        .collect(),
+                })
+                .collect();
+            LinePanel {
+                title: format!("{name}: {modality} staleness"),
+                x_label: format!("{modality} staleness (ms)"),
+                y_label: "F1".into(),
+                series,
+                reference_y: None,
+            }
+        })
+        .collect();
     let csv_path = out.join("staleness_curve.csv");
-    std::fs::write(&csv_path, csv).with_context(|| format!("writing {}", csv_path.display()))?;
+    std::fs::write(&csv_path, curve::curve_csv(&points))
+        .with_context(|| format!("writing {}", csv_path.display()))?;
     let png = out.join("staleness_curve.png");
     save_line_panels(&panels, &png)?;
     println!(

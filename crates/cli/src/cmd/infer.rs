@@ -4,20 +4,23 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use stalefusion_data::{Dataset, Mode, SampleConfig, Staleness, to_tensors};
-use stalefusion_fusion::Modality;
+use stalefusion_data::{Dataset, Mode, Reference, SampleConfig, to_tensors};
 use stalefusion_logs::{LogReader, LogWriter};
-use stalefusion_run::model::{device, load};
+use stalefusion_run::Policy;
+use stalefusion_run::model::{device, load, locate};
 
 /// Run the detector over a log as on the vehicle: at each decision time (the LiDAR sweep end
-/// plus --budget-ms) a sample is assembled from what had arrived by then; a modality staler
-/// than --threshold-ms, or missing, is dropped (inference-time modality dropout), a modality
-/// stale below the threshold is consumed as it is (the paper's recommended policy). The
+/// plus --budget-ms) a sample is assembled from what had arrived by then; by default
+/// (--policy threshold, the paper's recommendation) a modality staler than --threshold-ms,
+/// or missing, is dropped (inference-time modality dropout), a modality stale below the
+/// threshold is consumed as it is. The
 /// detections are written to --out as Foxglove SceneUpdate (3D, `/cam_<name>/detections`)
 /// and ImageAnnotations (2D, `/cam_<name>/annotations`) so they overlay the log; a per-frame
-/// CSV (`<out>.frames.csv`) lists staleness, the policy branch and the latency.
+/// CSV (`<out>.frames.csv`) lists staleness, the policy branch and the latency. Under the
+/// `on-time` reference convention (docs/data.md) the detections are at this cycle's on-time
+/// camera time even when the image is stale, so a tracker gets fresh boxes.
 #[derive(clap::Args)]
 pub struct Args {
     /// The model: a run directory, a model directory or a checkpoint.
@@ -29,7 +32,12 @@ pub struct Args {
     /// Output log with the detections (.mcap).
     #[arg(long)]
     out: PathBuf,
-    /// Staleness above which a modality is dropped instead of consumed, ms.
+    /// What to do with stale data: threshold (the paper's: drop a modality staler than
+    /// --threshold-ms or missing, consume one stale below it), consume (everything that
+    /// arrived, however stale) or drop (every modality that is not on time).
+    #[arg(long, default_value = "threshold")]
+    policy: String,
+    /// Staleness above which a modality is dropped instead of consumed, ms (--policy threshold).
     #[arg(long, default_value_t = 150.0)]
     threshold_ms: f64,
     /// Time from the sweep end to the decision, ms.
@@ -47,69 +55,30 @@ pub struct Args {
     /// Backend.
     #[arg(long, default_value = "flex")]
     device: String,
-}
-
-/// The policy's choice for one frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Branch {
-    /// Every modality on time (staleness within one capture period of zero).
-    Fresh,
-    /// A modality stale below the threshold, consumed.
-    ConsumeStale(Modality),
-    /// A modality staler than the threshold or missing, dropped.
-    Drop(Modality),
-}
-
-impl Branch {
-    fn name(self) -> String {
-        match self {
-            Branch::Fresh => "fresh".into(),
-            Branch::ConsumeStale(m) => format!("consume-stale-{}", m.name()),
-            Branch::Drop(m) => format!("drop-{}", m.name()),
-        }
-    }
-}
-
-/// Staleness below this counts as on time (phase jitter, not a missed frame), seconds.
-const ON_TIME_S: f64 = 0.02;
-
-/// The paper's recommended on-vehicle policy for one sample: drop the stalest modality that
-/// is missing or staler than `threshold_s`, else consume (possibly stale) data.
-pub fn policy(s: &Staleness, threshold_s: f64) -> Branch {
-    let staleness = [
-        (Modality::Lidar, s.lidar_s),
-        (Modality::Camera, Some(s.camera_s)),
-        (Modality::Radar, s.radar_s),
-    ];
-    let mut worst: Option<(Modality, f64)> = None;
-    let mut stale: Option<(Modality, f64)> = None;
-    for (m, v) in staleness {
-        let v = v.unwrap_or(f64::INFINITY);
-        if v > threshold_s && worst.is_none_or(|(_, w)| v > w) {
-            worst = Some((m, v));
-        }
-        if v > ON_TIME_S && v <= threshold_s && stale.is_none_or(|(_, w)| v > w) {
-            stale = Some((m, v));
-        }
-    }
-    match (worst, stale) {
-        (Some((m, _)), _) => Branch::Drop(m),
-        (None, Some((m, _))) => Branch::ConsumeStale(m),
-        (None, None) => Branch::Fresh,
-    }
+    /// Reference convention, on-time or capture [default: the one the model was trained with,
+    /// from its run.toml; else on-time].
+    #[arg(long)]
+    reference: Option<String>,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    if !(args.threshold_ms.is_finite() && args.threshold_ms >= 0.0) {
-        bail!("--threshold-ms must be >= 0, got {}", args.threshold_ms);
-    }
+    let policy = Policy::from_name(&args.policy, args.threshold_ms / 1000.0)
+        .map_err(|m| anyhow::anyhow!("--policy / --threshold-ms: {m}"))?;
     let device = device(&args.device)?;
     let (model, model_cfg) = load(&args.checkpoint, &device)
         .with_context(|| format!("loading the model from {}", args.checkpoint.display()))?;
+    let reference = match &args.reference {
+        Some(name) => Reference::from_name(name).map_err(anyhow::Error::msg)?,
+        None => locate(&args.checkpoint)?
+            .trained_reference()?
+            .unwrap_or_default(),
+    };
+    println!("reference convention: {}", reference.name());
     let mut sample_cfg = SampleConfig {
         mode: Mode::OnVehicle {
             budget_s: args.budget_ms / 1000.0,
         },
+        reference,
         ..SampleConfig::default()
     };
     if let Some(cams) = &args.cameras {
@@ -139,7 +108,7 @@ pub fn run(args: Args) -> Result<()> {
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut csv = String::from(
-        "t_l_ns,camera,t_c_ns,camera_staleness_ms,lidar_staleness_ms,radar_staleness_ms,branch,\
+        "t_l_ns,camera,t_c_ns,t_ref_ns,camera_staleness_ms,lidar_staleness_ms,radar_staleness_ms,branch,\
          assemble_ms,model_ms,detections\n",
     );
     let mut branches: BTreeMap<String, usize> = BTreeMap::new();
@@ -157,11 +126,8 @@ pub fn run(args: Args) -> Result<()> {
             }
         };
         let assemble = t0.elapsed().as_secs_f64();
-        let branch = policy(&sample.meta.staleness, args.threshold_ms / 1000.0);
-        let drop = match branch {
-            Branch::Drop(m) => Some(m),
-            _ => None,
-        };
+        let branch = policy.decide(&sample.meta.staleness);
+        let drop = branch.dropped();
         let t1 = Instant::now();
         let batch = to_tensors(std::slice::from_ref(&sample), &device)?;
         let dets = model
@@ -175,15 +141,16 @@ pub fn run(args: Args) -> Result<()> {
         let decision = sample.meta.decision_time.unwrap_or(sample.meta.t_l);
         let arrival = decision + (model_s * 1e9) as u64;
         writer
-            .write_detections(&sample.meta.camera, sample.meta.t_c, &dets, arrival)
+            .write_detections(&sample.meta.camera, sample.meta.t_ref, &dets, arrival)
             .with_context(|| format!("writing {}", args.out.display()))?;
         let ms =
             |v: Option<f64>| v.map_or_else(|| "missing".to_string(), |s| format!("{:.1}", s * 1e3));
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{:.2},{:.2},{}\n",
+            "{},{},{},{},{},{},{},{},{:.2},{:.2},{}\n",
             sample.meta.t_l,
             sample.meta.camera,
             sample.meta.t_c,
+            sample.meta.t_ref,
             ms(Some(sample.meta.staleness.camera_s)),
             ms(sample.meta.staleness.lidar_s),
             ms(sample.meta.staleness.radar_s),
@@ -215,8 +182,9 @@ pub fn run(args: Args) -> Result<()> {
             .map_or(f64::NAN, |v| v * 1e3)
     };
     println!(
-        "{} frames ({failed} failed) -> {} and {}",
+        "{} frames ({failed} failed, policy {}) -> {} and {}",
         latencies.len(),
+        policy.name(),
         args.out.display(),
         csv_path.display()
     );
@@ -230,50 +198,4 @@ pub fn run(args: Args) -> Result<()> {
         println!("  {b}: {n} frames");
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn st(camera_s: f64, lidar_s: Option<f64>, radar_s: Option<f64>) -> Staleness {
-        Staleness {
-            camera_s,
-            lidar_s,
-            radar_s,
-        }
-    }
-
-    #[test]
-    fn the_policy_consumes_below_the_threshold_and_drops_above_or_missing() {
-        let t = 0.15;
-        assert_eq!(policy(&st(0.0, Some(0.0), Some(0.01)), t), Branch::Fresh);
-        assert_eq!(
-            policy(&st(0.1, Some(0.0), Some(0.0)), t),
-            Branch::ConsumeStale(Modality::Camera)
-        );
-        assert_eq!(
-            policy(&st(0.2, Some(0.0), Some(0.0)), t),
-            Branch::Drop(Modality::Camera)
-        );
-        assert_eq!(
-            policy(&st(0.0, None, Some(0.0)), t),
-            Branch::Drop(Modality::Lidar)
-        );
-        // Two modalities over the threshold: the stalest (a missing one counts as infinitely
-        // stale) is dropped.
-        assert_eq!(
-            policy(&st(0.3, Some(0.2), None), t),
-            Branch::Drop(Modality::Radar)
-        );
-        assert_eq!(
-            policy(&st(0.3, Some(0.2), Some(0.0)), t),
-            Branch::Drop(Modality::Camera)
-        );
-        assert_eq!(Branch::Drop(Modality::Camera).name(), "drop-camera");
-        assert_eq!(
-            Branch::ConsumeStale(Modality::Lidar).name(),
-            "consume-stale-lidar"
-        );
-    }
 }

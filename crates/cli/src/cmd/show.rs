@@ -30,9 +30,15 @@ pub struct Args {
     /// Show an assembled training/evaluation sample instead: synchronized,
     /// camera-stale-<ms>ms, lidar-stale-<ms>ms, radar-stale-<ms>ms, augmented, on-vehicle.
     /// Points are then coloured by dt = T_C - T_i (red = older than the image, blue = newer),
-    /// radar points ringed in white, ignore-flagged boxes grey.
+    /// radar points ringed in white, ignore-flagged boxes grey. Where the frame is not the
+    /// on-time one, both reference conventions are drawn side by side (docs/data.md): on-time
+    /// (points and boxes stay on time, the image is misaligned) and capture (everything moved
+    /// to the frame's time).
     #[arg(long)]
     mode: Option<String>,
+    /// With --mode: draw only this reference convention (on-time or capture).
+    #[arg(long)]
+    reference: Option<String>,
     /// Seed of the augmentation draws (with --mode augmented).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -78,9 +84,14 @@ pub fn run(args: Args) -> Result<()> {
 /// `--mode`: assemble the sample of the sweep closest to `--time` for `--camera` and draw it.
 fn show_sample(args: &Args, mode: &str) -> Result<()> {
     use rand::SeedableRng;
+    use stalefusion_data::Reference;
     let mut cfg = stalefusion_data::SampleConfig::default();
     cfg.mode = crate::cmd::dataset::parse_mode(mode, &cfg)?;
-    let dataset = stalefusion_data::Dataset::open(std::slice::from_ref(&args.log), cfg)?;
+    let references = match &args.reference {
+        Some(name) => vec![Reference::from_name(name).map_err(anyhow::Error::msg)?],
+        None => vec![Reference::OnTime, Reference::Capture],
+    };
+    let dataset = stalefusion_data::Dataset::open(std::slice::from_ref(&args.log), cfg.clone())?;
     let reader = LogReader::open(&args.log)?;
     let cameras = dataset.cameras(0);
     let cam = cameras
@@ -117,12 +128,48 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
         })
         .copied()
         .context("no sample can be assembled for this camera")?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-    let sample = dataset.sample(key, &mut rng)?;
-    let frame = reader
-        .closest_camera_frame(&args.camera, sample.meta.t_c)?
-        .context("the sample's camera frame is not in the log")?;
-    let img = stalefusion_viz::show::render_sample(&sample, &frame.jpeg)?;
+    // The same key and draws under each convention.
+    let mut samples = Vec::new();
+    for &reference in &references {
+        let ds = stalefusion_data::Dataset::open(
+            std::slice::from_ref(&args.log),
+            stalefusion_data::SampleConfig {
+                reference,
+                ..cfg.clone()
+            },
+        )?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+        samples.push(ds.sample(key, &mut rng)?);
+    }
+    // One picture where the conventions agree (the frame is the on-time one).
+    if samples.len() == 2 && samples[0].meta.t_ref == samples[1].meta.t_ref {
+        samples.truncate(1);
+    }
+    let mut panels = Vec::new();
+    for s in &samples {
+        let frame = reader
+            .closest_camera_frame(&args.camera, s.meta.t_c)?
+            .context("the sample's camera frame is not in the log")?;
+        let caption = format!(
+            "{} {}: points and boxes at T = {:.3} s, image T_C = {:.3} s",
+            s.meta.mode,
+            s.meta.reference.name(),
+            s.meta.t_ref as f64 * 1e-9,
+            s.meta.t_c as f64 * 1e-9
+        );
+        panels.push((
+            caption,
+            stalefusion_viz::show::render_sample(s, &frame.jpeg)?,
+        ));
+    }
+    let img = if panels.len() == 1 {
+        panels.remove(0).1
+    } else {
+        let row: Vec<(&str, &image::RgbImage)> =
+            panels.iter().map(|(c, i)| (c.as_str(), i)).collect();
+        stalefusion_viz::plot::captioned_row(&row)?
+    };
+    let sample = &samples[0];
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -130,9 +177,14 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
         .with_context(|| format!("writing {}", args.out.display()))?;
     let st = &sample.meta.staleness;
     println!(
-        "mode {}: T_C = {:.3} s (on time {:.3} s), staleness camera {:.0} ms, LiDAR {}, radar {}; \
-         {} LiDAR + {} radar points, {} targets ({} ignored); wrote {}",
+        "mode {} ({}): T_C = {:.3} s (on time {:.3} s), staleness camera {:.0} ms, LiDAR {}, \
+         radar {}; {} LiDAR + {} radar points, {} targets ({} ignored); wrote {}",
         sample.meta.mode,
+        samples
+            .iter()
+            .map(|s| s.meta.reference.name())
+            .collect::<Vec<_>>()
+            .join(" | "),
         sample.meta.t_c as f64 * 1e-9,
         sample.meta.t_c_on_time as f64 * 1e-9,
         st.camera_s * 1e3,

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use super::Dataset;
 use super::scan::{LogMeta, closest_within, shift, sync_frame};
-use crate::config::Mode;
+use crate::config::{Mode, Reference};
 use crate::error::{DataError, Result};
 use crate::image::decode_jpeg;
 use crate::labels::{Evidence, targets_at};
@@ -26,6 +26,9 @@ use crate::sample::{Jitter, Sample, SampleKey, SampleMeta, StageTimes, Staleness
 /// What [`Dataset::choose`] picked for a sample.
 pub(super) struct Choice {
     pub(super) frame: IndexEntry,
+    /// The on-time camera time `T_C` of the key's cycle: the phase-locked frame's capture
+    /// time, or `T_L` less the camera's phase where the log has no such frame.
+    pub(super) on_time: Nanos,
     /// `(lidar index, sweep)`.
     pub(super) lidar: Vec<(usize, IndexEntry)>,
     /// The radar buffer ends at the newest scan captured at or before this time.
@@ -125,7 +128,10 @@ impl Dataset {
             })
         };
         let radar_sync = Self::newest_radar(reader, meta, t_l, None);
+        let on_time = sync_frame(frames, t_l, meta.period_ns)
+            .map_or(t_l.saturating_sub(cam.phase_ns), |e| e.publish_time);
         let mut choice = Choice {
+            on_time,
             frame: match frames.first() {
                 Some(f) => *f,
                 None => return Err(missing(format!("camera {}: no frames", cam.name))),
@@ -315,13 +321,18 @@ impl Dataset {
         }
         times.jpeg += t.elapsed();
         let t_c = frame.t_c;
-        let cam_tc =
-            CameraAtTc::new(track, &cam.ego_from_camera, cam.model, t_c).ok_or_else(|| {
-                DataError::Missing {
-                    log: meta.path.clone(),
-                    what: format!("no ego pose at T_C = {t_c} ns"),
-                }
-            })?;
+        // Where points and labels go (docs/data.md, "Reference convention"); `dt` is always
+        // against the image's own capture time.
+        let t_ref = match cfg.reference {
+            Reference::OnTime => choice.on_time,
+            Reference::Capture => t_c,
+        };
+        let cam_tc = CameraAtTc::new(track, &cam.ego_from_camera, cam.model, t_ref)
+            .ok_or_else(|| DataError::Missing {
+                log: meta.path.clone(),
+                what: format!("no ego pose at T_C = {t_ref} ns"),
+            })?
+            .with_frame_time(t_c);
 
         // LiDAR: every LiDAR's sweep, merged.
         let mut lidar = PointSet::empty(cfg.lidar_feature_names());
@@ -435,7 +446,7 @@ impl Dataset {
             }
         }
 
-        // Labels at T_C.
+        // Labels at the reference time.
         let mut targets = Vec::new();
         let mut label_time = None;
         if meta.labeled {
@@ -469,14 +480,14 @@ impl Dataset {
 
         // Staleness against the newest synchronized pairing the sample uses.
         let lidar_t_l = choice.lidar.first().map(|(_, e)| e.publish_time);
-        let t_ref = t_l_of(meta, key)
+        let t_newest = t_l_of(meta, key)
             .max(lidar_t_l.unwrap_or(0))
             .max(t_c.saturating_add(cam.phase_ns));
-        let t_c_on_time = t_ref.saturating_sub(cam.phase_ns);
-        let radar_on_time = Self::newest_radar(reader, meta, t_ref, None);
+        let t_c_on_time = t_newest.saturating_sub(cam.phase_ns);
+        let radar_on_time = Self::newest_radar(reader, meta, t_newest, None);
         let staleness = Staleness {
             camera_s: secs_between(t_c_on_time, t_c),
-            lidar_s: lidar_t_l.map(|x| secs_between(t_ref, x)),
+            lidar_s: lidar_t_l.map(|x| secs_between(t_newest, x)),
             radar_s: match (radar_on_time, buffer.t_r) {
                 (Some(on), Some(used)) => Some(secs_between(on, used)),
                 _ => None,
@@ -491,6 +502,8 @@ impl Dataset {
                 mode: cfg.mode.name(),
                 t_l: t_l_of(meta, key),
                 t_c,
+                t_ref,
+                reference: cfg.reference,
                 t_c_on_time,
                 lidar_t_l,
                 t_r: buffer.t_r,
