@@ -194,10 +194,13 @@ pub fn captioned_row(panels: &[(&str, &image::RgbImage)]) -> Result<image::RgbIm
         let root = BitMapBackend::with_buffer(&mut canvas, (width, height)).into_drawing_area();
         let mut x = 0;
         for (caption, img) in panels {
+            // About 0.55 em per character: shrink a long caption to its panel's width.
+            let chars = caption.chars().count().max(1) as f64;
+            let size = ((img.width() as f64 - 12.0) / (0.55 * chars)).clamp(9.0, 18.0);
             root.draw(&Text::new(
                 caption.to_string(),
                 (x as i32 + 6, 5),
-                ("sans-serif", 18).into_font().color(&BLACK),
+                ("sans-serif", size).into_font().color(&BLACK),
             ))
             .map_err(draw_err)?;
             x += img.width() + GAP;

@@ -151,8 +151,7 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
             .closest_camera_frame(&args.camera, s.meta.t_c)?
             .context("the sample's camera frame is not in the log")?;
         let caption = format!(
-            "{} {}: points and boxes at T = {:.3} s, image T_C = {:.3} s",
-            s.meta.mode,
+            "{}: points and boxes at {:.3} s, image at {:.3} s",
             s.meta.reference.name(),
             s.meta.t_ref as f64 * 1e-9,
             s.meta.t_c as f64 * 1e-9
