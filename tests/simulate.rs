@@ -335,42 +335,33 @@ fn show_and_profile_write_pictures() {
     let prof = dir.path().join("profile.png");
     ok(&["profile", "--log", path(&log), "--out", path(&prof)]);
     assert!(image::open(&prof).expect("profile PNG").width() > 0);
-    // An assembled sample with a stale camera.
+    // An assembled sample with a stale camera: both conventions side by side, under their
+    // captions, or one of them.
+    let show_stale = |out: &std::path::Path, more: &[&str]| {
+        let mut args = vec![
+            "show",
+            "--log",
+            path(&log),
+            "--time",
+            "1.8",
+            "--camera",
+            &cameras[0],
+            "--mode",
+            "camera-stale-100ms",
+            "--out",
+            path(out),
+        ];
+        args.extend_from_slice(more);
+        ok(&args)
+    };
     let sample_png = dir.path().join("sample.png");
-    let stdout = ok(&[
-        "show",
-        "--log",
-        path(&log),
-        "--time",
-        "1.8",
-        "--camera",
-        &cameras[0],
-        "--mode",
-        "camera-stale-100ms",
-        "--out",
-        path(&sample_png),
-    ]);
+    let stdout = show_stale(&sample_png, &[]);
     assert!(stdout.contains("staleness camera 100 ms"), "{stdout}");
     assert!(stdout.contains("on-time | capture"), "{stdout}");
-    // Both conventions side by side, under their captions.
     let row = image::open(&sample_png).expect("sample PNG");
     assert_eq!((row.width(), row.height()), (2 * 384 + 8, 28 + 192));
     let one = dir.path().join("one.png");
-    ok(&[
-        "show",
-        "--log",
-        path(&log),
-        "--time",
-        "1.8",
-        "--camera",
-        &cameras[0],
-        "--mode",
-        "camera-stale-100ms",
-        "--reference",
-        "capture",
-        "--out",
-        path(&one),
-    ]);
+    show_stale(&one, &["--reference", "capture"]);
     assert_eq!(image::open(&one).expect("sample PNG").width(), 384);
     // A camera that does not exist is a clear error.
     let out = run(&[
