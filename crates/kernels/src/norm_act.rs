@@ -31,7 +31,9 @@
 //! [`batch_norm_act`] runs the composed Burn ops ([`batch_norm_act_composed`]).
 //!
 //! The path can be forced for benchmarking with [`set_norm_act_path`] or the environment
-//! variable `STALEFUSION_NORM_ACT` (`fused`, `composed` or `skip`), read once.
+//! variable `STALEFUSION_NORM_ACT` (`fused` or `composed`, read once). The wrong-result
+//! [`NormActPath::Skip`] is reachable from code only (a benchmark calls the setter), never
+//! from the environment of a real run.
 
 use crate::flex::{as_autodiff, as_flex, autodiff_context};
 use crate::switch::PathSwitch;
@@ -86,14 +88,16 @@ pub enum NormActPath {
     /// Always the composed Burn ops: the reference, and the "before" of benchmarks.
     Composed,
     /// No batch norm and no activation at all: the input is returned as is.
-    /// For benchmarking only (measuring the rest alone); the results are wrong.
+    /// For benchmarking only (measuring the rest alone); the results are wrong, so only
+    /// [`set_norm_act_path`] selects it, not `STALEFUSION_NORM_ACT`.
     Skip,
 }
 
-static PATH: PathSwitch = PathSwitch::new("STALEFUSION_NORM_ACT", &["fused", "composed", "skip"]);
+// `skip` is no name of the variable: index 2 is set by `set_norm_act_path` alone.
+static PATH: PathSwitch = PathSwitch::new("STALEFUSION_NORM_ACT", &["fused", "composed"]);
 
-/// The path in use: the last [`set_norm_act_path`], else `STALEFUSION_NORM_ACT` (`fused`,
-/// `composed` or `skip`; read on first use), else [`NormActPath::Fused`].
+/// The path in use: the last [`set_norm_act_path`], else `STALEFUSION_NORM_ACT` (`fused` or
+/// `composed`; read on first use), else [`NormActPath::Fused`].
 pub fn norm_act_path() -> NormActPath {
     match PATH.get() {
         1 => NormActPath::Composed,
@@ -1066,6 +1070,13 @@ mod tests {
     /// Rows `[R, C]` (the PFN's layout): several chunks with a channel count that is not a
     /// multiple of the lane width, a ragged last chunk, and a single chunk.
     const ROWS: [[usize; 2]; 3] = [[2500, 7], [1100, 32], [37, 16]];
+
+    #[test]
+    fn the_environment_cannot_select_the_wrong_result_path() {
+        assert_eq!(PATH.parse("composed"), 1);
+        // `skip` is not a name: a run with STALEFUSION_NORM_ACT=skip gets the default.
+        assert_eq!(PATH.parse("skip"), 0);
+    }
 
     #[test]
     fn exp_is_within_a_few_ulp_of_std() {

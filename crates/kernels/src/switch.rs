@@ -49,7 +49,7 @@ impl PathSwitch {
     }
 
     /// The path `value` names (case and surrounding space ignored; empty is the default).
-    fn parse(&self, value: &str) -> usize {
+    pub(crate) fn parse(&self, value: &str) -> usize {
         let value = value.trim().to_ascii_lowercase();
         if value.is_empty() {
             return 0;
