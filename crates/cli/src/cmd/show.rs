@@ -91,7 +91,20 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
         Some(name) => vec![Reference::from_name(name).map_err(anyhow::Error::msg)?],
         None => vec![Reference::OnTime, Reference::Capture],
     };
-    let dataset = stalefusion_data::Dataset::open(std::slice::from_ref(&args.log), cfg.clone())?;
+    // One dataset per convention: the same keys, the same draws.
+    let datasets = references
+        .iter()
+        .map(|&reference| {
+            stalefusion_data::Dataset::open(
+                std::slice::from_ref(&args.log),
+                stalefusion_data::SampleConfig {
+                    reference,
+                    ..cfg.clone()
+                },
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let dataset = &datasets[0];
     let reader = LogReader::open(&args.log)?;
     let cameras = dataset.cameras(0);
     let cam = cameras
@@ -128,16 +141,8 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
         })
         .copied()
         .context("no sample can be assembled for this camera")?;
-    // The same key and draws under each convention.
     let mut samples = Vec::new();
-    for &reference in &references {
-        let ds = stalefusion_data::Dataset::open(
-            std::slice::from_ref(&args.log),
-            stalefusion_data::SampleConfig {
-                reference,
-                ..cfg.clone()
-            },
-        )?;
+    for ds in &datasets {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
         samples.push(ds.sample(key, &mut rng)?);
     }
