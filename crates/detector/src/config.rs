@@ -153,6 +153,11 @@ pub struct HeadSection {
     /// object depth).
     #[serde(default = "default_depth_prior_m")]
     pub depth_prior_m: f64,
+    /// With `center3d = "reference"`: start each query's depth at the nearest LiDAR point
+    /// around its initial reference centre (none when the LiDAR is dropped), else at
+    /// `depth_prior_m`.
+    #[serde(default = "default_depth_from_points")]
+    pub depth_from_points: bool,
 }
 
 fn default_center3d() -> Center3d {
@@ -160,6 +165,9 @@ fn default_center3d() -> Center3d {
 }
 fn default_depth_prior_m() -> f64 {
     f64::from(DinoHeadConfig::new(0).depth_prior_m)
+}
+fn default_depth_from_points() -> bool {
+    DinoHeadConfig::new(0).depth_from_points
 }
 
 fn default_dn_number() -> usize {
@@ -436,6 +444,7 @@ impl ModelConfig {
             norm_groups: h.norm_groups,
             center3d: h.center3d,
             depth_prior_m: h.depth_prior_m as f32,
+            depth_from_points: h.depth_from_points,
         };
         let l = &self.loss;
         let matcher = MatcherConfig::new()

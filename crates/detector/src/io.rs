@@ -76,6 +76,8 @@ const LEGACY_FIELDS: &[(&str, &str, &str)] = &[
     // The 3D head regressed its centre from the query state alone.
     ("head", "center3d", r#""absolute""#),
     ("head", "depth_prior_m", "40.0"),
+    // Every query's depth started at the prior.
+    ("head", "depth_from_points", "false"),
     // Raw point features, batch-norm statistics over every pillar row.
     ("lidar", "input_scale", "[]"),
     ("lidar", "real_point_norm", "false"),

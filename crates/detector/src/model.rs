@@ -9,7 +9,9 @@
 use burn::prelude::*;
 use stalefusion_data::SampleBatch;
 use stalefusion_dino::criterion::{LossKind, LossSource, LossTerm};
-use stalefusion_dino::{Criterion, DinoHead, DinoOutput, ImageTargets, Losses, postprocess};
+use stalefusion_dino::{
+    Criterion, DepthMap, DinoHead, DinoOutput, ImageTargets, Losses, postprocess,
+};
 use stalefusion_fusion::{CameraFeatures, FusionInputs, FusionNeck, Modality, ModalityDropout};
 use stalefusion_geom::Detection;
 use stalefusion_pillars::PillarEncoder;
@@ -19,6 +21,10 @@ use crate::config::DetectorConfig;
 use crate::dense::DenseAuxHead;
 use crate::error::DetectorError;
 use crate::targets::image_targets;
+
+/// Column of the LiDAR point features holding the depth `z` (camera frame, metres), as the
+/// data pipeline lays them out (`stalefusion_data::LIDAR_FEATURES`).
+const LIDAR_DEPTH_FEATURE: usize = 2;
 
 impl DetectorConfig {
     /// Builds the detector on `device`.
@@ -148,6 +154,46 @@ impl Detector {
         Ok((inputs, camera_s8))
     }
 
+    /// The LiDAR's [`DepthMap`]: per pillar the nearest real point's depth (`z`, camera frame),
+    /// none for samples whose LiDAR is dropped (`opts`), so a dropped LiDAR tells the head
+    /// nothing through the depth either.
+    pub fn lidar_depth_map(&self, batch: &SampleBatch, opts: &ForwardOptions) -> DepthMap {
+        let [b, p, n, _] = batch.lidar_points.dims();
+        let device = batch.lidar_points.device();
+        let z = batch
+            .lidar_points
+            .clone()
+            .narrow(3, LIDAR_DEPTH_FEATURE, 1)
+            .reshape([b, p, n]);
+        let padded = batch.lidar_mask.clone().lower_equal_elem(0.5);
+        // Padding and non-positive depths never win the minimum; a pillar without a real
+        // point is left at the fill value and marked empty (0) below.
+        let none = f32::MAX;
+        let z = z
+            .clone()
+            .mask_fill(padded.bool_or(z.lower_equal_elem(0.0)), none);
+        let nearest = z.min_dim(2).reshape([b, p]);
+        let nearest = nearest
+            .clone()
+            .mask_fill(nearest.greater_equal_elem(none), 0.0);
+        let lidar_dropped = opts.drop.contains(&Modality::Lidar);
+        let keep: Vec<f32> = (0..b)
+            .map(|i| {
+                let sample_dropped = opts
+                    .dropout
+                    .and_then(|c| c.get(i).copied().flatten())
+                    .is_some_and(|m| m == Modality::Lidar);
+                if lidar_dropped || sample_dropped {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let keep = Tensor::<2>::from_data(TensorData::new(keep, [b, 1]), &device);
+        DepthMap::from_nearest(nearest * keep, batch.grid, self.head.ln_depth_prior())
+    }
+
     /// The full forward pass.
     pub fn forward(
         &self,
@@ -163,11 +209,16 @@ impl Detector {
         opts: &ForwardOptions,
     ) -> Result<Forward, DetectorError> {
         let (inputs, camera_s8) = self.features(batch, opts)?;
+        let depth = self
+            .head
+            .uses_depth_map()
+            .then(|| self.lidar_depth_map(batch, opts));
         let f = self.neck.forward(inputs);
         let fused_s8 = f.s8.clone();
-        let out = self.head.forward(
+        let out = self.head.forward_with_depth(
             vec![f.s8, f.s16, f.s32],
             batch.intrinsics.clone(),
+            depth.as_ref(),
             opts.targets,
             opts.seed,
         );
@@ -276,5 +327,16 @@ impl Detector {
                     .collect()
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_depth_column_is_z() {
+        assert_eq!(
+            stalefusion_data::LIDAR_FEATURES[super::LIDAR_DEPTH_FEATURE],
+            "z"
+        );
     }
 }

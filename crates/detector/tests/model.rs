@@ -149,6 +149,83 @@ fn a_dropped_modality_contributes_exactly_zero() {
 }
 
 #[test]
+fn the_lidar_depth_map_holds_the_nearest_point_around_each_cell() {
+    let device = Device::flex();
+    let batch = simulated_batch(&device);
+    let model = resolved("tiny").init(&device);
+    let [b, p, n, d] = batch.lidar_points.dims();
+    let (gh, gw) = batch.grid;
+    let points: Vec<f32> = batch
+        .lidar_points
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .expect("f32");
+    let mask: Vec<f32> = batch
+        .lidar_mask
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .expect("f32");
+    // Host reference: the nearest real point per cell, then over each cell's 3x3 neighbours.
+    let mut cell = vec![f32::INFINITY; b * p];
+    for (i, nearest) in cell.iter_mut().enumerate() {
+        for k in 0..n {
+            let z = points[(i * n + k) * d + 2];
+            if mask[i * n + k] > 0.5 && z > 0.0 {
+                *nearest = nearest.min(z);
+            }
+        }
+    }
+    let prior = 40.0f32;
+    let mut want = vec![prior; b * p];
+    for s in 0..b {
+        for r in 0..gh {
+            for c in 0..gw {
+                let mut best = f32::INFINITY;
+                for rr in r.saturating_sub(1)..(r + 2).min(gh) {
+                    for cc in c.saturating_sub(1)..(c + 2).min(gw) {
+                        best = best.min(cell[s * p + rr * gw + cc]);
+                    }
+                }
+                if best.is_finite() {
+                    want[s * p + r * gw + c] = best;
+                }
+            }
+        }
+    }
+    assert!(
+        want.iter().any(|&z| z != prior),
+        "the sample has LiDAR points"
+    );
+    let depths = |opts: &ForwardOptions| -> Vec<f32> {
+        let map = model.lidar_depth_map(&batch, opts);
+        map.ln_depth
+            .exp()
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32")
+    };
+    let got = depths(&ForwardOptions::default());
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!((g - w).abs() <= 1e-4 * w, "cell {i}: {g} vs {w}");
+    }
+    // A dropped LiDAR (for every sample, or for one by the training dropout) leaves the prior.
+    let dropped = depths(&ForwardOptions {
+        drop: &[Modality::Lidar],
+        ..Default::default()
+    });
+    assert!(dropped.iter().all(|&z| (z - prior).abs() < 1e-3));
+    let choices = [Some(Modality::Lidar), Some(Modality::Camera)];
+    let one = depths(&ForwardOptions {
+        dropout: Some(&choices),
+        ..Default::default()
+    });
+    assert!(one[..p].iter().all(|&z| (z - prior).abs() < 1e-3));
+    assert_eq!(one[p..], got[p..]);
+}
+
+#[test]
 fn save_and_load_round_trip_bit_exactly_and_refuse_another_preset() {
     let device = Device::flex();
     let batch = simulated_batch(&device);
@@ -183,8 +260,11 @@ fn save_and_load_round_trip_bit_exactly_and_refuse_another_preset() {
     let head = old["head"].as_object_mut().expect("head");
     head.remove("center3d");
     head.remove("depth_prior_m");
+    head.remove("depth_from_points");
     let legacy = io::parse_config(&old.to_string()).expect("legacy config");
     assert_eq!(legacy.head.center3d, Center3d::Absolute);
+    assert!(!legacy.head.depth_from_points);
+    assert!(loaded_cfg.head.depth_from_points);
     assert_eq!(
         io::parse_config(&json).expect("config").head.center3d,
         Center3d::Reference

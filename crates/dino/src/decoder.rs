@@ -32,6 +32,7 @@ use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 
 use crate::deform_attn::LevelShapes;
+use crate::depth::DepthMap;
 use crate::encoder::{Ffn, MsDeformAttn, MsDeformAttnConfig, Reference};
 use crate::mlp::{Mlp, MlpConfig};
 use crate::output::{BOX3_ENCODED, HeadOutput};
@@ -224,7 +225,8 @@ impl Decoder {
     /// Runs the layers over `memory [B, S, d]` (levels `shapes`). `dn` carries the denoising
     /// queries and their mask `[B, N_dn, N_dn + Q]` (the denoising rows of the full mask).
     /// `intrinsics [B, 4]` (`fx/W, fy/H, cx/W, cy/H`) back-project [`Center3d::Reference`]
-    /// centres.
+    /// centres; with a `depth` map, a query's `ln z_0` is the map's value under its initial
+    /// reference box instead of the prior.
     pub fn forward(
         &self,
         matching: DecoderQueries,
@@ -232,16 +234,21 @@ impl Decoder {
         memory: Tensor<3>,
         shapes: &LevelShapes,
         intrinsics: Tensor<2>,
+        depth: Option<&DepthMap>,
     ) -> DecoderOutput {
         let camera = intrinsics.unsqueeze_dim::<3>(1);
         let start = |q: DecoderQueries| {
             let reference = sigmoid(q.reference_unsig).detach();
             let [b, n, _] = reference.dims();
+            let ln_depth = match depth {
+                Some(map) => map.at(reference.clone()),
+                None => Tensor::full([b, n, 1], self.ln_depth_prior, &memory.device()),
+            };
             Part {
                 tgt: q.content,
                 reference_undetached: reference.clone(),
                 reference,
-                ln_depth: Tensor::full([b, n, 1], self.ln_depth_prior, &memory.device()),
+                ln_depth,
             }
         };
         let mut m = start(matching);

@@ -19,6 +19,7 @@ use thiserror::Error;
 use crate::decoder::{Center3d, Decoder, DecoderConfig, DecoderQueries};
 use crate::deform_attn::LevelShapes;
 use crate::denoising::{Denoising, DenoisingConfig, attention_mask};
+use crate::depth::DepthMap;
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::output::{DinoOutput, DnOutput, ImageTargets};
 use crate::position::{PIXEL_TEMPERATURE, sine_embedding_2d};
@@ -128,6 +129,11 @@ pub struct DinoHeadConfig {
     /// mean depth of the default simulated data's positive objects (`dataset stats`: 39 m).
     #[config(default = 40.0)]
     pub depth_prior_m: f32,
+    /// With [`Center3d::Reference`]: start each query's depth at the nearest sensor point
+    /// around its initial reference centre ([`DepthMap`], given to
+    /// [`DinoHead::forward_with_depth`]) where there is one, else at `depth_prior_m`.
+    #[config(default = true)]
+    pub depth_from_points: bool,
 }
 
 impl DinoHeadConfig {
@@ -256,6 +262,8 @@ impl DinoHeadConfig {
             .init(device),
             num_input_levels: self.num_input_levels,
             d_model: d,
+            depth_from_points: self.depth_from_points && self.center3d == Center3d::Reference,
+            ln_depth_prior: self.depth_prior_m.max(crate::box3d::MIN_DEPTH).ln(),
         }
     }
 }
@@ -279,6 +287,8 @@ pub struct DinoHead {
     decoder: Decoder,
     num_input_levels: usize,
     d_model: usize,
+    depth_from_points: bool,
+    ln_depth_prior: f32,
 }
 
 impl DinoHead {
@@ -296,6 +306,34 @@ impl DinoHead {
         targets: Option<&[ImageTargets]>,
         seed: u64,
     ) -> DinoOutput {
+        self.forward_with_depth(levels, intrinsics, None, targets, seed)
+    }
+
+    /// Whether the head reads a [`DepthMap`] (`depth_from_points` with
+    /// [`Center3d::Reference`]); [`Self::forward_with_depth`] ignores one otherwise.
+    pub fn uses_depth_map(&self) -> bool {
+        self.depth_from_points
+    }
+
+    /// `ln z_0` where a [`DepthMap`] has no point (`ln depth_prior_m`).
+    pub fn ln_depth_prior(&self) -> f32 {
+        self.ln_depth_prior
+    }
+
+    /// [`Self::forward`] with the queries' depth started from `depth` (when the head
+    /// [uses it](Self::uses_depth_map)).
+    ///
+    /// # Panics
+    /// As [`Self::forward`].
+    pub fn forward_with_depth(
+        &self,
+        levels: Vec<Tensor<4>>,
+        intrinsics: Tensor<2>,
+        depth: Option<&DepthMap>,
+        targets: Option<&[ImageTargets]>,
+        seed: u64,
+    ) -> DinoOutput {
+        let depth = depth.filter(|_| self.depth_from_points);
         assert_eq!(
             levels.len(),
             self.num_input_levels,
@@ -382,6 +420,7 @@ impl DinoHead {
             memory,
             &shapes,
             intrinsics,
+            depth,
         );
         DinoOutput {
             layers: out.layers,

@@ -5,6 +5,7 @@
 //!   [`denoising`] and [`decoder`] (with [`position`] embeddings and [`mlp`] heads);
 //! - [`deform_attn`]: multi-scale deformable attention, composed from Burn ops (the reference,
 //!   any device) and as a fused Flex op with a hand-written backward;
+//! - [`depth`]: the sensor-point depth map that starts the 3D head's depth;
 //! - [`boxes`]: box conversions, IoU and generalized IoU;
 //! - [`loss`]: sigmoid focal loss, L1 and GIoU box losses;
 //! - [`matcher`]: the Hungarian matcher (focal class cost + L1 + GIoU, optional 3D L1);
@@ -22,6 +23,7 @@ pub mod criterion;
 pub mod decoder;
 pub mod deform_attn;
 pub mod denoising;
+pub mod depth;
 pub mod encoder;
 pub mod head;
 pub mod loss;
@@ -35,6 +37,7 @@ pub mod query_selection;
 pub use criterion::{Criterion, CriterionConfig, Losses};
 pub use decoder::Center3d;
 pub use deform_attn::{LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused};
+pub use depth::DepthMap;
 pub use head::{DinoConfigError, DinoHead, DinoHeadConfig};
 pub use matcher::{HungarianMatcher, MatcherConfig};
 pub use output::{BOX3_ENCODED, DinoOutput, DnMeta, DnOutput, HeadOutput, ImageTargets};
