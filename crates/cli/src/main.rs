@@ -5,6 +5,8 @@
 use clap::{Parser, Subcommand};
 
 mod cmd;
+#[cfg(test)]
+mod layers;
 
 /// Camera + LiDAR + radar object detection that stays accurate when a sensor's data is stale.
 #[derive(Parser)]

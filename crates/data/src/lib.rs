@@ -76,8 +76,6 @@
 //! Every random choice of a sample comes from a stream seeded by `(seed, epoch, index)`
 //! ([`sample_seed`]); a [`Loader`] yields the same batches for any number of workers.
 
-#![warn(missing_docs)]
-
 pub mod batcher;
 pub mod config;
 pub mod dataset;

@@ -27,7 +27,9 @@ pub enum IsaCap {
 /// An instruction set a kernel version is compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
+    /// AVX-512F (16-wide f32).
     Avx512,
+    /// AVX2 with FMA (8-wide f32).
     Avx2,
     /// The compilation target's baseline (4-wide SSE2 on x86-64).
     Baseline,

@@ -11,8 +11,6 @@
 //! Damaged files (truncated, corrupt chunks) stay readable where they are intact; every error
 //! from file content names the file and the byte offset of the record ([`Damage`]).
 
-#![warn(missing_docs)]
-
 pub mod codec;
 mod error;
 mod fastindex;
