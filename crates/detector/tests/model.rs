@@ -149,12 +149,11 @@ fn a_dropped_modality_contributes_exactly_zero() {
 }
 
 #[test]
-fn the_lidar_depth_map_holds_the_nearest_point_around_each_cell() {
+fn the_lidar_depth_map_holds_each_cells_nearest_point() {
     let device = Device::flex();
     let batch = simulated_batch(&device);
     let model = resolved("tiny").init(&device);
     let [b, p, n, d] = batch.lidar_points.dims();
-    let (gh, gw) = batch.grid;
     let points: Vec<f32> = batch
         .lidar_points
         .clone()
@@ -167,7 +166,7 @@ fn the_lidar_depth_map_holds_the_nearest_point_around_each_cell() {
         .into_data()
         .try_to_vec::<f32>()
         .expect("f32");
-    // Host reference: the nearest real point per cell, then over each cell's 3x3 neighbours.
+    // Host reference: the nearest real point per cell.
     let mut cell = vec![f32::INFINITY; b * p];
     for (i, nearest) in cell.iter_mut().enumerate() {
         for k in 0..n {
@@ -178,22 +177,10 @@ fn the_lidar_depth_map_holds_the_nearest_point_around_each_cell() {
         }
     }
     let prior = 40.0f32;
-    let mut want = vec![prior; b * p];
-    for s in 0..b {
-        for r in 0..gh {
-            for c in 0..gw {
-                let mut best = f32::INFINITY;
-                for rr in r.saturating_sub(1)..(r + 2).min(gh) {
-                    for cc in c.saturating_sub(1)..(c + 2).min(gw) {
-                        best = best.min(cell[s * p + rr * gw + cc]);
-                    }
-                }
-                if best.is_finite() {
-                    want[s * p + r * gw + c] = best;
-                }
-            }
-        }
-    }
+    let want: Vec<f32> = cell
+        .iter()
+        .map(|&z| if z.is_finite() { z } else { prior })
+        .collect();
     assert!(
         want.iter().any(|&z| z != prior),
         "the sample has LiDAR points"

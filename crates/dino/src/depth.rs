@@ -4,13 +4,14 @@
 //! Without it every query's depth starts at one prior (`depth_prior_m`, the data's typical
 //! depth) and the decoder must regress the whole distance from image features; the depth
 //! error then dominates the BEV misses (docs/results.md). The map holds, per stride-8 cell,
-//! the nearest point in that cell and its eight neighbours (the object in front wins over
-//! the background seen between its points), and the prior where there is none; a query
-//! reads the cell under its initial reference box's centre, and its layers refine from there.
+//! the nearest point in that cell (the object in front wins over the background seen between
+//! its points), and the prior where there is none; a query reads the cell under its initial
+//! reference box's centre, and its layers refine from there. Only the cell itself: the
+//! nearest point of its eight neighbours is most often the ground in front of the object
+//! (`crates/data/examples/depth_prior.rs` on the benchmark: 14 m too near for cars at the
+//! median, against 2.4 m for the cell alone, about half a car's length).
 
 use burn::prelude::*;
-use burn::tensor::module::max_pool2d;
-use burn::tensor::ops::MaxPoolOptions;
 
 /// `[B, gh·gw]` log depths per cell of a `gh x gw` grid, row-major (`p = row · gw + col`).
 #[derive(Debug, Clone)]
@@ -22,33 +23,16 @@ pub struct DepthMap {
 }
 
 impl DepthMap {
-    /// The map of the nearest point per 3x3 cells, from each cell's nearest depth
-    /// `nearest [B, gh·gw]` (metres, `0` where a cell has no point); cells with none around
-    /// them get `ln_prior`.
+    /// The map of each cell's nearest point, `nearest [B, gh·gw]` (metres, `0` where a cell
+    /// has no point); cells without a point get `ln_prior`.
     pub fn from_nearest(nearest: Tensor<2>, grid: (usize, usize), ln_prior: f32) -> Self {
-        let [b, p] = nearest.dims();
+        let [_, p] = nearest.dims();
         let (gh, gw) = grid;
         assert_eq!(p, gh * gw, "depth map: {p} cells for a {gh} x {gw} grid");
-        // Inverse depth: the nearest point is the largest value, empty cells (and the pool's
-        // zero padding) are 0, so a max pool finds the nearest neighbour.
-        let valid = nearest.clone().greater_elem(0.0);
-        let inverse = nearest
-            .clone()
+        let empty = nearest.clone().lower_equal_elem(0.0);
+        let ln_depth = nearest
             .clamp_min(crate::box3d::MIN_DEPTH)
-            .recip()
-            .mask_fill(valid.bool_not(), 0.0);
-        let pooled = max_pool2d(
-            inverse.reshape([b, 1, gh, gw]),
-            MaxPoolOptions::new([3, 3])
-                .with_stride([1, 1])
-                .with_padding([1, 1]),
-        )
-        .reshape([b, p]);
-        let empty = pooled.clone().lower_equal_elem(0.0);
-        let ln_depth = pooled
-            .clamp_min(f32::MIN_POSITIVE)
             .log()
-            .neg()
             .mask_fill(empty, ln_prior);
         Self { ln_depth, grid }
     }
@@ -87,9 +71,9 @@ mod tests {
     }
 
     #[test]
-    fn nearest_point_around_the_centre_and_the_prior_elsewhere() {
+    fn the_cell_under_the_centre_and_the_prior_elsewhere() {
         let device = Device::flex();
-        // A 3 x 5 grid: points at cell (0, 0) 20 m and (0, 1) 10 m, (2, 4) 30 m.
+        // A 3 x 5 grid: points at cell (0, 0) 20 m, (0, 1) 10 m and (2, 4) 30 m.
         let mut nearest = vec![0.0f32; 15];
         nearest[0] = 20.0;
         nearest[1] = 10.0;
@@ -99,22 +83,20 @@ mod tests {
             (3, 5),
             40f32.ln(),
         );
-        // Centres in cells (0, 0), (1, 2), (1, 3), (2, 2) and outside the image (bottom right).
-        let boxes = [[0.1, 0.1], [0.5, 0.5], [0.7, 0.5], [0.5, 0.9], [1.3, 1.2]]
+        // Centres in cells (0, 0), (0, 1), (1, 3), and outside the image (bottom right).
+        let boxes = [[0.1, 0.1], [0.3, 0.2], [0.7, 0.5], [1.3, 1.2]]
             .iter()
             .flat_map(|[cx, cy]| [*cx, *cy, 0.1, 0.1])
             .collect::<Vec<f32>>();
         let got = values(
             map.at(Tensor::from_data(
-                TensorData::new(boxes, [1, 5, 4]),
+                TensorData::new(boxes, [1, 4, 4]),
                 &device,
             ))
             .exp(),
         );
-        // (0, 0) sees 10 m in its neighbour (0, 1); (1, 2) sees (0, 1); (1, 3) sees (2, 4)
-        // ((0, 2..4) are empty); (2, 2) sees nothing within one cell; the border cell (2, 4)
-        // is 30 m.
-        let want = [10.0, 10.0, 30.0, 40.0, 30.0];
+        // (1, 3) has no point; the outside centre reads the border cell (2, 4).
+        let want = [20.0, 10.0, 40.0, 30.0];
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() < 1e-3 * w, "{got:?} vs {want:?}");
         }
