@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# The detector ablation of docs/results.md ("The ablation rows"): every row trains
+# configs/train/small-benchmark.toml (2500 steps of 4 samples) with one change, chooses the
+# per-class score thresholds on the calibration logs (`stalefusion calibrate`), and evaluates
+# the synchronized and camera-only sets on the validation logs, by range, under the BEV rule
+# and under 2D IoU >= 0.5. Writes one table per rule to <runs>/table-{bev,iou}.md.
+#
+#   stalefusion simulate --config configs/sim/benchmark.toml --out out/sim/benchmark
+#   scripts/ablation.sh [--bin <stalefusion>] [--runs out/ablation] [--rows all,seed2,...]
+#
+# Resumable: a row resumes from its last checkpoint; trained models, calibrations and
+# evaluations already written are kept (delete a row's directory to redo it). About an hour
+# per row on 2 cores; rows are independent, so two can run at once (two --rows invocations).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+config=configs/train/small-benchmark.toml
+runs=out/ablation
+bin=()
+wanted=""
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --bin) bin=("$2"); shift 2 ;;
+        --runs) runs="$2"; shift 2 ;;
+        --rows) wanted="$2"; shift 2 ;;
+        --config) config="$2"; shift 2 ;;
+        -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+        *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
+    esac
+done
+if [[ ${#bin[@]} -eq 0 ]]; then
+    cargo build --quiet --release -p stalefusion-cli
+    bin=(target/release/stalefusion)
+fi
+
+# name | the row's overrides (`--set` values, space separated; none for the reference row)
+rows=(
+    "all|"
+    "center3d-absolute|model.override.head.center3d=\"absolute\""
+    "no-depth-start|model.override.head.depth_from_points=false"
+    "raw-point-features|model.override.pillars.scale_features=false model.override.pillars.real_point_norm=false"
+    "backbone-lr-0.1|train.optim.backbone_lr_factor=0.1"
+    "no-dense-heads|model.override.loss.dense_fused_weight=0 model.override.loss.dense_camera_weight=0"
+    "dn-box-noise-0.4|model.override.head.box_noise_scale=0.4"
+    "seed2|train.seed=2"
+)
+selected() {
+    [[ -z "$wanted" ]] && return 0
+    [[ ",$wanted," == *",$1,"* ]]
+}
+
+metrics=()
+for row in "${rows[@]}"; do
+    name="${row%%|*}"
+    selected "$name" || continue
+    sets=()
+    for s in ${row#*|}; do sets+=(--set "$s"); done
+    dir="$runs/$name"
+    mkdir -p "$dir"
+    echo "row $name: ${row#*|}" > "$dir/ROW"
+    if [[ ! -f "$dir/model/model.json" ]]; then
+        resume=()
+        [[ -d "$dir/checkpoints" ]] && resume=(--resume)
+        "${bin[@]}" train --config "$config" --out "$dir" "${sets[@]}" "${resume[@]}"
+    fi
+    [[ -f "$dir/model/calibration.json" ]] ||
+        "${bin[@]}" calibrate --config "$config" --checkpoint "$dir" "${sets[@]}"
+    [[ -f "$dir/eval-bev/metrics.json" ]] ||
+        "${bin[@]}" eval --config "$config" --checkpoint "$dir" --out "$dir/eval-bev" \
+            --sets synchronized,camera-only --by-range --model-name "$name" "${sets[@]}"
+    [[ -f "$dir/eval-iou/metrics.json" ]] ||
+        "${bin[@]}" eval --config "$config" --checkpoint "$dir" --out "$dir/eval-iou" \
+            --sets synchronized,camera-only --iou --model-name "$name" "${sets[@]}"
+    metrics+=("$name")
+done
+
+for rule in bev iou; do
+    files=()
+    for name in "${metrics[@]}"; do files+=("$runs/$name/eval-$rule/metrics.json"); done
+    [[ ${#files[@]} -gt 0 ]] &&
+        "${bin[@]}" table --intervals --metrics "${files[@]}" --out "$runs/table-$rule.md" >/dev/null
+done
+echo "tables: $runs/table-bev.md, $runs/table-iou.md" >&2
