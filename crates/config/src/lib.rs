@@ -2,7 +2,11 @@
 //! this crate turns a file into one and, when that fails, says which file, which key and why
 //! (unknown key, wrong type, invalid value), with the line and column.
 //!
+//! [`seed`] holds the seed mixing every stage derives its random streams with.
+//!
 //! Depends on nothing else of stalefusion; every crate that reads a config may use it.
+
+pub mod seed;
 
 use serde::de::DeserializeOwned;
 use std::path::{Path, PathBuf};

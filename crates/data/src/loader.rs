@@ -4,6 +4,7 @@
 //! draws its random choices from its own stream seeded by `(seed, epoch, sample index)`
 //! ([`sample_seed`]), so the batches are the same for any number of workers.
 
+use stalefusion_config::seed::splitmix64;
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
@@ -69,16 +70,9 @@ pub struct Batch {
     pub failed: Vec<(usize, String)>,
 }
 
-fn splitmix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// The seed of the random stream of sample `index` in `epoch` of a dataset seeded `seed`.
 pub fn sample_seed(seed: u64, epoch: u64, index: usize) -> u64 {
-    splitmix(splitmix(splitmix(seed) ^ epoch) ^ index as u64)
+    splitmix64(splitmix64(splitmix64(seed) ^ epoch) ^ index as u64)
 }
 
 fn shuffle_in_place<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
@@ -89,7 +83,7 @@ fn shuffle_in_place<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
 }
 
 fn order_rng(seed: u64, epoch: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(splitmix(seed ^ 0x5EED_0F0D) ^ splitmix(epoch))
+    ChaCha8Rng::seed_from_u64(splitmix64(seed ^ 0x5EED_0F0D) ^ splitmix64(epoch))
 }
 
 /// The sample order of `epoch`: `0..len`, shuffled by a stream seeded from `(seed, epoch)`.

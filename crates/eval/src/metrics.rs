@@ -15,6 +15,7 @@
 //!   drive are correlated, so the interval is a lower bound of the real uncertainty.
 
 use serde::{Deserialize, Serialize};
+use stalefusion_config::seed::SplitMix64;
 use stalefusion_geom::{Class, Detection};
 
 use crate::criterion::MatchCriterion;
@@ -256,7 +257,7 @@ impl Evaluator {
                 }
             }
         }
-        let mut rng = SplitMix64(BOOTSTRAP_SEED ^ k as u64);
+        let mut rng = SplitMix64::new(BOOTSTRAP_SEED ^ k as u64);
         let mut f1s: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
             .map(|_| {
                 let (mut tp, mut fp, mut gt) = (0usize, 0usize, 0usize);
@@ -341,25 +342,6 @@ pub fn average_precision(curve: &[PrPoint]) -> f64 {
         ap += (curve[k].recall - prev) * envelope;
     }
     ap
-}
-
-/// A small, fixed generator for the bootstrap (SplitMix64): the interval must not change
-/// with a dependency's generator.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (`n > 0`), by the multiply-shift reduction.
-    fn below(&mut self, n: usize) -> usize {
-        ((u128::from(self.next()) * n as u128) >> 64) as usize
-    }
 }
 
 /// `num / den`, 0 when `den = 0`.

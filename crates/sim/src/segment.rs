@@ -17,6 +17,7 @@ use crate::sensors;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use stalefusion_config::seed::splitmix64;
 use stalefusion_geom::{Nanos, Pose, to_nanos};
 use stalefusion_logs::types::{
     CameraFrame, CameraInfo, Label, LabelSet, LidarSweep, RadarScan, Transform, names,
@@ -78,14 +79,7 @@ pub struct SegmentReport {
 
 /// The seed of segment `index` of a dataset with master seed `seed`.
 pub fn segment_seed(seed: u64, index: usize) -> u64 {
-    splitmix(seed ^ splitmix(index as u64 + 0x5EED))
-}
-
-fn splitmix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    splitmix64(seed ^ splitmix64(index as u64 + 0x5EED))
 }
 
 /// Random streams, one per purpose, so adding draws to one never shifts another.
@@ -98,8 +92,9 @@ enum Stream {
 }
 
 fn rng_for(seed: u64, stream: Stream, sensor: usize, event: usize) -> ChaCha8Rng {
-    let s =
-        splitmix(seed ^ splitmix(((stream as u64) << 56) ^ ((sensor as u64) << 40) ^ event as u64));
+    let s = splitmix64(
+        seed ^ splitmix64(((stream as u64) << 56) ^ ((sensor as u64) << 40) ^ event as u64),
+    );
     ChaCha8Rng::seed_from_u64(s)
 }
 

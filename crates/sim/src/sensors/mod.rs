@@ -393,14 +393,9 @@ pub(crate) fn iceil(x: f64) -> i64 {
     -ifloor(-x)
 }
 
-/// A 64-bit mix of integers (SplitMix64 finaliser): deterministic per-pixel / per-cell noise
-/// without touching the RNG stream.
-pub(crate) fn hash64(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
-}
+/// A 64-bit mix of integers: deterministic per-pixel / per-cell noise without touching the
+/// RNG stream.
+pub(crate) use stalefusion_config::seed::splitmix64 as hash64;
 
 /// Hash of a 2D integer cell and a salt, as a float in [0, 1).
 pub(crate) fn cell_noise(i: i64, j: i64, salt: u64) -> f32 {

@@ -41,6 +41,7 @@ use nalgebra::{Point3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use roads::Grid;
+use stalefusion_config::seed::splitmix64;
 use stalefusion_geom::{Box3, Class, Nanos, Pose, planar_pose};
 use std::sync::Arc;
 use traffic::{Control, DT, Role, SimContext};
@@ -132,8 +133,8 @@ mod stream {
 }
 
 fn rng_for(seed: u64, stream: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(noise::mix(
-        seed ^ noise::mix(stream.wrapping_mul(0xA24B_AED4_963E_E407)),
+    ChaCha8Rng::seed_from_u64(splitmix64(
+        seed ^ splitmix64(stream.wrapping_mul(0xA24B_AED4_963E_E407)),
     ))
 }
 
@@ -162,7 +163,7 @@ pub fn generate(
     let mut control = Control {
         signal_fraction: config.signal_fraction,
         cycle: config.signal_cycle_s,
-        salt: noise::mix(seed ^ stream::SIGNALS),
+        salt: splitmix64(seed ^ stream::SIGNALS),
         overrides: Vec::new(),
     };
     let ego = spawn::ego(
@@ -311,7 +312,7 @@ pub fn generate(
             });
         }
     }
-    let ground = CityGround::new(grid, noise::mix(seed ^ stream::GROUND));
+    let ground = CityGround::new(grid, splitmix64(seed ^ stream::GROUND));
     Ok(World {
         ground: Box::new(ground),
         objects,

@@ -1,23 +1,18 @@
 //! Deterministic hash noise for ground textures: no RNG state, so any point can be shaded in
 //! any order (per pixel, in parallel) and always gets the same colour.
 
-/// SplitMix64 finaliser.
-#[inline]
-pub(crate) fn mix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
-}
+use stalefusion_config::seed::splitmix64;
 
 /// A hash of an integer cell and a salt as a float in `[0, 1)`.
 #[inline]
 pub(crate) fn hash_unit(i: i64, j: i64, salt: u64) -> f64 {
     // One finaliser round over a linear combination: plenty for texture noise, and cheap
     // enough to call several times per pixel.
-    let h = mix((i as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7)
-        ^ (j as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
-        ^ salt);
+    let h = splitmix64(
+        (i as u64).wrapping_mul(0x8CB9_2BA7_2F3D_8DD7)
+            ^ (j as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
+            ^ salt,
+    );
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
@@ -51,7 +46,7 @@ impl Texture {
     pub(crate) fn new(salt: u64) -> Self {
         let mut table = Box::new([0u8; TEX * TEX]);
         for (k, v) in table.iter_mut().enumerate() {
-            *v = (mix(salt ^ (k as u64).wrapping_mul(0x9E37_79B9)) >> 56) as u8;
+            *v = (splitmix64(salt ^ (k as u64).wrapping_mul(0x9E37_79B9)) >> 56) as u8;
         }
         Self { table }
     }
