@@ -223,7 +223,8 @@ impl HungarianMatcher {
     }
 }
 
-fn sigmoid(x: f32) -> f32 {
+/// The logistic function of one logit (host side).
+pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 

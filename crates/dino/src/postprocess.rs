@@ -144,9 +144,7 @@ mod tests {
         Tensor::from_data(TensorData::new(v, shape), &Device::flex())
     }
 
-    fn sigmoid(x: f32) -> f32 {
-        1.0 / (1.0 + (-x).exp())
-    }
+    use crate::matcher::sigmoid;
 
     /// Two images, three queries, two classes.
     fn output(with_3d: bool) -> (HeadOutput, Vec<[f32; BOX3_ENCODED]>) {

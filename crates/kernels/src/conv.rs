@@ -973,12 +973,7 @@ mod tests {
         cases
     }
 
-    /// [`stalefusion_testkit::assert_close`], and `a` not all zero.
-    fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
-        let nonzero = a.iter::<f32>().any(|x| x != 0.0);
-        stalefusion_testkit::assert_close(what, a, b, tol);
-        assert!(nonzero, "{what}: all zero");
-    }
+    use stalefusion_testkit::assert_close_nonzero as assert_close;
 
     /// Output, and gradients of the input (if it requires one), weight and bias, fused
     /// against composed, for a weighted-sum loss and a plain sum (whose output gradient is a

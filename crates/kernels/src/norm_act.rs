@@ -1054,12 +1054,7 @@ mod tests {
         norm
     }
 
-    /// [`stalefusion_testkit::assert_close`], and `a` not all zero.
-    fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
-        let nonzero = a.iter::<f32>().any(|x| x != 0.0);
-        stalefusion_testkit::assert_close(what, a, b, tol);
-        assert!(nonzero, "{what}: all zero");
-    }
+    use stalefusion_testkit::assert_close_nonzero as assert_close;
 
     const ACTS: [Activation; 3] = [Activation::Silu, Activation::Relu, Activation::Identity];
 

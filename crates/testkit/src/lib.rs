@@ -40,6 +40,14 @@ pub fn assert_close(what: &str, a: TensorData, b: TensorData, tol: f32) {
     );
 }
 
+/// [`assert_close`], and `a` not all zero (a kernel that writes nothing must not pass against
+/// a reference that is zero too).
+pub fn assert_close_nonzero(what: &str, a: TensorData, b: TensorData, tol: f32) {
+    let nonzero = a.iter::<f32>().any(|x| x != 0.0);
+    assert_close(what, a, b, tol);
+    assert!(nonzero, "{what}: all zero");
+}
+
 /// The number of trainable float parameters visited, and the module paths of those whose
 /// gradient is missing or all zero.
 pub fn params_without_gradient<M: Module>(module: &M, grads: &Gradients) -> (usize, Vec<String>) {
