@@ -302,42 +302,8 @@ fn show_and_profile_write_pictures() {
     let log = segment(&s.out_a);
     let dir = tempfile::tempdir().expect("temp dir");
     let cameras = LogReader::open(&log).expect("log").cameras();
-    let png = dir.path().join("show.png");
-    let stdout = ok(&[
-        "show",
-        "--log",
-        path(&log),
-        "--time",
-        "1.8",
-        "--camera",
-        &cameras[0],
-        "--out",
-        path(&png),
-    ]);
-    assert!(stdout.contains("points"), "{stdout}");
-    let img = image::open(&png).expect("show PNG");
-    assert_eq!((img.width(), img.height()), (384, 192));
-    let stale = dir.path().join("stale.png");
-    let stdout = ok(&[
-        "show",
-        "--log",
-        path(&log),
-        "--time",
-        "1.8",
-        "--camera",
-        &cameras[0],
-        "--camera-staleness",
-        "0.1",
-        "--out",
-        path(&stale),
-    ]);
-    assert!(stdout.contains("staleness 100 ms"), "{stdout}");
-    let prof = dir.path().join("profile.png");
-    ok(&["profile", "--log", path(&log), "--out", path(&prof)]);
-    assert!(image::open(&prof).expect("profile PNG").width() > 0);
-    // An assembled sample with a stale camera: both conventions side by side, under their
-    // captions, or one of them.
-    let show_stale = |out: &std::path::Path, more: &[&str]| {
+    // `show` of the log's first camera at 1.8 s into `out`, with more arguments.
+    let show = |out: &std::path::Path, more: &[&str]| {
         let mut args = vec![
             "show",
             "--log",
@@ -346,13 +312,29 @@ fn show_and_profile_write_pictures() {
             "1.8",
             "--camera",
             &cameras[0],
-            "--mode",
-            "camera-stale-100ms",
             "--out",
             path(out),
         ];
         args.extend_from_slice(more);
         ok(&args)
+    };
+    let png = dir.path().join("show.png");
+    let stdout = show(&png, &[]);
+    assert!(stdout.contains("points"), "{stdout}");
+    let img = image::open(&png).expect("show PNG");
+    assert_eq!((img.width(), img.height()), (384, 192));
+    let stale = dir.path().join("stale.png");
+    let stdout = show(&stale, &["--camera-staleness", "0.1"]);
+    assert!(stdout.contains("staleness 100 ms"), "{stdout}");
+    let prof = dir.path().join("profile.png");
+    ok(&["profile", "--log", path(&log), "--out", path(&prof)]);
+    assert!(image::open(&prof).expect("profile PNG").width() > 0);
+    // An assembled sample with a stale camera: both conventions side by side, under their
+    // captions, or one of them.
+    let show_stale = |out: &std::path::Path, more: &[&str]| {
+        let mut args = vec!["--mode", "camera-stale-100ms"];
+        args.extend_from_slice(more);
+        show(out, &args)
     };
     let sample_png = dir.path().join("sample.png");
     let stdout = show_stale(&sample_png, &[]);

@@ -25,8 +25,7 @@ impl SplitMix64 {
     }
 
     /// The next 64 random bits.
-    #[allow(clippy::should_implement_trait)]
-    pub fn next(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         let out = splitmix64(self.0);
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         out
@@ -34,7 +33,7 @@ impl SplitMix64 {
 
     /// Uniform in `0..n` (`n > 0`), by the multiply-shift reduction.
     pub fn below(&mut self, n: usize) -> usize {
-        ((u128::from(self.next()) * n as u128) >> 64) as usize
+        ((u128::from(self.next_u64()) * n as u128) >> 64) as usize
     }
 }
 
@@ -47,11 +46,11 @@ mod tests {
         // The first outputs of the reference C generator (`splitmix64.c`) seeded with 0 and
         // with 1234567.
         let mut g = SplitMix64::new(0);
-        assert_eq!(g.next(), 0xE220_A839_7B1D_CDAF);
-        assert_eq!(g.next(), 0x6E78_9E6A_A1B9_65F4);
+        assert_eq!(g.next_u64(), 0xE220_A839_7B1D_CDAF);
+        assert_eq!(g.next_u64(), 0x6E78_9E6A_A1B9_65F4);
         let mut g = SplitMix64::new(1_234_567);
-        assert_eq!(g.next(), 6_457_827_717_110_365_317);
-        assert_eq!(g.next(), 3_203_168_211_198_807_973);
+        assert_eq!(g.next_u64(), 6_457_827_717_110_365_317);
+        assert_eq!(g.next_u64(), 3_203_168_211_198_807_973);
         assert_eq!(splitmix64(0), 0xE220_A839_7B1D_CDAF);
     }
 

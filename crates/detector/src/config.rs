@@ -154,7 +154,7 @@ pub struct HeadSection {
     #[serde(default = "default_depth_prior_m")]
     pub depth_prior_m: f64,
     /// With `center3d = "reference"`: start each query's depth at the nearest LiDAR point
-    /// around its initial reference centre (none when the LiDAR is dropped), else at
+    /// of the cell under its initial reference centre (none when the LiDAR is dropped), else at
     /// `depth_prior_m`.
     #[serde(default = "default_depth_from_points")]
     pub depth_from_points: bool,

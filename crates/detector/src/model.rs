@@ -79,6 +79,17 @@ pub struct ForwardOptions<'a> {
     pub seed: u64,
 }
 
+impl ForwardOptions<'_> {
+    /// Whether modality `m` is dropped in each of `batch` samples: for all of them by
+    /// [`Self::drop`], or for one by its [`Self::dropout`] choice.
+    pub fn dropped(&self, m: Modality, batch: usize) -> Vec<bool> {
+        let all = self.drop.contains(&m);
+        (0..batch)
+            .map(|i| all || self.dropout.and_then(|c| c.get(i).copied().flatten()) == Some(m))
+            .collect()
+    }
+}
+
 /// The stalefusion detector; see the [module docs](self).
 #[derive(Module, Debug)]
 pub struct Detector {
@@ -165,33 +176,27 @@ impl Detector {
             .clone()
             .narrow(3, LIDAR_DEPTH_FEATURE, 1)
             .reshape([b, p, n]);
-        let padded = batch.lidar_mask.clone().lower_equal_elem(0.5);
-        // Padding and non-positive depths never win the minimum; a pillar without a real
-        // point is left at the fill value and marked empty (0) below.
-        let none = f32::MAX;
-        let z = z
+        // Padding and non-positive depths never win the minimum.
+        let unusable = batch
+            .lidar_mask
             .clone()
-            .mask_fill(padded.bool_or(z.lower_equal_elem(0.0)), none);
-        let nearest = z.min_dim(2).reshape([b, p]);
-        let nearest = nearest
+            .lower_equal_elem(0.5)
+            .bool_or(z.clone().lower_equal_elem(0.0));
+        let nearest = z.mask_fill(unusable, f32::MAX).min_dim(2).reshape([b, p]);
+        // Empty (0): a pillar without a real point, and every pillar of a dropped LiDAR.
+        let dropped = TensorData::new(opts.dropped(Modality::Lidar, b), [b]);
+        let dropped = Tensor::<1, Bool>::from_data(dropped, &device)
+            .reshape([b, 1])
+            .expand([b, p]);
+        let empty = nearest
             .clone()
-            .mask_fill(nearest.greater_equal_elem(none), 0.0);
-        let lidar_dropped = opts.drop.contains(&Modality::Lidar);
-        let keep: Vec<f32> = (0..b)
-            .map(|i| {
-                let sample_dropped = opts
-                    .dropout
-                    .and_then(|c| c.get(i).copied().flatten())
-                    .is_some_and(|m| m == Modality::Lidar);
-                if lidar_dropped || sample_dropped {
-                    0.0
-                } else {
-                    1.0
-                }
-            })
-            .collect();
-        let keep = Tensor::<2>::from_data(TensorData::new(keep, [b, 1]), &device);
-        DepthMap::from_nearest(nearest * keep, batch.grid, self.head.ln_depth_prior())
+            .greater_equal_elem(f32::MAX)
+            .bool_or(dropped);
+        DepthMap::from_nearest(
+            nearest.mask_fill(empty, 0.0),
+            batch.grid,
+            self.head.ln_depth_prior(),
+        )
     }
 
     /// The full forward pass.

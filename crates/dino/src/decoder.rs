@@ -285,6 +285,11 @@ impl Decoder {
         DecoderOutput { layers, dn_layers }
     }
 
+    /// `ln z_0` of a query without a depth map (`ln depth_prior_m`).
+    pub(crate) fn ln_depth_prior(&self) -> f32 {
+        self.ln_depth_prior
+    }
+
     /// `MLP(sine(b))`, the positional query of reference boxes `[B, N, 4]`.
     fn query_pos(&self, reference: Tensor<3>) -> Tensor<3> {
         self.ref_point_head

@@ -130,7 +130,7 @@ pub struct DinoHeadConfig {
     #[config(default = 40.0)]
     pub depth_prior_m: f32,
     /// With [`Center3d::Reference`]: start each query's depth at the nearest sensor point
-    /// around its initial reference centre ([`DepthMap`], given to
+    /// of the cell under its initial reference centre ([`DepthMap`], given to
     /// [`DinoHead::forward_with_depth`]) where there is one, else at `depth_prior_m`.
     #[config(default = true)]
     pub depth_from_points: bool,
@@ -263,7 +263,6 @@ impl DinoHeadConfig {
             num_input_levels: self.num_input_levels,
             d_model: d,
             depth_from_points: self.depth_from_points && self.center3d == Center3d::Reference,
-            ln_depth_prior: self.depth_prior_m.max(crate::box3d::MIN_DEPTH).ln(),
         }
     }
 }
@@ -288,7 +287,6 @@ pub struct DinoHead {
     num_input_levels: usize,
     d_model: usize,
     depth_from_points: bool,
-    ln_depth_prior: f32,
 }
 
 impl DinoHead {
@@ -317,7 +315,7 @@ impl DinoHead {
 
     /// `ln z_0` where a [`DepthMap`] has no point (`ln depth_prior_m`).
     pub fn ln_depth_prior(&self) -> f32 {
-        self.ln_depth_prior
+        self.decoder.ln_depth_prior()
     }
 
     /// [`Self::forward`] with the queries' depth started from `depth` (when the head
