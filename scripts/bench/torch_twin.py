@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# Keep in step with crates/run/src/bench_layers.rs.
+# Keep in step with crates/bench/src/layers.rs.
 LAYER_CHANNELS = 64
 LAYER_HW = (96, 192)
 BN_EPSILON = 1e-3

@@ -25,6 +25,7 @@ const LAYERS: &[(&str, u8)] = &[
     ("stalefusion-viz", 3),
     ("stalefusion-detector", 4),
     ("stalefusion-run", 5),
+    ("stalefusion-bench", 5),
     ("stalefusion-cli", 6),
 ];
 

@@ -23,18 +23,14 @@ pub fn area([x1, y1, x2, y2]: [f32; 4]) -> f32 {
     (x2 - x1) * (y2 - y1)
 }
 
-/// IoU and union area of two `(x1, y1, x2, y2)` boxes.
+/// IoU and union area of two `(x1, y1, x2, y2)` boxes (the host IoU of whole boxes is
+/// `stalefusion_geom::Box2::iou`; this one serves [`giou`] in the matcher's `f32` costs).
 fn iou_union(a: [f32; 4], b: [f32; 4]) -> (f32, f32) {
     let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
     let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
     let inter = w * h;
     let union = area(a) + area(b) - inter;
     (inter / union, union)
-}
-
-/// Intersection over union of two `(x1, y1, x2, y2)` boxes.
-pub fn iou(a: [f32; 4], b: [f32; 4]) -> f32 {
-    iou_union(a, b).0
 }
 
 /// Generalized IoU of two `(x1, y1, x2, y2)` boxes, in `-1..=1`.
@@ -130,7 +126,7 @@ mod tests {
     fn hand_derived_giou() {
         let a = [0.0, 0.0, 1.0, 1.0];
         close(giou(a, a), 1.0);
-        close(iou(a, [0.5, 0.0, 1.5, 1.0]), 1.0 / 3.0);
+        close(iou_union(a, [0.5, 0.0, 1.5, 1.0]).0, 1.0 / 3.0);
         close(giou(a, [0.5, 0.0, 1.5, 1.0]), 1.0 / 3.0);
         close(giou(a, [0.5, 0.5, 1.5, 1.5]), 1.0 / 7.0 - 2.0 / 9.0);
         // Disjoint, touching corners: IoU 0, union 2, enclosing 4: GIoU = −1/2.

@@ -2,6 +2,7 @@
 //! gradients of value, sampling locations and attention weights, within 1e-4.
 
 use burn::tensor::{Device, Tensor, TensorData};
+use stalefusion_testkit::assert_close_nonzero;
 use stalefusion_dino::deform_attn::{
     LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused,
 };
@@ -90,17 +91,9 @@ fn assert_close(what: &str, a: &Tensor<3>, b: &Tensor<3>) {
     assert_data_close(what, a.to_data(), b.to_data());
 }
 
+/// Fused against composed: `max |a − b| ≤ 1e-4 · max(1, max |b|)`, and not all zero.
 fn assert_data_close(what: &str, a: TensorData, b: TensorData) {
-    assert_eq!(a.shape(), b.shape(), "{what}: shapes");
-    let a = a.try_to_vec::<f32>().unwrap();
-    let b = b.try_to_vec::<f32>().unwrap();
-    let worst = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0f32, f32::max);
-    assert!(worst <= 1e-4, "{what}: max |fused − composed| = {worst}");
-    assert!(a.iter().any(|x| *x != 0.0), "{what}: all zero");
+    assert_close_nonzero(what, a, b, 1e-4);
 }
 
 type Op = fn(Tensor<4>, &LevelShapes, Tensor<6>, Tensor<5>) -> Tensor<3>;

@@ -3,6 +3,7 @@
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::prelude::*;
+use stalefusion_kernels::resample::upsample_nearest_2x;
 
 use crate::error::{FusionConfigError, check_channels};
 
@@ -85,10 +86,3 @@ impl FusionFpn {
     }
 }
 
-/// Nearest-neighbour 2x upsampling, `[B, C, H, W] → [B, C, 2H, 2W]`.
-fn upsample_nearest_2x(x: Tensor<4>) -> Tensor<4> {
-    let [b, c, h, w] = x.dims();
-    x.reshape([b, c, h, 1, w, 1])
-        .expand([b, c, h, 2, w, 2])
-        .reshape([b, c, 2 * h, 2 * w])
-}

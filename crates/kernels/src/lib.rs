@@ -6,4 +6,5 @@ pub mod conv;
 pub mod flex;
 pub mod isa;
 pub mod norm_act;
+pub mod resample;
 mod switch;

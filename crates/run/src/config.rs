@@ -286,7 +286,7 @@ fn base_chain(path: &Path) -> Result<Vec<(PathBuf, toml::Table)>, RunError> {
             )));
         }
         let mut table: toml::Table =
-            stalefusion_config::load(&file).map_err(|e| RunError::Config(e.to_string()))?;
+            stalefusion_config::load(&file)?;
         match table.remove("base") {
             None => {}
             Some(toml::Value::String(b)) => {
@@ -348,7 +348,7 @@ impl RunConfig {
         let chain = base_chain(path)?;
         let mut cfg: RunConfig = if chain.len() == 1 {
             // No base: parse the file itself, so errors carry its lines and columns.
-            stalefusion_config::load(path).map_err(|e| RunError::Config(e.to_string()))?
+            stalefusion_config::load(path)?
         } else {
             let mut table = toml::Table::new();
             for (_, t) in &chain {
@@ -378,7 +378,7 @@ impl RunConfig {
                         owner.display()
                     ))
                 }
-                other => RunError::Config(other.to_string()),
+                other => RunError::ConfigFile(other),
             })?
         };
         // A name is the file's own: a base's name is not inherited.
@@ -415,8 +415,7 @@ impl RunConfig {
         let origin = PathBuf::from(format!("{} (with --set)", path.display()));
         let text = toml::to_string(&table)
             .map_err(|e| RunError::Config(format!("{}: {e}", origin.display())))?;
-        let cfg: RunConfig = stalefusion_config::from_str(&text, &origin)
-            .map_err(|e| RunError::Config(e.to_string()))?;
+        let cfg: RunConfig = stalefusion_config::from_str(&text, &origin)?;
         cfg.validate()
             .map_err(|m| RunError::Config(format!("{}: {m}", origin.display())))?;
         Ok(cfg)
@@ -464,8 +463,7 @@ impl RunConfig {
 
     /// The model description: the preset with `[model.override]` applied.
     pub fn model_config(&self) -> Result<ModelConfig, RunError> {
-        let base = ModelConfig::preset_or_file(&self.model.preset)
-            .map_err(|e| RunError::Config(e.to_string()))?;
+        let base = ModelConfig::preset_or_file(&self.model.preset)?;
         if self.model.overrides.is_empty() {
             return Ok(base);
         }
@@ -474,8 +472,10 @@ impl RunConfig {
         merge(&mut table, &self.model.overrides);
         let text = toml::to_string(&table)
             .map_err(|e| RunError::Config(format!("model override: {e}")))?;
-        stalefusion_config::from_str(&text, Path::new("[model.override]"))
-            .map_err(|e| RunError::Config(e.to_string()))
+        Ok(stalefusion_config::from_str(
+            &text,
+            Path::new("[model.override]"),
+        )?)
     }
 
     /// The training devices: `devices`, or `device` alone (plain devices; wrap with

@@ -123,7 +123,10 @@ pub fn evaluate(
             ..opts.sample.clone()
         },
     )
-    .map_err(|e| RunError::Data(format!("validation logs: {e}")))?;
+    .map_err(|source| RunError::Dataset {
+        what: "validation logs".into(),
+        source,
+    })?;
     let all = reference.keys();
     let keys: Vec<SampleKey> = spread(all.len(), opts.max_samples)
         .into_iter()
@@ -137,7 +140,10 @@ pub fn evaluate(
             ..opts.sample.clone()
         };
         let ds = Dataset::open(val_logs, sample_cfg)
-            .map_err(|e| RunError::Data(format!("set {}: {e}", set.name)))?;
+            .map_err(|source| RunError::Dataset {
+                what: format!("set {}", set.name),
+                source,
+            })?;
         datasets.push(ds);
     }
     // The thresholds are the evaluation's: the model keeps its whole top-K.
@@ -182,7 +188,7 @@ pub fn evaluate(
             let detections = match &set.policy {
                 None => {
                     let batch =
-                        to_tensors(&samples, device).map_err(|e| RunError::Data(e.to_string()))?;
+                        to_tensors(&samples, device)?;
                     model.detect(&batch, &set.drop, &unthresholded)?
                 }
                 Some(policy) => {
@@ -271,7 +277,7 @@ fn detect_by_policy(
     let mut out = vec![Vec::new(); samples.len()];
     for (d, members) in groups {
         let subset: Vec<Sample> = members.iter().map(|&i| samples[i].clone()).collect();
-        let batch = to_tensors(&subset, device).map_err(|e| RunError::Data(e.to_string()))?;
+        let batch = to_tensors(&subset, device)?;
         for (i, dets) in members.into_iter().zip(model.detect(&batch, &d, cfg)?) {
             out[i] = dets;
         }

@@ -4,8 +4,6 @@
 //! training task for the `train` crate's trainer; [`evaluate`] measures a model on named
 //! validation sets (the paper's table).
 
-pub mod bench;
-pub mod bench_layers;
 pub mod config;
 pub mod curve;
 mod error;

@@ -28,7 +28,10 @@ pub fn expand(path: &Path) -> Result<Vec<PathBuf>, RunError> {
         return Ok(vec![path.to_path_buf()]);
     }
     let entries =
-        std::fs::read_dir(path).map_err(|e| RunError::Data(format!("{}: {e}", path.display())))?;
+        std::fs::read_dir(path).map_err(|source| RunError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
     let mut out: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
@@ -49,13 +52,11 @@ pub fn expand(path: &Path) -> Result<Vec<PathBuf>, RunError> {
 pub fn resolve(data: &DataSection, progress: &(dyn Fn(f64, f64) + Sync)) -> Result<Logs, RunError> {
     let mut all = Vec::new();
     for source in &data.sim {
-        let mut cfg =
-            SimConfig::load(&source.config).map_err(|e| RunError::Config(e.to_string()))?;
+        let mut cfg = SimConfig::load(&source.config)?;
         if let Some(n) = source.segments {
             cfg.segments = n;
         }
-        simulate_dataset(&cfg, &source.dir, false, 0, progress)
-            .map_err(|e| RunError::Data(e.to_string()))?;
+        simulate_dataset(&cfg, &source.dir, false, 0, progress)?;
         all.extend(segment_paths(&cfg, &source.dir));
     }
     for path in &data.logs {

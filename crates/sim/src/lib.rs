@@ -35,7 +35,8 @@
 //!   the source of the staleness patterns of the paper's Figure 2;
 //! - [`segment`]: the timeline of one segment (DESIGN.md, paper §2.1) and the log it writes, in
 //!   arrival order;
-//! - [`dataset`]: a directory of segments plus the resolved config; refuses to mix configs.
+//! - [`dataset`]: a directory of segments plus the resolved config; refuses to mix configs;
+//! - `num` (crate-private): angle wrapping and integer floors shared by all of the above.
 //!
 //! Determinism: every random draw comes from a generator seeded by (segment seed, stream,
 //! sensor, event), so a config and seed give the same log bytes whatever the thread count.
@@ -43,6 +44,7 @@
 pub mod config;
 pub mod dataset;
 pub mod latency;
+mod num;
 pub mod scene;
 pub mod segment;
 pub mod sensors;

@@ -7,6 +7,8 @@ use nalgebra::{Point3, Vector3};
 use stalefusion_geom::{Box3, Class, Nanos, Pose, planar_pose};
 use std::sync::Arc;
 
+use crate::num::wrap_pi;
+
 /// Surface material: drives LiDAR intensity, radar cross section and camera shading.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Material {
@@ -140,11 +142,6 @@ pub struct Trajectory {
     pub states: Vec<State>,
 }
 
-fn wrap_angle(a: f64) -> f64 {
-    let two_pi = std::f64::consts::TAU;
-    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
-}
-
 impl Trajectory {
     /// The interpolated state at `t` (clamped to the sampled span).
     pub fn state_at(&self, t: Nanos) -> State {
@@ -163,7 +160,7 @@ impl Trajectory {
         State {
             x: s0.x + (s1.x - s0.x) * a,
             y: s0.y + (s1.y - s0.y) * a,
-            yaw: s0.yaw + wrap_angle(s1.yaw - s0.yaw) * a,
+            yaw: s0.yaw + wrap_pi(s1.yaw - s0.yaw) * a,
             speed: s0.speed + (s1.speed - s0.speed) * a,
         }
     }
@@ -195,7 +192,7 @@ impl Trajectory {
         if dt <= 0.0 {
             return 0.0;
         }
-        wrap_angle(self.state_at(tb).yaw - self.state_at(ta).yaw) / dt
+        wrap_pi(self.state_at(tb).yaw - self.state_at(ta).yaw) / dt
     }
 }
 

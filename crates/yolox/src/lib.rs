@@ -17,7 +17,8 @@ mod pafpn;
 mod params;
 mod yolox;
 
-pub use blocks::{BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig, upsample_nearest_2x};
+pub use blocks::{BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig};
+pub use stalefusion_kernels::resample::upsample_nearest_2x;
 pub use bottleneck::{
     Bottleneck, BottleneckConfig, CspLayer, CspLayerConfig, SppBottleneck, SppBottleneckConfig,
 };

@@ -3,11 +3,12 @@
 use burn::prelude::*;
 
 use crate::blocks::{
-    BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig, upsample_nearest_2x,
+    BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig,
 };
 use crate::bottleneck::{CspLayer, CspLayerConfig};
 use crate::config::YoloxConfig;
 use crate::darknet::DarknetFeatures;
+use stalefusion_kernels::resample::upsample_nearest_2x;
 
 /// The backbone's multi-scale image features.
 #[derive(Debug, Clone)]

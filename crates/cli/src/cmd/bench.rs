@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use stalefusion_data::SampleConfig;
-use stalefusion_run::bench::{ModelFigures, bench_samples, loader_samples_per_s, measure};
+use stalefusion_bench::model::{ModelFigures, bench_samples, loader_samples_per_s, measure};
 use stalefusion_run::model::device;
 
 /// Benchmarks. Figures depend on the machine; quote medians and compare within one run.
@@ -82,7 +82,7 @@ fn model(args: ModelArgs) -> Result<()> {
     println!(
         "{} on {}\n",
         args.device,
-        stalefusion_run::bench::machine_words()
+        stalefusion_bench::model::machine_words()
     );
     println!(
         "| preset | image | dt | params (M) | GFLOPs/frame | inference, batch 1 (ms) | GFLOP/s | \

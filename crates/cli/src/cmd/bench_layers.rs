@@ -2,7 +2,7 @@
 //! twin (`scripts/bench/torch_twin.py`, run by `scripts/bench/torch_twin.sh`).
 
 use anyhow::{Context, Result};
-use stalefusion_run::bench_layers::{
+use stalefusion_bench::layers::{
     LayerOptions, comparison_table, measure_layers, read_report, report_table,
 };
 use stalefusion_run::model::device;

@@ -12,9 +12,8 @@
 //! not almost touching the lens.
 
 use super::raster::{CamVert, GBuffer, Intrinsics, Mesh, NEAR, draw_triangle};
-use super::{
-    Check, Mount, SensorConfigError, cell_noise, hash64, ifloor, offset_time, sensor_velocity,
-};
+use super::{Check, Mount, SensorConfigError, cell_noise, hash64, offset_time, sensor_velocity};
+use crate::num::ifloor;
 use crate::scene::{Material, Motion, ObjectKind, World};
 use image::RgbImage;
 use image::codecs::jpeg::JpegEncoder;
@@ -108,7 +107,7 @@ impl CameraConfig {
     /// `[-pi, pi)` (the mount yaw for a level camera).
     pub fn heading_ego(&self) -> f64 {
         let d = self.mount.camera_pose().rotation * Vector3::z();
-        super::wrap_pi(d.y.atan2(d.x))
+        crate::num::wrap_pi(d.y.atan2(d.x))
     }
 
     /// The model with out-of-range values clamped, so rendering never fails on bad input.

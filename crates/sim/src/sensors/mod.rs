@@ -31,6 +31,7 @@ pub use camera::{
 pub use lidar::{LidarConfig, simulate_sweep, simulate_sweep_with_truth};
 pub use radar::{RadarConfig, RadarOrigin, simulate_scan, simulate_scan_with_truth};
 
+use crate::num::wrap_pi;
 use crate::scene::{Hit, Part, World, intersect_shape};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
 use rand::{Rng, RngExt};
@@ -334,11 +335,6 @@ pub(crate) fn offset_time(t: Nanos, dt_s: f64) -> Nanos {
     }
 }
 
-/// An angle wrapped into `[-pi, pi)`.
-pub(crate) fn wrap_pi(a: f64) -> f64 {
-    (a + PI).rem_euclid(TAU) - PI
-}
-
 /// A zero-mean normal sample with standard deviation `sigma` (0 or invalid sigma: no draw, 0).
 pub(crate) fn gauss(rng: &mut (impl Rng + ?Sized), sigma: f64) -> f64 {
     if sigma > 0.0 && sigma.is_finite() {
@@ -377,20 +373,6 @@ pub(crate) fn poisson(rng: &mut (impl Rng + ?Sized), mean: f64, cap: usize) -> u
         }
     }
     n
-}
-
-/// `floor(x)` as an integer (saturating; NaN gives 0). Inlined integer arithmetic: on the
-/// baseline x86-64 target `f64::floor` is a libm call, and the renderer floors per pixel.
-#[inline]
-pub(crate) fn ifloor(x: f64) -> i64 {
-    let i = x as i64;
-    if (i as f64) > x { i - 1 } else { i }
-}
-
-/// `ceil(x)` as an integer (saturating; NaN gives 0).
-#[inline]
-pub(crate) fn iceil(x: f64) -> i64 {
-    -ifloor(-x)
 }
 
 /// A 64-bit mix of integers: deterministic per-pixel / per-cell noise without touching the
@@ -983,12 +965,6 @@ mod tests {
     fn helpers_behave() {
         assert_eq!(offset_time(1_000, -2e-6), 0);
         assert_eq!(offset_time(1_000_000, 1e-3), 2_000_000);
-        assert!((wrap_pi(3.0 * PI) + PI).abs() < 1e-12);
-        for x in [-2.5, -2.0, -0.1, 0.0, 0.1, 1.0, 1.9, 1e12, -1e12] {
-            assert_eq!(ifloor(x), x.floor() as i64, "{x}");
-            assert_eq!(iceil(x), x.ceil() as i64, "{x}");
-        }
-        assert_eq!(ifloor(f64::NAN), 0);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n: usize = (0..2000).map(|_| poisson(&mut rng, 3.0, 100)).sum();
         assert!((5400..6600).contains(&n), "{n}");

@@ -2,7 +2,7 @@
 //! G-buffer (inverse depth, object, face, face-space texture coordinates). The camera shades
 //! the G-buffer afterwards, so hidden fragments cost no shading.
 
-use super::{iceil, ifloor};
+use crate::num::{iceil, ifloor};
 use crate::scene::{Part, Shape};
 use nalgebra::{Point3, Vector3};
 use std::f64::consts::TAU;

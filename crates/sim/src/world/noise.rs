@@ -3,6 +3,8 @@
 
 use stalefusion_config::seed::splitmix64;
 
+use crate::num::ifloor;
+
 /// A hash of an integer cell and a salt as a float in `[0, 1)`.
 #[inline]
 pub(crate) fn hash_unit(i: i64, j: i64, salt: u64) -> f64 {
@@ -19,15 +21,7 @@ pub(crate) fn hash_unit(i: i64, j: i64, salt: u64) -> f64 {
 /// `x` modulo `p` in `[0, p)` (`p > 0`), without the slow `fmod` behind `f64::rem_euclid`.
 #[inline]
 pub(crate) fn wrap_mod(x: f64, p: f64) -> f64 {
-    x - ffloor(x / p) as f64 * p
-}
-
-/// `floor` as an integer, by truncation: a single instruction on every x86-64, where
-/// `f64::floor` may be a library call (it needs SSE4.1). Saturates far outside the i64 range.
-#[inline]
-pub(crate) fn ffloor(x: f64) -> i64 {
-    let i = x as i64;
-    if (i as f64) > x { i - 1 } else { i }
+    x - ifloor(x / p) as f64 * p
 }
 
 /// Side of the tiling noise table (a power of two).
@@ -61,14 +55,14 @@ impl Texture {
     /// Value of lattice cell `(floor(x * inv_scale), floor(y * inv_scale))`, in `[0, 1]`.
     #[inline]
     pub(crate) fn cell(&self, x: f64, y: f64, inv_scale: f64, layer: i64) -> f32 {
-        self.at(ffloor(x * inv_scale), ffloor(y * inv_scale), layer)
+        self.at(ifloor(x * inv_scale), ifloor(y * inv_scale), layer)
     }
 
     /// Smooth value noise in `[0, 1]` on a `1 / inv_scale`-metre lattice.
     #[inline]
     pub(crate) fn value(&self, x: f64, y: f64, inv_scale: f64, layer: i64) -> f32 {
         let (fx, fy) = (x * inv_scale, y * inv_scale);
-        let (i, j) = (ffloor(fx), ffloor(fy));
+        let (i, j) = (ifloor(fx), ifloor(fy));
         let (tx, ty) = ((fx - i as f64) as f32, (fy - j as f64) as f32);
         let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
         let a = self.at(i, j, layer);

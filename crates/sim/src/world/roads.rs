@@ -454,7 +454,7 @@ impl CityGround {
             return from_node > cw_lo + 0.25
                 && from_node < cw_hi - 0.25
                 && dl < h - 0.3
-                && noise::ffloor((lateral + h) * 2.0) & 1 == 0;
+                && crate::num::ifloor((lateral + h) * 2.0) & 1 == 0;
         }
         let travel = g.lanes as f64 * g.lane_w;
         let stop_far = g.stop_line_dist();

@@ -11,7 +11,7 @@ use stalefusion_detector::{InputLayout, ModelConfig, flops};
 use stalefusion_sim::config::SimConfig;
 use stalefusion_sim::segment::simulate_segment;
 
-use crate::error::RunError;
+use crate::error::BenchError;
 
 /// What one preset measured.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -123,10 +123,10 @@ pub fn loader_samples_per_s(
     workers: usize,
     batches: usize,
     device: &Device,
-) -> Result<f64, RunError> {
+) -> Result<f64, BenchError> {
     use std::sync::Arc;
     let ds = Arc::new(
-        Dataset::open(&[dir.join("bench.mcap")], cfg).map_err(|e| RunError::Data(e.to_string()))?,
+        Dataset::open(&[dir.join("bench.mcap")], cfg)?,
     );
     let loader_cfg = stalefusion_data::LoaderConfig {
         batch_size,
@@ -138,10 +138,10 @@ pub fn loader_samples_per_s(
     let mut epoch = 0;
     while n < batches * batch_size {
         let loader = stalefusion_data::Loader::new(ds.clone(), loader_cfg.clone(), epoch)
-            .map_err(|e| RunError::Data(e.to_string()))?;
+            ?;
         for b in loader {
             let batch =
-                to_tensors(&b.samples, device).map_err(|e| RunError::Data(e.to_string()))?;
+                to_tensors(&b.samples, device)?;
             std::hint::black_box(batch);
             n += b.samples.len();
             if n >= batches * batch_size {
@@ -159,7 +159,7 @@ pub fn bench_samples(
     dir: &std::path::Path,
     n: usize,
     cfg: SampleConfig,
-) -> Result<Vec<Sample>, RunError> {
+) -> Result<Vec<Sample>, BenchError> {
     let sim = SimConfig {
         duration_s: 1.0,
         segments: 1,
@@ -167,18 +167,18 @@ pub fn bench_samples(
         ..SimConfig::default()
     };
     let path = dir.join("bench.mcap");
-    simulate_segment(&sim, 0, &path, &|_| {}).map_err(|e| RunError::Data(e.to_string()))?;
-    let ds = Dataset::open(&[&path], cfg).map_err(|e| RunError::Data(e.to_string()))?;
+    simulate_segment(&sim, 0, &path, &|_| {})?;
+    let ds = Dataset::open(&[&path], cfg)?;
     let mut samples: Vec<Sample> = (0..ds.len())
         .filter_map(|i| ds.sample_at(i, 0, 0).ok())
         .collect();
     samples.sort_by_key(|s| std::cmp::Reverse(s.targets.len()));
     samples.truncate(n);
     if samples.len() < n {
-        return Err(RunError::Data(format!(
-            "only {} bench samples",
-            samples.len()
-        )));
+        return Err(BenchError::TooFewSamples {
+            got: samples.len(),
+            want: n,
+        });
     }
     Ok(samples)
 }
@@ -192,7 +192,7 @@ pub fn measure(
     train_batch: usize,
     iters: usize,
     device: &Device,
-) -> Result<ModelFigures, RunError> {
+) -> Result<ModelFigures, BenchError> {
     let image = (
         samples[0].image.width as usize,
         samples[0].image.height as usize,
@@ -208,7 +208,7 @@ pub fn measure(
     let model = model_cfg.init(device);
     let params = stalefusion_yolox::trainable_params(&model);
 
-    let one = to_tensors(&samples[..1], device).map_err(|e| RunError::Data(e.to_string()))?;
+    let one = to_tensors(&samples[..1], device)?;
     reset_peak_rss();
     // Per part (the CPU backends run eagerly, so wall time per call is the part's time).
     let mut parts: Vec<[f64; 6]> = Vec::with_capacity(iters);
@@ -271,7 +271,7 @@ pub fn measure(
     let criterion = model_cfg.criterion();
     let dropout = model_cfg.modality_dropout();
     let batch =
-        to_tensors(&samples[..train_batch], &ad).map_err(|e| RunError::Data(e.to_string()))?;
+        to_tensors(&samples[..train_batch], &ad)?;
     let mut optim = AdamWConfig::new().init();
     let mut train = Vec::with_capacity(iters);
     let mut phases: Vec<[f64; 3]> = Vec::with_capacity(iters);

@@ -35,7 +35,7 @@ use stalefusion_kernels::norm_act::{batch_norm_silu, batch_norm_silu_composed, n
 use stalefusion_sim::config::SimConfig;
 use stalefusion_yolox::{YoloxConfig, trainable_params};
 
-use crate::error::RunError;
+use crate::error::BenchError;
 
 /// Channels of the conv, batch-norm and SiLU cases: `[B, 64, 96, 192]` is the stem
 /// resolution of the 384x192 camera at 64 channels (wider than YOLOX-nano's 16 there, so that
@@ -135,7 +135,7 @@ pub struct LayerReport {
     #[serde(default)]
     pub threads: usize,
     /// The processor and the project kernels' instruction set, in words
-    /// ([`crate::bench::machine_words`]).
+    /// ([`crate::model::machine_words`]).
     #[serde(default)]
     pub machine: String,
     /// Trainable parameters of the measured YOLOX backbone (checks that the twin mirrors it).
@@ -211,15 +211,19 @@ pub fn compare(burn: &LayerReport, torch: &LayerReport) -> Vec<ComparisonRow> {
 }
 
 /// Parses a report; `origin` names its file in errors.
-pub fn parse_report(text: &str, origin: &Path) -> Result<LayerReport, RunError> {
-    serde_json::from_str(text)
-        .map_err(|e| RunError::Config(format!("{}: not a layer report: {e}", origin.display())))
+pub fn parse_report(text: &str, origin: &Path) -> Result<LayerReport, BenchError> {
+    serde_json::from_str(text).map_err(|source| BenchError::Report {
+        path: origin.to_path_buf(),
+        source,
+    })
 }
 
 /// Reads a report written by `stalefusion bench layers --json` or the PyTorch twin.
-pub fn read_report(path: &Path) -> Result<LayerReport, RunError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+pub fn read_report(path: &Path) -> Result<LayerReport, BenchError> {
+    let text = std::fs::read_to_string(path).map_err(|source| BenchError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
     parse_report(&text, path)
 }
 
@@ -282,13 +286,13 @@ pub fn comparison_table(burn: &LayerReport, torch: &LayerReport) -> String {
 
 /// The YOLOX backbone of `preset` and the image `(W, H)` it sees: the default rig's first
 /// camera, as the simulated samples.
-pub fn yolox_of_preset(preset: &str) -> Result<(YoloxConfig, (usize, usize)), RunError> {
+pub fn yolox_of_preset(preset: &str) -> Result<(YoloxConfig, (usize, usize)), BenchError> {
     let sim = SimConfig::default();
     let camera = sim
         .rig
         .cameras
         .first()
-        .ok_or_else(|| RunError::Config("the default rig has no camera".to_string()))?;
+        .ok_or(BenchError::NoCamera)?;
     let image = (camera.width as usize, camera.height as usize);
     let layout = InputLayout::from_sample_config(&SampleConfig::default(), image);
     let cfg = ModelConfig::preset_or_file(preset)?.resolve(&layout)?;
@@ -298,10 +302,10 @@ pub fn yolox_of_preset(preset: &str) -> Result<(YoloxConfig, (usize, usize)), Ru
 /// Trainable parameters of a YOLOX backbone from its channel formula alone (conv weights
 /// without bias, batch-norm gamma and beta), independent of the module code: the number the
 /// PyTorch twin must reproduce.
-pub fn yolox_param_formula(cfg: &YoloxConfig) -> Result<usize, RunError> {
+pub fn yolox_param_formula(cfg: &YoloxConfig) -> Result<usize, BenchError> {
     let ch = cfg
         .channels()
-        .map_err(|e| RunError::Config(e.to_string()))?;
+?;
     let dw = cfg.depthwise;
     let base =
         |cin: usize, cout: usize, k: usize, groups: usize| cout * (cin / groups) * k * k + 2 * cout;
@@ -342,10 +346,10 @@ pub fn yolox_param_formula(cfg: &YoloxConfig) -> Result<usize, RunError> {
     Ok(darknet + pafpn)
 }
 
-fn sync(device: &Device) -> Result<(), RunError> {
+fn sync(device: &Device) -> Result<(), BenchError> {
     device
         .sync()
-        .map_err(|e| RunError::Config(format!("device sync failed: {e:?}")))
+        .map_err(|e| BenchError::Sync(format!("{e:?}")))
 }
 
 fn ms(s: f64) -> f64 {
@@ -375,8 +379,8 @@ impl Runner<'_> {
         case: &str,
         twin: Option<&str>,
         shape: String,
-        mut step: impl FnMut() -> Result<f64, RunError>,
-    ) -> Result<(), RunError> {
+        mut step: impl FnMut() -> Result<f64, BenchError>,
+    ) -> Result<(), BenchError> {
         if !self.wanted(case) {
             return Ok(());
         }
@@ -401,7 +405,7 @@ impl Runner<'_> {
 }
 
 /// Times `f`, synced.
-fn timed(device: &Device, f: impl FnOnce()) -> Result<f64, RunError> {
+fn timed(device: &Device, f: impl FnOnce()) -> Result<f64, BenchError> {
     let t = Instant::now();
     f();
     sync(device)?;
@@ -413,7 +417,7 @@ pub fn measure_layers(
     opts: &LayerOptions,
     device: &Device,
     progress: &dyn Fn(&str),
-) -> Result<LayerReport, RunError> {
+) -> Result<LayerReport, BenchError> {
     let ad = device.clone().autodiff();
     device.seed(1);
     ad.seed(1);
@@ -555,7 +559,7 @@ pub fn measure_layers(
         version: "0.22.1".to_string(),
         device: format!("{device:?}"),
         threads: rayon::current_num_threads(),
-        machine: crate::bench::machine_words(),
+        machine: crate::model::machine_words(),
         yolox_params: Some(trainable_params(&cfg.init(device))),
         yolox: yolox_words(&cfg, image, b),
         records: run.records,
@@ -583,7 +587,7 @@ fn batch_norm_silu_cases(
     x_ad: &Tensor<4>,
     device: &Device,
     ad: &Device,
-) -> Result<(), RunError> {
+) -> Result<(), BenchError> {
     let [b, c, h, w] = x.dims();
     let config = BatchNormConfig::new(c)
         .with_epsilon(BN_EPSILON)
@@ -660,7 +664,7 @@ fn yolox_words(cfg: &YoloxConfig, (w, h): (usize, usize), b: usize) -> String {
     )
 }
 
-fn deform_attn_cases(run: &mut Runner<'_>, device: &Device, ad: &Device) -> Result<(), RunError> {
+fn deform_attn_cases(run: &mut Runner<'_>, device: &Device, ad: &Device) -> Result<(), BenchError> {
     let shapes = LevelShapes::new(DEFORM_LEVELS.to_vec());
     let (b, m, ch, p) = (DEFORM_BATCH, DEFORM_HEADS, DEFORM_CHANNELS, DEFORM_POINTS);
     let (s, l) = (shapes.num_tokens(), shapes.num_levels());
@@ -711,7 +715,7 @@ fn yolox_cases(
     opts: &LayerOptions,
     device: &Device,
     ad: &Device,
-) -> Result<(), RunError> {
+) -> Result<(), BenchError> {
     if !run.wanted("yolox_fwd") && !run.wanted("yolox_train_step") {
         return Ok(());
     }
