@@ -1,8 +1,12 @@
-//! How close the LiDAR depth map's value under an object's 2D box centre is to the object's
-//! depth (the start of the 3D head's depth, `[head] depth_from_points`): the nearest pillar
-//! point among the centre cell and its eight neighbours, against the box centre's `z`.
+//! How close a LiDAR depth start under an object's 2D box is to the object's depth (the start
+//! of the 3D head's depth, `[head] depth_from_points`), against the box centre's `z`, for
+//! five candidates: the nearest pillar point of the centre cell (the model's), of the centre
+//! cell and its eight neighbours, the median point of the centre cell, and the median and
+//! lower quartile of the cells' nearest points under a 3 x 3 pattern of the box's inner half
+//! (centre, `±w/4`, `±h/4`). Signed errors: negative is in front of the centre.
 //!
-//! `cargo run --release -p stalefusion-data --example depth_prior -- <log.mcap>... [--every N]`
+//! `cargo build --release --workspace --example depth_prior`, then
+//! `target/release/examples/depth_prior <log.mcap>... [--every N]`
 
 use std::path::PathBuf;
 
@@ -26,6 +30,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut cell_only: [Vec<f64>; 3] = Default::default();
     let mut medians: [Vec<f64>; 3] = Default::default();
     let mut empty_cell = [0usize; 3];
+    // The 3 x 3 samples of the box's inner half (centre, +-w/4, +-h/4): the median and the
+    // lower quartile of the cells' nearest points, over the samples that hit a point.
+    let mut box_median: [Vec<f64>; 3] = Default::default();
+    let mut box_q25: [Vec<f64>; 3] = Default::default();
+    let mut box_empty = [0usize; 3];
     for i in (0..ds.len()).step_by(every.max(1)) {
         let s = ds.sample_at(i, 1, 0)?;
         let p = &s.lidar_pillars;
@@ -55,6 +64,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             let k = t.class_index();
             let z = t.box3.center.z;
+            let (w, h) = (t.box2.x2 - t.box2.x1, t.box2.y2 - t.box2.y1);
+            let mut hits = Vec::new();
+            for dy in [-0.25, 0.0, 0.25] {
+                for dx in [-0.25, 0.0, 0.25] {
+                    let (x, y) = (cx + dx * w, cy + dy * h);
+                    let rr = ((y / 8.0).max(0.0) as usize).min(gh - 1);
+                    let cc = ((x / 8.0).max(0.0) as usize).min(gw - 1);
+                    let d = nearest[rr * gw + cc];
+                    if d.is_finite() {
+                        hits.push(d);
+                    }
+                }
+            }
+            if hits.is_empty() {
+                box_empty[k] += 1;
+            } else {
+                hits.sort_by(f64::total_cmp);
+                box_median[k].push(hits[hits.len() / 2] - z);
+                box_q25[k].push(hits[hits.len() / 4] - z);
+            }
             if best.is_finite() {
                 errs[k].push(best - z);
             } else {
@@ -77,6 +106,28 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         v.sort_by(f64::total_cmp);
         v[((v.len() - 1) as f64 * f) as usize]
     };
+    let summary = |v: &[f64]| {
+        let mut signed = v.to_vec();
+        let mut abs: Vec<f64> = v.iter().map(|e| e.abs()).collect();
+        format!(
+            "{:+.2} {:.2} {:.2} (signed p10 {:+.1} p90 {:+.1})",
+            q(&mut signed, 0.5),
+            q(&mut abs, 0.5),
+            q(&mut abs, 0.9),
+            q(&mut signed, 0.1),
+            q(&mut signed, 0.9)
+        )
+    };
+    println!("class | centre cell | box 3x3 median: bias |err| median p90 | box 3x3 lower quartile | empty");
+    for (k, name) in ["Car", "Cyc", "Ped"].iter().enumerate() {
+        println!(
+            "{name} | {} | {} | {} | {}",
+            summary(&cell_only[k]),
+            summary(&box_median[k]),
+            summary(&box_q25[k]),
+            box_empty[k]
+        );
+    }
     println!(
         "class objects none | 3x3: bias(median) |err| median p90 within1m | cell min: bias |err| median p90, empty | cell median: bias |err| median p90"
     );

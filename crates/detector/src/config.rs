@@ -158,6 +158,11 @@ pub struct HeadSection {
     /// `depth_prior_m`.
     #[serde(default = "default_depth_from_points")]
     pub depth_from_points: bool,
+    /// With `depth_from_points`: every decoder layer reads that depth under its own
+    /// predicted 2D box and regresses its depth from there, instead of reading it once under
+    /// the initial reference box and refining layer to layer.
+    #[serde(default = "default_depth_per_layer")]
+    pub depth_per_layer: bool,
 }
 
 fn default_center3d() -> Center3d {
@@ -169,18 +174,21 @@ fn default_depth_prior_m() -> f64 {
 fn default_depth_from_points() -> bool {
     DinoHeadConfig::new(0).depth_from_points
 }
+fn default_depth_per_layer() -> bool {
+    DinoHeadConfig::new(0).depth_per_layer
+}
 
 fn default_dn_number() -> usize {
-    100
+    DinoHeadConfig::new(0).dn_number
 }
 fn default_label_noise() -> f64 {
-    0.5
+    f64::from(DinoHeadConfig::new(0).label_noise_ratio)
 }
 fn default_box_noise() -> f64 {
-    1.0
+    f64::from(DinoHeadConfig::new(0).box_noise_scale)
 }
 fn default_norm_groups() -> usize {
-    32
+    DinoHeadConfig::new(0).norm_groups
 }
 
 /// Loss weights and matching costs (DINO defaults).
@@ -216,22 +224,27 @@ pub struct LossSection {
     pub dense_camera_weight: f32,
 }
 
+/// The defaults are the Burn configs' ([`CriterionConfig`], [`MatcherConfig`],
+/// [`DenseAuxConfig`]), so a default lives in one place.
 impl Default for LossSection {
     fn default() -> Self {
+        let c = CriterionConfig::new();
+        let m = &c.matcher;
+        let dense = DenseAuxConfig::new();
         Self {
-            weight_class: 1.0,
-            weight_bbox: 5.0,
-            weight_giou: 2.0,
-            weight_3d: 1.0,
-            cost_class: 2.0,
-            cost_bbox: 5.0,
-            cost_giou: 2.0,
-            cost_3d: 0.0,
-            aux_loss: true,
-            encoder_loss: true,
-            dn_loss: true,
-            dense_fused_weight: 1.0,
-            dense_camera_weight: 1.0,
+            weight_class: c.weight_class,
+            weight_bbox: c.weight_bbox,
+            weight_giou: c.weight_giou,
+            weight_3d: c.weight_3d,
+            cost_class: m.cost_class,
+            cost_bbox: m.cost_bbox,
+            cost_giou: m.cost_giou,
+            cost_3d: m.cost_3d,
+            aux_loss: c.aux_loss,
+            encoder_loss: c.encoder_loss,
+            dn_loss: c.dn_loss,
+            dense_fused_weight: dense.fused_weight,
+            dense_camera_weight: dense.camera_weight,
         }
     }
 }
@@ -244,13 +257,19 @@ pub struct PostprocessSection {
     pub top_k: usize,
     /// Smallest score kept.
     pub score_threshold: f32,
+    /// Circle NMS radius in the bird's-eye view per class (`[Car, Cyc, Ped]`, metres; empty
+    /// or 0: none): a detection this close to a higher-scored one of its class is dropped.
+    pub nms_radius_m: Vec<f32>,
 }
 
+/// The defaults are [`PostprocessConfig`]'s.
 impl Default for PostprocessSection {
     fn default() -> Self {
+        let p = PostprocessConfig::new();
         Self {
-            top_k: 100,
-            score_threshold: 0.3,
+            top_k: p.top_k,
+            score_threshold: p.score_threshold,
+            nms_radius_m: p.nms_radius_m,
         }
     }
 }
@@ -283,7 +302,7 @@ pub struct ModelConfig {
 }
 
 fn default_dropout() -> f64 {
-    0.2
+    ModalityDropoutConfig::new().prob
 }
 
 /// The scale of each of the `features` pillar input columns of a modality whose point
@@ -445,6 +464,7 @@ impl ModelConfig {
             center3d: h.center3d,
             depth_prior_m: h.depth_prior_m as f32,
             depth_from_points: h.depth_from_points,
+            depth_per_layer: h.depth_per_layer,
         };
         let l = &self.loss;
         let matcher = MatcherConfig::new()
@@ -463,7 +483,8 @@ impl ModelConfig {
             .with_dn_loss(l.dn_loss);
         let postprocess = PostprocessConfig::new()
             .with_top_k(self.postprocess.top_k)
-            .with_score_threshold(self.postprocess.score_threshold);
+            .with_score_threshold(self.postprocess.score_threshold)
+            .with_nms_radius_m(self.postprocess.nms_radius_m.clone());
         let cfg = DetectorConfig {
             preset: self.preset.clone(),
             layout: *layout,

@@ -78,6 +78,8 @@ const LEGACY_FIELDS: &[(&str, &str, &str)] = &[
     ("head", "depth_prior_m", "40.0"),
     // Every query's depth started at the prior.
     ("head", "depth_from_points", "false"),
+    // The depth map was read once, under the initial reference box.
+    ("head", "depth_per_layer", "false"),
     // Raw point features, batch-norm statistics over every pillar row.
     ("lidar", "input_scale", "[]"),
     ("lidar", "real_point_norm", "false"),
@@ -91,6 +93,8 @@ const LEGACY_FIELDS: &[(&str, &str, &str)] = &[
     ),
     // One score threshold for all classes.
     ("postprocess", "class_score_thresholds", "[]"),
+    // No circle NMS.
+    ("postprocess", "nms_radius_m", "[]"),
 ];
 
 /// Parses a saved model config (`model.json`), filling in [`LEGACY_FIELDS`] that are absent.

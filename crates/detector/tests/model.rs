@@ -12,8 +12,9 @@ use stalefusion_detector::{
     DetectorConfig, DetectorError, ForwardOptions, InputLayout, ModelConfig, PRESETS, flops,
     image_targets, io,
 };
-use stalefusion_dino::Center3d;
-use stalefusion_fusion::Modality;
+use stalefusion_detector::dense::DenseAuxConfig;
+use stalefusion_dino::{Center3d, CriterionConfig, DinoHeadConfig, PostprocessConfig};
+use stalefusion_fusion::{Modality, ModalityDropoutConfig};
 use stalefusion_testkit::{params_without_gradient, uniform};
 
 fn layout() -> InputLayout {
@@ -323,6 +324,72 @@ fn init_from_takes_every_tensor_of_the_same_name_or_refuses_them_all() {
         message.lines().count() > 3,
         "every mismatch listed: {message}"
     );
+}
+
+/// A model TOML with only the required keys: every other value is a Burn config's default,
+/// so a default lives in one place.
+#[test]
+fn a_minimal_model_config_takes_the_burn_configs_defaults() {
+    let text = r#"
+preset = "mine"
+[pillars]
+lidar_widths = [8]
+radar_widths = [8]
+[fusion]
+fused_channels = 16
+[head]
+d_model = 32
+num_heads = 4
+num_points = 2
+num_levels = 4
+enc_layers = 1
+dec_layers = 2
+ffn_dim = 64
+num_queries = 10
+"#;
+    let cfg: ModelConfig =
+        stalefusion_config::from_str(text, std::path::Path::new("mine.toml")).expect("parse");
+    let got = cfg.resolve(&layout()).expect("resolve");
+    let debug = |c: &dyn std::fmt::Debug| format!("{c:?}");
+    assert_eq!(debug(&got.criterion), debug(&CriterionConfig::new()));
+    assert_eq!(got.postprocess, PostprocessConfig::new());
+    assert_eq!(got.dropout.prob, ModalityDropoutConfig::new().prob);
+    let head = DinoHeadConfig::new(32);
+    assert_eq!(
+        (got.head.dn_number, got.head.norm_groups, got.head.center3d),
+        (head.dn_number, head.norm_groups, head.center3d)
+    );
+    assert_eq!(
+        (
+            got.head.label_noise_ratio,
+            got.head.box_noise_scale,
+            got.head.depth_prior_m,
+            got.head.depth_from_points
+        ),
+        (
+            head.label_noise_ratio,
+            head.box_noise_scale,
+            head.depth_prior_m,
+            head.depth_from_points
+        )
+    );
+    let dense = DenseAuxConfig::new();
+    assert_eq!(
+        (got.dense.fused_weight, got.dense.camera_weight, got.dense.hidden),
+        (dense.fused_weight, dense.camera_weight, dense.hidden)
+    );
+}
+
+/// What a checkpoint saves (`model.json`) reads back as the same resolved config, for
+/// every preset.
+#[test]
+fn every_preset_round_trips_through_the_saved_config() {
+    for (name, _) in PRESETS {
+        let cfg = resolved(name);
+        let text = serde_json::to_string(&cfg).expect("serialize");
+        let back = io::parse_config(&text).expect("parse");
+        assert_eq!(format!("{back:?}"), format!("{cfg:?}"), "{name}");
+    }
 }
 
 #[test]

@@ -78,6 +78,11 @@ pub struct DecoderConfig {
     /// The depth prior `z_0` of [`Center3d::Reference`], metres.
     #[config(default = 40.0)]
     pub depth_prior_m: f32,
+    /// With a depth map: every layer reads it under its own predicted 2D box and regresses
+    /// `ln z_l = map(b_l) + o_2` from there; off, the map is read once under the initial
+    /// reference box and each layer refines the previous layer's depth.
+    #[config(default = false)]
+    pub depth_per_layer: bool,
 }
 
 impl DecoderConfig {
@@ -113,6 +118,7 @@ impl DecoderConfig {
             d_model: d,
             center3d_from_reference: self.center3d == Center3d::Reference,
             ln_depth_prior: self.depth_prior_m.max(crate::box3d::MIN_DEPTH).ln(),
+            depth_per_layer: self.depth_per_layer,
         }
     }
 }
@@ -219,6 +225,7 @@ pub struct Decoder {
     d_model: usize,
     center3d_from_reference: bool,
     ln_depth_prior: f32,
+    depth_per_layer: bool,
 }
 
 impl Decoder {
@@ -269,7 +276,7 @@ impl Decoder {
             };
             let (m_tgt, d_tgt) = layer.self_attention((m.tgt.clone(), m_pos.clone()), dn_in);
             m.tgt = layer.cross_and_ffn(m_tgt, m_pos, m.reference.clone(), memory.clone(), shapes);
-            let (out, next) = self.predict(&m, &camera);
+            let (out, next) = self.predict(&m, &camera, depth);
             layers.push(out);
             m.advance(next);
             if let (Some(d), Some(d_tgt), Some(d_pos), Some(dn_layers)) =
@@ -277,7 +284,7 @@ impl Decoder {
             {
                 d.tgt =
                     layer.cross_and_ffn(d_tgt, d_pos, d.reference.clone(), memory.clone(), shapes);
-                let (out, next) = self.predict(d, &camera);
+                let (out, next) = self.predict(d, &camera, depth);
                 dn_layers.push(out);
                 d.advance(next);
             }
@@ -297,8 +304,14 @@ impl Decoder {
     }
 
     /// The heads on `LN(tgt)`, and the next layer's state: `b'_l = σ(Δb_l + σ⁻¹(b_{l-1}))`
-    /// (undetached) and `ln z_l`. `camera` is `[B, 1, 4]` intrinsics.
-    fn predict(&self, part: &Part, camera: &Tensor<3>) -> (HeadOutput, Step) {
+    /// (undetached) and `ln z_l`. `camera` is `[B, 1, 4]` intrinsics; with `depth_per_layer`,
+    /// `depth` is read under the layer's own 2D box.
+    fn predict(
+        &self,
+        part: &Part,
+        camera: &Tensor<3>,
+        depth: Option<&DepthMap>,
+    ) -> (HeadOutput, Step) {
         let hs = self.norm.forward(part.tgt.clone());
         let delta = self.box_head.forward(hs.clone());
         let boxes = sigmoid(delta.clone() + inverse_sigmoid(part.reference_undetached.clone()));
@@ -309,7 +322,11 @@ impl Decoder {
             let anchor = boxes.clone().detach();
             let centre = col(&anchor, 0, 2) + col(&anchor, 2, 2) * col(&raw3, 0, 2);
             let direction = (centre - col(camera, 2, 2)) / col(camera, 0, 2);
-            let ln_depth = part.ln_depth.clone() + col(&raw3, 2, 1);
+            let base = match depth.filter(|_| self.depth_per_layer) {
+                Some(map) => map.at(anchor.clone()),
+                None => part.ln_depth.clone(),
+            };
+            let ln_depth = base + col(&raw3, 2, 1);
             let rest = col(&raw3, 3, BOX3_ENCODED - 3);
             let encoded = Tensor::cat(vec![direction, ln_depth.clone(), rest], 2);
             (encoded, ln_depth.detach())

@@ -134,6 +134,10 @@ pub struct DinoHeadConfig {
     /// [`DinoHead::forward_with_depth`]) where there is one, else at `depth_prior_m`.
     #[config(default = true)]
     pub depth_from_points: bool,
+    /// With `depth_from_points`: every decoder layer reads the depth map under its own
+    /// predicted 2D box (see [`crate::decoder::DecoderConfig::depth_per_layer`]).
+    #[config(default = false)]
+    pub depth_per_layer: bool,
 }
 
 impl DinoHeadConfig {
@@ -259,6 +263,7 @@ impl DinoHeadConfig {
             )
             .with_center3d(self.center3d)
             .with_depth_prior_m(self.depth_prior_m)
+            .with_depth_per_layer(self.depth_per_layer)
             .init(device),
             num_input_levels: self.num_input_levels,
             d_model: d,
@@ -579,6 +584,51 @@ mod tests {
                     e[2]
                 );
                 assert_eq!(e[3..], bias[3..]);
+            }
+        }
+    }
+
+    /// With `depth_per_layer`, every layer's log depth is the depth map under its own 2D box
+    /// centre plus `o_2` (not accumulated over layers).
+    #[test]
+    fn per_layer_depth_reads_the_map_under_each_layers_box() {
+        let device = Device::flex();
+        let mut head = tiny()
+            .with_center3d(Center3d::Reference)
+            .with_depth_per_layer(true)
+            .init(&device);
+        let o2 = 0.25f32;
+        let mut bias = [0.0f32; BOX3_ENCODED];
+        bias[2] = o2;
+        head.decoder = head.decoder.with_box3d_head_output(bias);
+        // A 4 x 8 map whose cells all differ: 10 m + the cell's index, for both images.
+        let (gh, gw) = (4, 8);
+        let nearest: Vec<f32> = (0..2 * gh * gw).map(|i| 10.0 + (i % (gh * gw)) as f32).collect();
+        let map = DepthMap::from_nearest(
+            Tensor::from_data(TensorData::new(nearest, [2, gh * gw]), &device),
+            (gh, gw),
+            40f32.ln(),
+        );
+        let out = head.forward_with_depth(
+            levels(2, 1, &device),
+            camera(2, &device),
+            Some(&map),
+            None,
+            0,
+        );
+        for (l, layer) in out.layers.iter().enumerate() {
+            let boxes: Vec<f32> = layer.boxes.clone().into_data().try_to_vec().expect("f32");
+            let b3 = layer.boxes3d.clone().expect("3d").into_data();
+            let b3: Vec<f32> = b3.try_to_vec().expect("f32");
+            for (q, b) in boxes.chunks(4).enumerate() {
+                let row = ((b[1] * gh as f32).floor() as usize).min(gh - 1);
+                let col = ((b[0] * gw as f32).floor() as usize).min(gw - 1);
+                let want = (10.0 + (row * gw + col) as f32).ln() + o2;
+                let got = b3[q * BOX3_ENCODED + 2];
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "layer {l} query {q}: ln z {got} vs {want}"
+                );
             }
         }
     }

@@ -17,13 +17,21 @@ pub struct PostprocessConfig {
     #[config(default = 100)]
     pub top_k: usize,
     /// Smallest score kept (applied after the top-K), for classes without an entry in
-    /// `class_score_thresholds`.
-    #[config(default = 0.0)]
+    /// `class_score_thresholds`; evaluation sets it to 0 to keep the whole top-K.
+    #[config(default = 0.3)]
     pub score_threshold: f32,
     /// Smallest score kept per class index (the order of [`Class::ALL`]), e.g. chosen for the
     /// best F1 on a calibration split; empty (or shorter than the classes): `score_threshold`.
     #[config(default = "Vec::new()")]
     pub class_score_thresholds: Vec<f32>,
+    /// Circle NMS in the bird's-eye view per class index (CenterPoint's): a detection whose
+    /// 3D centre lies within this many metres (camera `x`, `z`) of a higher-scored kept one
+    /// of its class is dropped. Empty, shorter than the classes, or 0: no suppression. The
+    /// one-to-one matching of training should leave no duplicates, but a model trained
+    /// briefly keeps many. The default (Car 2 m, Cyc and Ped 1.5 m, in [`Class::ALL`] order)
+    /// was chosen on the benchmark's calibration logs (docs/results.md, "Change 3").
+    #[config(default = "vec![2.0, 1.5, 1.5]")]
+    pub nms_radius_m: Vec<f32>,
 }
 
 impl PostprocessConfig {
@@ -74,7 +82,7 @@ pub fn postprocess(out: &HeadOutput, cfg: &PostprocessConfig) -> Vec<Vec<RawDete
                 order.truncate(cfg.top_k);
             }
             order.sort_unstable_by(by_score);
-            order
+            let dets = order
                 .into_iter()
                 .filter(|&i| scores[i] >= cfg.threshold(i % k))
                 .map(|i| {
@@ -93,10 +101,29 @@ pub fn postprocess(out: &HeadOutput, cfg: &PostprocessConfig) -> Vec<Vec<RawDete
                             box3d::decode(enc)
                         }),
                     }
-                })
-                .collect()
+                });
+            circle_nms(dets, &cfg.nms_radius_m)
         })
         .collect()
+}
+
+/// Greedy circle NMS over `dets` in score order (see [`PostprocessConfig::nms_radius_m`]).
+/// Detections without a 3D box are kept. Applied before or after a score threshold, it keeps
+/// the same detections above it: a detection is dropped only by higher-scored ones.
+fn circle_nms(dets: impl Iterator<Item = RawDetection>, radius_m: &[f32]) -> Vec<RawDetection> {
+    let mut kept: Vec<RawDetection> = Vec::new();
+    for d in dets {
+        let r = radius_m.get(d.class_index).copied().unwrap_or(0.0);
+        let near = |other: &RawDetection| match (d.box3, other.box3) {
+            (Some(a), Some(b)) => (a[0] - b[0]).hypot(a[2] - b[2]) < r,
+            _ => false,
+        };
+        if r > 0.0 && kept.iter().any(|k| k.class_index == d.class_index && near(k)) {
+            continue;
+        }
+        kept.push(d);
+    }
+    kept
 }
 
 /// A [`RawDetection`] as a [`Detection`]: the 2D box in pixels of an image `(width, height)`,
@@ -146,6 +173,11 @@ mod tests {
 
     use crate::matcher::sigmoid;
 
+    /// The default config without NMS: the cases below place boxes of one class close.
+    fn plain() -> PostprocessConfig {
+        PostprocessConfig::new().with_nms_radius_m(Vec::new())
+    }
+
     /// Two images, three queries, two classes.
     fn output(with_3d: bool) -> (HeadOutput, Vec<[f32; BOX3_ENCODED]>) {
         #[rustfmt::skip]
@@ -189,7 +221,7 @@ mod tests {
     #[test]
     fn top_k_over_queries_and_classes() {
         let (out, raws) = output(true);
-        let dets = postprocess(&out, &PostprocessConfig::new().with_top_k(4));
+        let dets = postprocess(&out, &plain().with_top_k(4));
         assert_eq!(dets.len(), 2);
         let got: Vec<(usize, usize)> = dets[0].iter().map(|d| (d.query, d.class_index)).collect();
         // Logits 3.0 (q1 c0), 2.0 (q1 c1), 1.0 (q0 c0), 0.5 (q2 c1): one query, two classes.
@@ -207,7 +239,7 @@ mod tests {
             assert!((g - w).abs() < 1e-4, "{b3:?} vs {:?}", raws[4]);
         }
         // The threshold keeps scores of at least σ(1.5): 3.0 and 2.0 only.
-        let cfg = PostprocessConfig::new().with_score_threshold(sigmoid(1.5));
+        let cfg = plain().with_score_threshold(sigmoid(1.5));
         let dets = postprocess(&out, &cfg);
         assert_eq!(dets[0].len(), 2);
         assert_eq!(dets[1].len(), 1);
@@ -221,8 +253,9 @@ mod tests {
         let cfg = cfg.with_class_score_thresholds(vec![sigmoid(2.5), sigmoid(2.5)]);
         assert_eq!(postprocess(&out, &cfg)[0].len(), 1);
         // All of them when top_k exceeds Q·K; none with top_k 0.
-        assert_eq!(postprocess(&out, &PostprocessConfig::new())[0].len(), 6);
-        let none = postprocess(&out, &PostprocessConfig::new().with_top_k(0));
+        let all = plain().with_score_threshold(0.0);
+        assert_eq!(postprocess(&out, &all)[0].len(), 6);
+        let none = postprocess(&out, &plain().with_top_k(0));
         assert!(none.iter().all(Vec::is_empty));
     }
 
@@ -297,7 +330,40 @@ mod tests {
     #[test]
     fn encoder_outputs_have_no_3d() {
         let (out, _) = output(false);
-        let dets = postprocess(&out, &PostprocessConfig::new().with_top_k(2));
+        let dets = postprocess(&out, &plain().with_top_k(2));
         assert!(dets.iter().flatten().all(|d| d.box3.is_none()));
+    }
+
+    #[test]
+    fn circle_nms_drops_lower_scored_neighbours_of_the_same_class() {
+        let det = |query, class_index, score, x: f32, z: f32| RawDetection {
+            query,
+            class_index,
+            score,
+            box2: [0.5, 0.5, 0.1, 0.1],
+            box3: Some([x, 1.0, z, 4.0, 1.8, 1.5, 0.0, 1.0, 0.0, 0.0, 0.0]),
+        };
+        let dets = vec![
+            det(0, 0, 0.9, 0.0, 20.0),
+            // 1.5 m from the first (hypot of 0.9 and 1.2): dropped by a 2 m car radius.
+            det(1, 0, 0.8, 0.9, 21.2),
+            // Same place, another class: kept.
+            det(2, 1, 0.7, 0.0, 20.0),
+            // 2.5 m away: kept.
+            det(3, 0, 0.6, 0.0, 22.5),
+            // Within 1 m of the cyclist, but class 2 has no radius: kept.
+            det(4, 2, 0.5, 0.1, 20.0),
+            // Within the cyclist's 0.5 m: dropped.
+            det(5, 1, 0.4, 0.3, 20.2),
+        ];
+        let queries = |radius: &[f32]| -> Vec<usize> {
+            circle_nms(dets.clone().into_iter(), radius)
+                .iter()
+                .map(|d| d.query)
+                .collect()
+        };
+        assert_eq!(queries(&[2.0, 0.5]), vec![0, 2, 3, 4]);
+        assert_eq!(queries(&[]), vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(queries(&[0.0, 0.0, 0.0]), vec![0, 1, 2, 3, 4, 5]);
     }
 }
