@@ -288,11 +288,7 @@ pub fn comparison_table(burn: &LayerReport, torch: &LayerReport) -> String {
 /// camera, as the simulated samples.
 pub fn yolox_of_preset(preset: &str) -> Result<(YoloxConfig, (usize, usize)), BenchError> {
     let sim = SimConfig::default();
-    let camera = sim
-        .rig
-        .cameras
-        .first()
-        .ok_or(BenchError::NoCamera)?;
+    let camera = sim.rig.cameras.first().ok_or(BenchError::NoCamera)?;
     let image = (camera.width as usize, camera.height as usize);
     let layout = InputLayout::from_sample_config(&SampleConfig::default(), image);
     let cfg = ModelConfig::preset_or_file(preset)?.resolve(&layout)?;
@@ -303,9 +299,7 @@ pub fn yolox_of_preset(preset: &str) -> Result<(YoloxConfig, (usize, usize)), Be
 /// without bias, batch-norm gamma and beta), independent of the module code: the number the
 /// PyTorch twin must reproduce.
 pub fn yolox_param_formula(cfg: &YoloxConfig) -> Result<usize, BenchError> {
-    let ch = cfg
-        .channels()
-?;
+    let ch = cfg.channels()?;
     let dw = cfg.depthwise;
     let base =
         |cin: usize, cout: usize, k: usize, groups: usize| cout * (cin / groups) * k * k + 2 * cout;

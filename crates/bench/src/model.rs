@@ -125,9 +125,7 @@ pub fn loader_samples_per_s(
     device: &Device,
 ) -> Result<f64, BenchError> {
     use std::sync::Arc;
-    let ds = Arc::new(
-        Dataset::open(&[dir.join("bench.mcap")], cfg)?,
-    );
+    let ds = Arc::new(Dataset::open(&[dir.join("bench.mcap")], cfg)?);
     let loader_cfg = stalefusion_data::LoaderConfig {
         batch_size,
         workers,
@@ -137,11 +135,9 @@ pub fn loader_samples_per_s(
     let mut n = 0usize;
     let mut epoch = 0;
     while n < batches * batch_size {
-        let loader = stalefusion_data::Loader::new(ds.clone(), loader_cfg.clone(), epoch)
-            ?;
+        let loader = stalefusion_data::Loader::new(ds.clone(), loader_cfg.clone(), epoch)?;
         for b in loader {
-            let batch =
-                to_tensors(&b.samples, device)?;
+            let batch = to_tensors(&b.samples, device)?;
             std::hint::black_box(batch);
             n += b.samples.len();
             if n >= batches * batch_size {
@@ -270,8 +266,7 @@ pub fn measure(
     let mut train_model = model_cfg.init(&ad);
     let criterion = model_cfg.criterion();
     let dropout = model_cfg.modality_dropout();
-    let batch =
-        to_tensors(&samples[..train_batch], &ad)?;
+    let batch = to_tensors(&samples[..train_batch], &ad)?;
     let mut optim = AdamWConfig::new().init();
     let mut train = Vec::with_capacity(iters);
     let mut phases: Vec<[f64; 3]> = Vec::with_capacity(iters);

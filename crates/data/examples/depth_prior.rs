@@ -118,7 +118,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             q(&mut signed, 0.9)
         )
     };
-    println!("class | centre cell | box 3x3 median: bias |err| median p90 | box 3x3 lower quartile | empty");
+    println!(
+        "class | centre cell | box 3x3 median: bias |err| median p90 | box 3x3 lower quartile | empty"
+    );
     for (k, name) in ["Car", "Cyc", "Ped"].iter().enumerate() {
         println!(
             "{name} | {} | {} | {} | {}",

@@ -8,11 +8,11 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use stalefusion_data::{SampleBatch, SampleConfig, to_tensors};
+use stalefusion_detector::dense::DenseAuxConfig;
 use stalefusion_detector::{
     DetectorConfig, DetectorError, ForwardOptions, InputLayout, ModelConfig, PRESETS, flops,
     image_targets, io,
 };
-use stalefusion_detector::dense::DenseAuxConfig;
 use stalefusion_dino::{Center3d, CriterionConfig, DinoHeadConfig, PostprocessConfig};
 use stalefusion_fusion::{Modality, ModalityDropoutConfig};
 use stalefusion_testkit::{params_without_gradient, uniform};
@@ -375,7 +375,11 @@ num_queries = 10
     );
     let dense = DenseAuxConfig::new();
     assert_eq!(
-        (got.dense.fused_weight, got.dense.camera_weight, got.dense.hidden),
+        (
+            got.dense.fused_weight,
+            got.dense.camera_weight,
+            got.dense.hidden
+        ),
         (dense.fused_weight, dense.camera_weight, dense.hidden)
     );
 }

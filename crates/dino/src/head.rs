@@ -603,7 +603,9 @@ mod tests {
         head.decoder = head.decoder.with_box3d_head_output(bias);
         // A 4 x 8 map whose cells all differ: 10 m + the cell's index, for both images.
         let (gh, gw) = (4, 8);
-        let nearest: Vec<f32> = (0..2 * gh * gw).map(|i| 10.0 + (i % (gh * gw)) as f32).collect();
+        let nearest: Vec<f32> = (0..2 * gh * gw)
+            .map(|i| 10.0 + (i % (gh * gw)) as f32)
+            .collect();
         let map = DepthMap::from_nearest(
             Tensor::from_data(TensorData::new(nearest, [2, gh * gw]), &device),
             (gh, gw),

@@ -118,7 +118,11 @@ fn circle_nms(dets: impl Iterator<Item = RawDetection>, radius_m: &[f32]) -> Vec
             (Some(a), Some(b)) => (a[0] - b[0]).hypot(a[2] - b[2]) < r,
             _ => false,
         };
-        if r > 0.0 && kept.iter().any(|k| k.class_index == d.class_index && near(k)) {
+        if r > 0.0
+            && kept
+                .iter()
+                .any(|k| k.class_index == d.class_index && near(k))
+        {
             continue;
         }
         kept.push(d);

@@ -2,10 +2,10 @@
 //! gradients of value, sampling locations and attention weights, within 1e-4.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use stalefusion_testkit::assert_close_nonzero;
 use stalefusion_dino::deform_attn::{
     LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused,
 };
+use stalefusion_testkit::assert_close_nonzero;
 
 /// A small deterministic generator (SplitMix64) so the test needs no RNG API.
 struct Rng(u64);

@@ -87,7 +87,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         t.class_index(),
                         t.box3.center.z,
                         d.box3.center.z,
-                        if readout.is_finite() { readout } else { f64::NAN },
+                        if readout.is_finite() {
+                            readout
+                        } else {
+                            f64::NAN
+                        },
                     ));
                 }
             }

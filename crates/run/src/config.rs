@@ -285,8 +285,7 @@ fn base_chain(path: &Path) -> Result<Vec<(PathBuf, toml::Table)>, RunError> {
                 file.display()
             )));
         }
-        let mut table: toml::Table =
-            stalefusion_config::load(&file)?;
+        let mut table: toml::Table = stalefusion_config::load(&file)?;
         match table.remove("base") {
             None => {}
             Some(toml::Value::String(b)) => {

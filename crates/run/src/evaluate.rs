@@ -139,11 +139,10 @@ pub fn evaluate(
             reference: set.reference.unwrap_or(opts.sample.reference),
             ..opts.sample.clone()
         };
-        let ds = Dataset::open(val_logs, sample_cfg)
-            .map_err(|source| RunError::Dataset {
-                what: format!("set {}", set.name),
-                source,
-            })?;
+        let ds = Dataset::open(val_logs, sample_cfg).map_err(|source| RunError::Dataset {
+            what: format!("set {}", set.name),
+            source,
+        })?;
         datasets.push(ds);
     }
     // The thresholds are the evaluation's: the model keeps its whole top-K.
@@ -187,8 +186,7 @@ pub fn evaluate(
             }
             let detections = match &set.policy {
                 None => {
-                    let batch =
-                        to_tensors(&samples, device)?;
+                    let batch = to_tensors(&samples, device)?;
                     model.detect(&batch, &set.drop, &unthresholded)?
                 }
                 Some(policy) => {

@@ -27,11 +27,10 @@ pub fn expand(path: &Path) -> Result<Vec<PathBuf>, RunError> {
     if path.is_file() {
         return Ok(vec![path.to_path_buf()]);
     }
-    let entries =
-        std::fs::read_dir(path).map_err(|source| RunError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    let entries = std::fs::read_dir(path).map_err(|source| RunError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let mut out: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "mcap"))

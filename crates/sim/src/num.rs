@@ -37,7 +37,12 @@ mod tests {
 
     #[test]
     fn angles_wrap_into_minus_pi_to_pi() {
-        for (a, want) in [(0.0, 0.0), (PI, -PI), (3.0 * PI, -PI), (1.5 * PI, -0.5 * PI)] {
+        for (a, want) in [
+            (0.0, 0.0),
+            (PI, -PI),
+            (3.0 * PI, -PI),
+            (1.5 * PI, -0.5 * PI),
+        ] {
             assert!((wrap_pi(a) - want).abs() < 1e-12, "{a}: {}", wrap_pi(a));
         }
         assert!((wrap_pi(7.0 * TAU + 0.5) - 0.5).abs() < 1e-9);

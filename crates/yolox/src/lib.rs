@@ -18,7 +18,6 @@ mod params;
 mod yolox;
 
 pub use blocks::{BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig};
-pub use stalefusion_kernels::resample::upsample_nearest_2x;
 pub use bottleneck::{
     Bottleneck, BottleneckConfig, CspLayer, CspLayerConfig, SppBottleneck, SppBottleneckConfig,
 };
@@ -26,6 +25,7 @@ pub use config::{YoloxChannels, YoloxConfig, YoloxConfigError, YoloxPreset};
 pub use darknet::{CspDarknet, DarknetFeatures, Focus};
 pub use pafpn::{Pafpn, YoloxFeatures};
 pub use params::trainable_params;
+pub use stalefusion_kernels::resample::upsample_nearest_2x;
 pub use yolox::Yolox;
 
 #[cfg(test)]

@@ -2,9 +2,7 @@
 
 use burn::prelude::*;
 
-use crate::blocks::{
-    BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig,
-};
+use crate::blocks::{BaseConv, BaseConvConfig, SpatialConv, SpatialConvConfig};
 use crate::bottleneck::{CspLayer, CspLayerConfig};
 use crate::config::YoloxConfig;
 use crate::darknet::DarknetFeatures;

@@ -1,8 +1,8 @@
 //! `stalefusion bench`: whole-pipeline figures.
 
 use anyhow::{Context, Result};
-use stalefusion_data::SampleConfig;
 use stalefusion_bench::model::{ModelFigures, bench_samples, loader_samples_per_s, measure};
+use stalefusion_data::SampleConfig;
 use stalefusion_run::model::device;
 
 /// Benchmarks. Figures depend on the machine; quote medians and compare within one run.

@@ -470,8 +470,7 @@ fn gradient_case() -> ([ImageTargets; 2], Vec<Head>, Head, Vec<Head>, DnMeta) {
     let mut layers = Vec::new();
     for seed in 0..2 {
         let mut h = Head::random(2, 6, true, 20 + seed);
-        let near =
-            |o: &Object, d: f32| [o.bx[0] + d, o.bx[1] - d, o.bx[2] + d, o.bx[3] + 0.5 * d];
+        let near = |o: &Object, d: f32| [o.bx[0] + d, o.bx[1] - d, o.bx[2] + d, o.bx[3] + 0.5 * d];
         for (b, q, o) in [(0, 4, 0), (0, 1, 1), (1, 2, 2)] {
             let row = b * 6 + q;
             h.boxes[row * 4..(row + 1) * 4].copy_from_slice(&near(&objects[o], 0.03));
