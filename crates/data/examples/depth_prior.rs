@@ -39,18 +39,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let s = ds.sample_at(i, 1, 0)?;
         let p = &s.lidar_pillars;
         let (gh, gw) = (p.grid_h, p.grid_w);
-        let mut nearest = vec![f64::INFINITY; gh * gw];
+        let nearest = p.nearest_per_cell(2);
+        // Every real point's depth per cell, for the cell's median.
         let mut zs: Vec<Vec<f64>> = vec![Vec::new(); gh * gw];
         for (slot, &cell) in p.cells.iter().enumerate() {
-            for k in 0..p.max_points {
-                let j = slot * p.max_points + k;
-                let z = f64::from(p.features[j * p.num_features + 2]);
-                if p.mask[j] == 1 && z > 0.0 {
-                    let c = &mut nearest[cell as usize];
-                    *c = c.min(z);
-                    zs[cell as usize].push(z);
-                }
-            }
+            let real = (0..p.max_points).filter(|&k| p.mask[slot * p.max_points + k] == 1);
+            let depths = real
+                .map(|k| f64::from(p.slot(slot, k)[2]))
+                .filter(|z| *z > 0.0);
+            zs[cell as usize].extend(depths);
         }
         for t in s.targets.iter().filter(|t| !t.ignore) {
             let (cx, cy) = ((t.box2.x1 + t.box2.x2) / 2.0, (t.box2.y1 + t.box2.y2) / 2.0);

@@ -73,6 +73,23 @@ impl Pillars {
         &self.features[i..i + d]
     }
 
+    /// Per grid cell (row-major), the smallest positive value of point feature `feature` over
+    /// the cell's real points, infinite where there is none: with the LiDAR's `z` column,
+    /// the nearest point's depth, as the detector's depth map (used by the depth examples).
+    pub fn nearest_per_cell(&self, feature: usize) -> Vec<f64> {
+        let mut nearest = vec![f64::INFINITY; self.grid_h * self.grid_w];
+        for (p, &cell) in self.cells.iter().enumerate() {
+            for slot in 0..self.max_points {
+                let v = f64::from(self.slot(p, slot)[feature]);
+                if self.mask[p * self.max_points + slot] != 0 && v > 0.0 {
+                    let c = &mut nearest[cell as usize];
+                    *c = c.min(v);
+                }
+            }
+        }
+        nearest
+    }
+
     /// Lengths of the dense layout: `grid_h * grid_w * N * D` features and
     /// `grid_h * grid_w * N` mask values.
     pub fn dense_len(&self) -> (usize, usize) {

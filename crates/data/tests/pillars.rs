@@ -167,3 +167,24 @@ proptest! {
         check(&set, &p, w, h, stride, n);
     }
 }
+
+#[test]
+fn nearest_per_cell_takes_the_smallest_positive_value_of_real_points() {
+    // A 1 x 3 grid, two slots of two features per pillar; pillars in cells 0 and 2.
+    let p = Pillars {
+        grid_h: 1,
+        grid_w: 3,
+        max_points: 2,
+        num_features: 2,
+        cells: vec![0, 2],
+        // Cell 0: 12 m and 7 m. Cell 2: a real 0 (not a depth) and a padding slot whose
+        // value must be ignored.
+        features: vec![0.0, 12.0, 0.0, 7.0, 0.0, 0.0, 0.0, 3.0],
+        mask: vec![1, 1, 1, 0],
+        point_index: vec![0, 1, 2, u32::MAX],
+        dropped: 0,
+    };
+    let got = p.nearest_per_cell(1);
+    assert_eq!(got[0], 7.0);
+    assert!(got[1].is_infinite() && got[2].is_infinite(), "{got:?}");
+}

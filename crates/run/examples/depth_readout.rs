@@ -20,6 +20,9 @@ use stalefusion_geom::Class;
 use stalefusion_run::evaluate::{key_seed, spread};
 use stalefusion_run::{RunConfig, model, sources};
 
+/// The LiDAR point feature that is the depth `z` (camera frame).
+const LIDAR_Z: usize = 2;
+
 /// Per detection right in 2D: (class index, true z, predicted z, readout z or NaN).
 type Row = (usize, f64, f64, f64);
 
@@ -68,7 +71,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let tensors = to_tensors(&batch, &device)?;
             let detections = detector.detect(&tensors, &[], &model_cfg)?;
             for (s, dets) in batch.iter().zip(detections) {
-                let nearest = nearest_per_cell(s);
+                let nearest = s.lidar_pillars.nearest_per_cell(LIDAR_Z);
                 let (gh, gw) = (s.lidar_pillars.grid_h, s.lidar_pillars.grid_w);
                 for d in dets {
                     let best = s
@@ -143,22 +146,4 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     Ok(())
-}
-
-/// Per stride-8 cell of the sample's LiDAR pillar grid, the nearest real point's depth
-/// (infinite where none), as the detector's depth map.
-fn nearest_per_cell(s: &Sample) -> Vec<f64> {
-    let p = &s.lidar_pillars;
-    let mut nearest = vec![f64::INFINITY; p.grid_h * p.grid_w];
-    for (slot, &cell) in p.cells.iter().enumerate() {
-        for k in 0..p.max_points {
-            let j = slot * p.max_points + k;
-            let z = f64::from(p.features[j * p.num_features + 2]);
-            if p.mask[j] == 1 && z > 0.0 {
-                let c = &mut nearest[cell as usize];
-                *c = c.min(z);
-            }
-        }
-    }
-    nearest
 }
