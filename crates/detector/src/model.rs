@@ -24,7 +24,7 @@ use crate::targets::image_targets;
 
 /// Column of the LiDAR point features holding the depth `z` (camera frame, metres), as the
 /// data pipeline lays them out (`stalefusion_data::LIDAR_FEATURES`).
-const LIDAR_DEPTH_FEATURE: usize = 2;
+pub const LIDAR_DEPTH_FEATURE: usize = 2;
 
 impl DetectorConfig {
     /// Builds the detector on `device`.

@@ -42,3 +42,12 @@ pub use head::{DinoConfigError, DinoHead, DinoHeadConfig};
 pub use matcher::{HungarianMatcher, MatcherConfig};
 pub use output::{BOX3_ENCODED, DinoOutput, DnMeta, DnOutput, HeadOutput, ImageTargets};
 pub use postprocess::{PostprocessConfig, RawDetection, postprocess, to_detection};
+
+/// A float tensor's values on the host (detached), for the host-side matching, losses'
+/// logging and post-processing.
+pub(crate) fn host<const D: usize>(t: burn::tensor::Tensor<D>) -> Vec<f32> {
+    t.detach()
+        .into_data()
+        .try_into_vec_as::<f32>()
+        .expect("dino: float tensor values")
+}

@@ -3,11 +3,11 @@
 //! [`to_detection`] turns one into a [`Detection`] in pixels and the camera frame.
 
 use burn::config::Config;
-use burn::tensor::Tensor;
 use stalefusion_geom::nalgebra::{Point3, Vector3};
 use stalefusion_geom::{Box2, Box3, Class, Detection};
 
 use crate::box3d;
+use crate::host;
 use crate::output::{BOX3_ENCODED, HeadOutput};
 
 /// How many detections to keep.
@@ -159,17 +159,10 @@ pub fn to_detection(d: &RawDetection, image_size: (usize, usize)) -> Option<Dete
     })
 }
 
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.detach()
-        .into_data()
-        .try_into_vec_as::<f32>()
-        .expect("postprocess: float tensor values")
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Device, TensorData};
+    use burn::tensor::{Device, Tensor, TensorData};
 
     fn t3(v: Vec<f32>, shape: [usize; 3]) -> Tensor<3> {
         Tensor::from_data(TensorData::new(v, shape), &Device::flex())

@@ -16,14 +16,14 @@ use burn::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use stalefusion_data::{Dataset, Mode, Sample, SampleConfig, to_tensors};
+use stalefusion_detector::config::STRIDE;
+use stalefusion_detector::model::LIDAR_DEPTH_FEATURE;
 use stalefusion_geom::Class;
 use stalefusion_run::evaluate::{key_seed, spread};
 use stalefusion_run::{RunConfig, model, sources};
 
-/// The LiDAR point feature that is the depth `z` (camera frame).
-const LIDAR_Z: usize = 2;
-
-/// Per detection right in 2D: (class index, true z, predicted z, readout z or NaN).
+/// Per detection right in 2D: (class index, true z, predicted z, readout z; infinite
+/// without a point, and left out of every statistic).
 type Row = (usize, f64, f64, f64);
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -71,7 +71,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let tensors = to_tensors(&batch, &device)?;
             let detections = detector.detect(&tensors, &[], &model_cfg)?;
             for (s, dets) in batch.iter().zip(detections) {
-                let nearest = s.lidar_pillars.nearest_per_cell(LIDAR_Z);
+                let nearest = s.lidar_pillars.nearest_per_cell(LIDAR_DEPTH_FEATURE);
                 let (gh, gw) = (s.lidar_pillars.grid_h, s.lidar_pillars.grid_w);
                 for d in dets {
                     let best = s
@@ -83,18 +83,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         .max_by(|a, b| a.0.total_cmp(&b.0));
                     let Some((_, t)) = best else { continue };
                     let (cx, cy) = ((d.box2.x1 + d.box2.x2) / 2.0, (d.box2.y1 + d.box2.y2) / 2.0);
-                    let r = ((cy / 8.0).max(0.0) as usize).min(gh - 1);
-                    let c = ((cx / 8.0).max(0.0) as usize).min(gw - 1);
-                    let readout = nearest[r * gw + c];
+                    let stride = STRIDE as f64;
+                    let r = ((cy / stride).max(0.0) as usize).min(gh - 1);
+                    let c = ((cx / stride).max(0.0) as usize).min(gw - 1);
                     rows.push((
                         t.class_index(),
                         t.box3.center.z,
                         d.box3.center.z,
-                        if readout.is_finite() {
-                            readout
-                        } else {
-                            f64::NAN
-                        },
+                        nearest[r * gw + c],
                     ));
                 }
             }

@@ -20,6 +20,7 @@ use burn::config::Config;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::box3d;
+use crate::host;
 use crate::loss::{giou_loss, l1_loss, sigmoid_focal_loss};
 use crate::matcher::{AssignmentError, HungarianMatcher, MatcherConfig, Predictions, Targets};
 use crate::output::{BOX3_ENCODED, DinoOutput, DnMeta, HeadOutput, ImageTargets};
@@ -445,13 +446,6 @@ fn prepare(t: &ImageTargets) -> Image {
 }
 
 /// A tensor's values on the host (detached), as `f32`.
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.detach()
-        .into_data()
-        .try_into_vec_as::<f32>()
-        .expect("criterion: float tensor values")
-}
-
 fn floats<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }

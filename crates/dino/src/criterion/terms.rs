@@ -5,7 +5,7 @@ use std::fmt;
 
 use burn::tensor::Tensor;
 
-use super::host;
+use crate::host;
 
 /// Which predictions a loss term comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
