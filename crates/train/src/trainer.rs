@@ -313,59 +313,15 @@ impl Trainer {
         std::fs::create_dir_all(out).map_err(|e| TrainError::io("cannot create", out, e))?;
         let hash = config_hash(config, &task.fingerprint());
 
-        let existing = checkpoint::latest(out);
-        let mut model = model;
-        let (mut optimizers, start, mut history, wall_before, resumed_from, mut metrics) =
-            match (self.resume, existing) {
-                (true, Some(dir)) => {
-                    let state = checkpoint::load_state(&dir)?;
-                    if state.config_hash != hash {
-                        return Err(TrainError::Checkpoint {
-                            path: dir,
-                            message: format!(
-                                "written with config hash {} but this run has {hash}: steps, \
-                                 seed, explode_factor, median_window, optim and the task's \
-                                 fingerprint must not change on resume",
-                                state.config_hash
-                            ),
-                        });
-                    }
-                    model = checkpoint::load_model(&dir, model)?;
-                    let optimizers = checkpoint::load_optimizers(&dir, &state, &config.optim)?;
-                    let metrics = MetricsLog::resume(out, state.step)?;
-                    let history: VecDeque<f64> = state.loss_history.iter().copied().collect();
-                    (
-                        optimizers,
-                        state.step,
-                        history,
-                        state.wall_s,
-                        Some(dir),
-                        metrics,
-                    )
-                }
-                (resume, None) => {
-                    initialize_params(&model, config.seed);
-                    if resume {
-                        eprintln!(
-                            "stalefusion-train: no checkpoint in {}; starting a fresh run",
-                            out.display()
-                        );
-                    }
-                    (
-                        GroupOptimizers::new(&config.optim),
-                        0,
-                        VecDeque::new(),
-                        0.0,
-                        None,
-                        MetricsLog::create(out)?,
-                    )
-                }
-                (false, Some(_)) => {
-                    return Err(TrainError::RunExists {
-                        path: out.to_path_buf(),
-                    });
-                }
-            };
+        let Start {
+            mut model,
+            mut optimizers,
+            step: start,
+            mut history,
+            wall_s: wall_before,
+            resumed_from,
+            mut metrics,
+        } = self.start(model, out, &hash)?;
         checkpoint::remove_incomplete(out)?;
 
         let end = self
@@ -467,6 +423,78 @@ impl Trainer {
             },
         })
     }
+
+    /// Where a run starts: from the newest checkpoint in `out` when resuming (the config hash
+    /// must match), else fresh (parameters initialized from the seed, a new metrics log); a
+    /// checkpoint in `out` without `resume` is [`TrainError::RunExists`].
+    fn start<M: Module + 'static>(
+        &self,
+        model: M,
+        out: &Path,
+        hash: &str,
+    ) -> Result<Start<M>, TrainError> {
+        let config = &self.config;
+        match (self.resume, checkpoint::latest(out)) {
+            (true, Some(dir)) => {
+                let state = checkpoint::load_state(&dir)?;
+                if state.config_hash != hash {
+                    return Err(TrainError::Checkpoint {
+                        path: dir,
+                        message: format!(
+                            "written with config hash {} but this run has {hash}: steps, \
+                             seed, explode_factor, median_window, optim and the task's \
+                             fingerprint must not change on resume",
+                            state.config_hash
+                        ),
+                    });
+                }
+                Ok(Start {
+                    model: checkpoint::load_model(&dir, model)?,
+                    optimizers: checkpoint::load_optimizers(&dir, &state, &config.optim)?,
+                    metrics: MetricsLog::resume(out, state.step)?,
+                    history: state.loss_history.iter().copied().collect(),
+                    step: state.step,
+                    wall_s: state.wall_s,
+                    resumed_from: Some(dir),
+                })
+            }
+            (resume, None) => {
+                initialize_params(&model, config.seed);
+                if resume {
+                    eprintln!(
+                        "stalefusion-train: no checkpoint in {}; starting a fresh run",
+                        out.display()
+                    );
+                }
+                Ok(Start {
+                    model,
+                    optimizers: GroupOptimizers::new(&config.optim),
+                    step: 0,
+                    history: VecDeque::new(),
+                    wall_s: 0.0,
+                    resumed_from: None,
+                    metrics: MetricsLog::create(out)?,
+                })
+            }
+            (false, Some(_)) => Err(TrainError::RunExists {
+                path: out.to_path_buf(),
+            }),
+        }
+    }
+}
+
+/// The state a run starts from (see [`Trainer::start`]).
+struct Start<M> {
+    model: M,
+    optimizers: GroupOptimizers,
+    /// Steps already done.
+    step: u64,
+    /// The recent losses of the divergence guard.
+    history: VecDeque<f64>,
+    /// Training wall time before this start, seconds.
+    wall_s: f64,
+    resumed_from: Option<PathBuf>,
+    metrics: MetricsLog,
 }
 
 /// Initializes the lazily initialized parameters of `model` (Burn draws a parameter's initial

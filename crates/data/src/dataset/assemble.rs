@@ -4,18 +4,19 @@
 use std::time::Instant;
 
 use rand::{Rng, RngExt};
-use stalefusion_geom::{Nanos, secs_between};
+use stalefusion_geom::{Nanos, PoseTrack, secs_between};
 use stalefusion_logs::IndexEntry;
 use stalefusion_logs::LogReader;
 use stalefusion_logs::types::names;
 use std::sync::Arc;
 
 use super::Dataset;
+use super::open_log::OpenLog;
 use super::scan::{LogMeta, closest_within, shift, sync_frame};
 use crate::config::{Mode, Reference};
 use crate::error::{DataError, Result};
-use crate::image::decode_jpeg;
-use crate::labels::{Evidence, targets_at};
+use crate::image::{ImageArray, decode_jpeg};
+use crate::labels::{Evidence, Target, targets_at};
 use crate::pillars::bin_points;
 use crate::points::{
     CameraAtTc, CameraPoint, Layout, PointSet, PointStats, lidar_input, point_time, project_into,
@@ -109,22 +110,19 @@ impl Dataset {
         let t_l = meta.sweeps[key.sweep as usize];
         let frames = reader.camera_frames(&cam.name);
         let cam_topic = names::camera_image_topic(&cam.name);
-        let primary = &meta.lidars[meta.primary];
-        let lidar_topic = names::lidar_topic(&primary.name);
         let key_sweep = reader
-            .lidar_sweeps(&primary.name)
+            .lidar_sweeps(&meta.lidars[meta.primary].name)
             .get(key.sweep as usize)
             .copied();
-        let missing = |what: String| DataError::Missing {
-            log: meta.path.clone(),
-            what,
-        };
         let sync = || {
             sync_frame(frames, t_l, meta.period_ns).ok_or_else(|| {
-                missing(format!(
-                    "camera {}: no frame phase-locked to the sweep at T_L = {t_l} ns",
-                    cam.name
-                ))
+                missing(
+                    meta,
+                    format!(
+                        "camera {}: no frame phase-locked to the sweep at T_L = {t_l} ns",
+                        cam.name
+                    ),
+                )
             })
         };
         let radar_sync = Self::newest_radar(reader, meta, t_l, None);
@@ -134,7 +132,7 @@ impl Dataset {
             on_time,
             frame: match frames.first() {
                 Some(f) => *f,
-                None => return Err(missing(format!("camera {}: no frames", cam.name))),
+                None => return Err(missing(meta, format!("camera {}: no frames", cam.name))),
             },
             lidar: Vec::new(),
             radar_end: radar_sync,
@@ -152,25 +150,9 @@ impl Dataset {
                 lidar_s,
                 radar_s,
             } => {
-                let s = sync()?;
-                let tol = meta.period_ns / 2;
-                choice.frame = if camera_s != 0.0 {
-                    let want = shift(s.publish_time, -camera_s);
-                    closest_within(reader, &cam_topic, want, tol).ok_or_else(|| {
-                        missing(format!("camera {}: no frame near {want} ns", cam.name))
-                    })?
-                } else {
-                    s
-                };
-                let sweep = if lidar_s != 0.0 {
-                    let want = shift(t_l, -lidar_s);
-                    let e = closest_within(reader, &lidar_topic, want, tol).ok_or_else(|| {
-                        missing(format!("LiDAR {}: no sweep near {want} ns", primary.name))
-                    })?;
-                    Some(e)
-                } else {
-                    key_sweep
-                };
+                let (frame, sweep) =
+                    stale_pair(reader, meta, key, sync()?, key_sweep, camera_s, lidar_s)?;
+                choice.frame = frame;
                 choice.lidar = self.lidar_near(reader, meta, sweep, warnings);
                 choice.radar_end = radar_sync.map(|t| shift(t, -radar_s));
             }
@@ -203,31 +185,7 @@ impl Dataset {
                 });
             }
             Mode::OnVehicle { budget_s } => {
-                let d = shift(t_l, budget_s);
-                choice.decision = Some(d);
-                // Cycle by cycle: this sweep's data if it has arrived, older (stale) data if
-                // not, never the next cycle's (the camera frames of a cycle precede its T_L).
-                choice.frame = reader
-                    .latest_arrived_captured_by(&cam_topic, d, t_l)
-                    .ok_or_else(|| {
-                        missing(format!(
-                            "camera {}: no frame had arrived by {d} ns",
-                            cam.name
-                        ))
-                    })?;
-                for (i, l) in meta.lidars.iter().enumerate() {
-                    match reader.latest_arrived_captured_by(&names::lidar_topic(&l.name), d, t_l) {
-                        Some(e) => choice.lidar.push((i, e)),
-                        None => warnings.push(format!(
-                            "LiDAR {}: no sweep had arrived by the decision time {d} ns",
-                            l.name
-                        )),
-                    }
-                }
-                // Primary first, as in the other modes.
-                choice.lidar.sort_by_key(|(i, _)| *i != meta.primary);
-                choice.radar_end = Some(d);
-                choice.arrived_by = Some(d);
+                on_vehicle(reader, meta, key, budget_s, &mut choice, warnings)?;
             }
         }
         Ok(choice)
@@ -273,7 +231,9 @@ impl Dataset {
     }
 
     /// Assembles the sample `key`, drawing every random choice (augmentation, pillar
-    /// subsampling) from `rng`.
+    /// subsampling) from `rng`. The stages, in order: choose the messages by mode, read and
+    /// decode the camera frame, merge the LiDAR sweeps, merge the radar buffer, place the
+    /// labels, bin the pillars, measure the staleness.
     pub fn sample<R: Rng + ?Sized>(&self, key: SampleKey, rng: &mut R) -> Result<Sample> {
         let start = Instant::now();
         let out_of_range = || DataError::OutOfRange {
@@ -298,201 +258,30 @@ impl Dataset {
         let mut times = StageTimes::default();
         let mut warnings = Vec::new();
         let choice = self.choose(reader, meta, key, rng, &mut warnings)?;
-
-        // Camera.
-        let t = Instant::now();
-        let frame = reader
-            .camera_frame(&choice.frame)
-            .map_err(|e| self.log_err(reader, e))?;
-        times.read_camera += t.elapsed();
-        let t = Instant::now();
-        let image_err = |reason: String| DataError::Image {
-            log: meta.path.clone(),
-            camera: cam.name.clone(),
-            t_c: frame.t_c,
-            reason,
+        let (image, cam_tc) = self.camera_stage(reader, meta, key, &choice, track, &mut times)?;
+        let (t_c, t_ref) = (cam_tc.t_frame, cam_tc.t_c);
+        let at = At {
+            meta,
+            open: &open,
+            track,
+            cam_tc: &cam_tc,
         };
-        let image = decode_jpeg(&frame.jpeg, &cfg.normalize).map_err(image_err)?;
-        if (image.width, image.height) != (cam.model.width, cam.model.height) {
-            return Err(image_err(format!(
-                "decoded {}x{}, the calibration says {}x{}",
-                image.width, image.height, cam.model.width, cam.model.height
-            )));
-        }
-        times.jpeg += t.elapsed();
-        let t_c = frame.t_c;
-        // Where points and labels go (docs/data.md, "Reference convention"); `dt` is always
-        // against the image's own capture time.
-        let t_ref = match cfg.reference {
-            Reference::OnTime => choice.on_time,
-            Reference::Capture => t_c,
-        };
-        let cam_tc = CameraAtTc::new(track, &cam.ego_from_camera, cam.model, t_ref)
-            .ok_or_else(|| DataError::Missing {
-                log: meta.path.clone(),
-                what: format!("no ego pose at T_C = {t_ref} ns"),
-            })?
-            .with_frame_time(t_c);
-
-        // LiDAR: every LiDAR's sweep, merged.
-        let mut lidar = PointSet::empty(cfg.lidar_feature_names());
-        let mut lidar_stats = PointStats::default();
-        let mut staged: Vec<CameraPoint<1>> = Vec::new();
-        for &(li, e) in &choice.lidar {
-            let t = Instant::now();
-            let sweep = reader
-                .lidar_sweep(&e)
-                .map_err(|err| self.log_err(reader, err))?;
-            times.read_lidar += t.elapsed();
-            let t = Instant::now();
-            staged.clear();
-            let ego_from_lidar = &meta.lidars[li].ego_from_sensor;
-            to_camera(
-                &cam_tc,
-                track,
-                ego_from_lidar,
-                lidar_input(&sweep),
-                &mut staged,
-                &mut lidar_stats,
-            );
-            times.transform += t.elapsed();
-            let t = Instant::now();
-            project_into(
-                &cam_tc,
-                &staged,
-                Layout::Lidar,
-                cfg.dt_feature,
-                &mut lidar,
-                &mut lidar_stats,
-            );
-            times.projection += t.elapsed();
-        }
-        if choice.lidar.is_empty() {
-            warnings.push("no LiDAR sweep: LiDAR points empty".into());
-        }
-
-        // Radar: the buffer of all radars, merged.
-        let mut radar = PointSet::empty(cfg.radar_feature_names());
-        let mut radar_stats = PointStats::default();
+        let (lidar, lidar_stats) = self.lidar_points(&at, &choice, &mut times, &mut warnings)?;
         let buffer = self.radar_buffer(reader, meta, choice.radar_end, choice.arrived_by);
-        if meta.radars.is_empty() {
-            warnings.push("no radar topic in the log: radar points empty".into());
-        } else if buffer.t_r.is_none() {
-            warnings.push("no radar scan before the buffer end: radar points empty".into());
-        }
-        if let Some(t_r) = buffer.t_r {
-            let lo = t_r.saturating_sub(self.buffer_ns());
-            let mut staged: Vec<CameraPoint<4>> = Vec::new();
-            let mut damaged = 0usize;
-            for &(ri, j) in &buffer.scans {
-                let t = Instant::now();
-                let scan = match open.radar_scan(meta, ri, j) {
-                    Ok(s) => s,
-                    Err(err) => {
-                        damaged += 1;
-                        if damaged == 1 {
-                            warnings.push(format!("radar scan skipped: {err}"));
-                        }
-                        self.note_damage(reader);
-                        continue;
-                    }
-                };
-                times.read_radar += t.elapsed();
-                let t = Instant::now();
-                let input = scan.points.iter().filter_map(|p| {
-                    let t_i = point_time(scan.t_r, p.t);
-                    // Outside the buffer window: not part of this sample (not counted).
-                    if t_i.is_some_and(|ti| ti <= lo || ti > t_r) {
-                        return None;
-                    }
-                    Some(radar_input(scan.t_r, p))
-                });
-                to_camera(
-                    &cam_tc,
-                    track,
-                    &meta.radars[ri].ego_from_sensor,
-                    input,
-                    &mut staged,
-                    &mut radar_stats,
-                );
-                times.transform += t.elapsed();
-            }
-            if damaged > 1 {
-                warnings.push(format!("{damaged} damaged radar scans skipped in all"));
-            }
-            let t = Instant::now();
-            project_into(
-                &cam_tc,
-                &staged,
-                Layout::Radar,
-                cfg.dt_feature,
-                &mut radar,
-                &mut radar_stats,
-            );
-            times.projection += t.elapsed();
-        }
+        let (radar, radar_stats) = self.radar_points(&at, &buffer, &mut times, &mut warnings);
         for (name, s) in [("LiDAR", &lidar_stats), ("radar", &radar_stats)] {
-            if s.non_finite > 0 {
-                warnings.push(format!(
-                    "{name}: {} points with non-finite values dropped",
-                    s.non_finite
-                ));
-            }
-            if s.no_pose > 0 {
-                warnings.push(format!(
-                    "{name}: {} points outside the ego pose track dropped",
-                    s.no_pose
-                ));
-            }
+            dropped_point_warnings(name, s, &mut warnings);
         }
+        let (targets, label_time) = self.labels(&at, key, [&lidar, &radar], &mut times)?;
 
-        // Labels at the reference time.
-        let mut targets = Vec::new();
-        let mut label_time = None;
-        if meta.labeled {
-            let t = Instant::now();
-            let labels = reader
-                .labels_closest(t_l_of(meta, key))
-                .map_err(|e| self.log_err(reader, e))?;
-            times.read_labels += t.elapsed();
-            let t = Instant::now();
-            if let Some(labels) = labels {
-                label_time = Some(labels.t);
-                targets = targets_at(
-                    &labels,
-                    &cam_tc,
-                    &cfg.ignore,
-                    Evidence {
-                        lidar: Some(&lidar),
-                        radar: Some(&radar),
-                    },
-                );
-            }
-            times.labels += t.elapsed();
-        }
-
-        // Pillars.
         let t = Instant::now();
         let (w, h) = (cam.model.width, cam.model.height);
         let lidar_pillars = bin_points(&lidar, w, h, cfg.stride, cfg.lidar_points_per_pillar, rng);
         let radar_pillars = bin_points(&radar, w, h, cfg.stride, cfg.radar_points_per_pillar, rng);
         times.pillars += t.elapsed();
 
-        // Staleness against the newest synchronized pairing the sample uses.
         let lidar_t_l = choice.lidar.first().map(|(_, e)| e.publish_time);
-        let t_newest = t_l_of(meta, key)
-            .max(lidar_t_l.unwrap_or(0))
-            .max(t_c.saturating_add(cam.phase_ns));
-        let t_c_on_time = t_newest.saturating_sub(cam.phase_ns);
-        let radar_on_time = Self::newest_radar(reader, meta, t_newest, None);
-        let staleness = Staleness {
-            camera_s: secs_between(t_c_on_time, t_c),
-            lidar_s: lidar_t_l.map(|x| secs_between(t_newest, x)),
-            radar_s: match (radar_on_time, buffer.t_r) {
-                (Some(on), Some(used)) => Some(secs_between(on, used)),
-                _ => None,
-            },
-        };
+        let (staleness, t_c_on_time) = staleness(reader, meta, key, t_c, lidar_t_l, buffer.t_r);
         times.total = start.elapsed();
         Ok(Sample {
             key,
@@ -526,6 +315,344 @@ impl Dataset {
             times,
         })
     }
+
+    /// Reads and decodes the chosen frame, and places the camera where points and labels go
+    /// (docs/data.md, "Reference convention"): at the on-time `T_C` or at the frame's own
+    /// capture time. `dt` is always against the frame's capture time (`t_frame`).
+    fn camera_stage(
+        &self,
+        reader: &LogReader,
+        meta: &LogMeta,
+        key: SampleKey,
+        choice: &Choice,
+        track: &PoseTrack,
+        times: &mut StageTimes,
+    ) -> Result<(ImageArray, CameraAtTc)> {
+        let cam = &meta.cameras[key.camera as usize];
+        let t = Instant::now();
+        let frame = reader
+            .camera_frame(&choice.frame)
+            .map_err(|e| self.log_err(reader, e))?;
+        times.read_camera += t.elapsed();
+        let t = Instant::now();
+        let image_err = |reason: String| DataError::Image {
+            log: meta.path.clone(),
+            camera: cam.name.clone(),
+            t_c: frame.t_c,
+            reason,
+        };
+        let image = decode_jpeg(&frame.jpeg, &self.cfg.normalize).map_err(image_err)?;
+        if (image.width, image.height) != (cam.model.width, cam.model.height) {
+            return Err(image_err(format!(
+                "decoded {}x{}, the calibration says {}x{}",
+                image.width, image.height, cam.model.width, cam.model.height
+            )));
+        }
+        times.jpeg += t.elapsed();
+        let t_ref = match self.cfg.reference {
+            Reference::OnTime => choice.on_time,
+            Reference::Capture => frame.t_c,
+        };
+        let cam_tc = CameraAtTc::new(track, &cam.ego_from_camera, cam.model, t_ref)
+            .ok_or_else(|| DataError::Missing {
+                log: meta.path.clone(),
+                what: format!("no ego pose at T_C = {t_ref} ns"),
+            })?
+            .with_frame_time(frame.t_c);
+        Ok((image, cam_tc))
+    }
+
+    /// Every chosen LiDAR sweep, compensated to the camera's `T_C` and projected, merged.
+    fn lidar_points(
+        &self,
+        at: &At<'_>,
+        choice: &Choice,
+        times: &mut StageTimes,
+        warnings: &mut Vec<String>,
+    ) -> Result<(PointSet, PointStats)> {
+        let reader = &at.open.reader;
+        let mut lidar = PointSet::empty(self.cfg.lidar_feature_names());
+        let mut stats = PointStats::default();
+        let mut staged: Vec<CameraPoint<1>> = Vec::new();
+        for &(li, e) in &choice.lidar {
+            let t = Instant::now();
+            let sweep = reader
+                .lidar_sweep(&e)
+                .map_err(|err| self.log_err(reader, err))?;
+            times.read_lidar += t.elapsed();
+            let t = Instant::now();
+            staged.clear();
+            let ego_from_lidar = &at.meta.lidars[li].ego_from_sensor;
+            to_camera(
+                at.cam_tc,
+                at.track,
+                ego_from_lidar,
+                lidar_input(&sweep),
+                &mut staged,
+                &mut stats,
+            );
+            times.transform += t.elapsed();
+            let t = Instant::now();
+            project_into(
+                at.cam_tc,
+                &staged,
+                Layout::Lidar,
+                self.cfg.dt_feature,
+                &mut lidar,
+                &mut stats,
+            );
+            times.projection += t.elapsed();
+        }
+        if choice.lidar.is_empty() {
+            warnings.push("no LiDAR sweep: LiDAR points empty".into());
+        }
+        Ok((lidar, stats))
+    }
+
+    /// The radar buffer of all radars, compensated to the camera's `T_C` and projected,
+    /// merged. A damaged scan is skipped with a warning; the rest of the buffer is kept.
+    fn radar_points(
+        &self,
+        at: &At<'_>,
+        buffer: &RadarBuffer,
+        times: &mut StageTimes,
+        warnings: &mut Vec<String>,
+    ) -> (PointSet, PointStats) {
+        let mut radar = PointSet::empty(self.cfg.radar_feature_names());
+        let mut stats = PointStats::default();
+        if at.meta.radars.is_empty() {
+            warnings.push("no radar topic in the log: radar points empty".into());
+        } else if buffer.t_r.is_none() {
+            warnings.push("no radar scan before the buffer end: radar points empty".into());
+        }
+        let Some(t_r) = buffer.t_r else {
+            return (radar, stats);
+        };
+        let lo = t_r.saturating_sub(self.buffer_ns());
+        let mut staged: Vec<CameraPoint<4>> = Vec::new();
+        let mut damaged = 0usize;
+        for &(ri, j) in &buffer.scans {
+            let t = Instant::now();
+            let scan = match at.open.radar_scan(at.meta, ri, j) {
+                Ok(s) => s,
+                Err(err) => {
+                    damaged += 1;
+                    if damaged == 1 {
+                        warnings.push(format!("radar scan skipped: {err}"));
+                    }
+                    self.note_damage(&at.open.reader);
+                    continue;
+                }
+            };
+            times.read_radar += t.elapsed();
+            let t = Instant::now();
+            let input = scan.points.iter().filter_map(|p| {
+                let t_i = point_time(scan.t_r, p.t);
+                // Outside the buffer window: not part of this sample (not counted).
+                if t_i.is_some_and(|ti| ti <= lo || ti > t_r) {
+                    return None;
+                }
+                Some(radar_input(scan.t_r, p))
+            });
+            to_camera(
+                at.cam_tc,
+                at.track,
+                &at.meta.radars[ri].ego_from_sensor,
+                input,
+                &mut staged,
+                &mut stats,
+            );
+            times.transform += t.elapsed();
+        }
+        if damaged > 1 {
+            warnings.push(format!("{damaged} damaged radar scans skipped in all"));
+        }
+        let t = Instant::now();
+        project_into(
+            at.cam_tc,
+            &staged,
+            Layout::Radar,
+            self.cfg.dt_feature,
+            &mut radar,
+            &mut stats,
+        );
+        times.projection += t.elapsed();
+        (radar, stats)
+    }
+
+    /// The key sweep's label set placed at the camera's `T_C`, with the evidence rule counted
+    /// on the sample's `[lidar, radar]` points; and the label set's time.
+    fn labels(
+        &self,
+        at: &At<'_>,
+        key: SampleKey,
+        [lidar, radar]: [&PointSet; 2],
+        times: &mut StageTimes,
+    ) -> Result<(Vec<Target>, Option<Nanos>)> {
+        if !at.meta.labeled {
+            return Ok((Vec::new(), None));
+        }
+        let reader = &at.open.reader;
+        let t = Instant::now();
+        let labels = reader
+            .labels_closest(t_l_of(at.meta, key))
+            .map_err(|e| self.log_err(reader, e))?;
+        times.read_labels += t.elapsed();
+        let Some(labels) = labels else {
+            return Ok((Vec::new(), None));
+        };
+        let t = Instant::now();
+        let evidence = Evidence {
+            lidar: Some(lidar),
+            radar: Some(radar),
+        };
+        let targets = targets_at(&labels, at.cam_tc, &self.cfg.ignore, evidence);
+        times.labels += t.elapsed();
+        Ok((targets, Some(labels.t)))
+    }
+}
+
+/// What the point and label stages of one sample share: the log, its ego track and the camera
+/// the geometry is placed in.
+struct At<'a> {
+    meta: &'a LogMeta,
+    open: &'a OpenLog,
+    track: &'a PoseTrack,
+    cam_tc: &'a CameraAtTc,
+}
+
+/// Warnings for the points a stage dropped (non-finite values, outside the pose track).
+fn dropped_point_warnings(name: &str, s: &PointStats, warnings: &mut Vec<String>) {
+    if s.non_finite > 0 {
+        warnings.push(format!(
+            "{name}: {} points with non-finite values dropped",
+            s.non_finite
+        ));
+    }
+    if s.no_pose > 0 {
+        warnings.push(format!(
+            "{name}: {} points outside the ego pose track dropped",
+            s.no_pose
+        ));
+    }
+}
+
+/// Staleness against the newest synchronized pairing the sample uses (paper eq. 1), and that
+/// pairing's on-time camera time.
+fn staleness(
+    reader: &LogReader,
+    meta: &LogMeta,
+    key: SampleKey,
+    t_c: Nanos,
+    lidar_t_l: Option<Nanos>,
+    t_r: Option<Nanos>,
+) -> (Staleness, Nanos) {
+    let cam = &meta.cameras[key.camera as usize];
+    let t_newest = t_l_of(meta, key)
+        .max(lidar_t_l.unwrap_or(0))
+        .max(t_c.saturating_add(cam.phase_ns));
+    let t_c_on_time = t_newest.saturating_sub(cam.phase_ns);
+    let radar_on_time = Dataset::newest_radar(reader, meta, t_newest, None);
+    let staleness = Staleness {
+        camera_s: secs_between(t_c_on_time, t_c),
+        lidar_s: lidar_t_l.map(|x| secs_between(t_newest, x)),
+        radar_s: match (radar_on_time, t_r) {
+            (Some(on), Some(used)) => Some(secs_between(on, used)),
+            _ => None,
+        },
+    };
+    (staleness, t_c_on_time)
+}
+
+/// The error for a message the mode needs and the log lacks.
+fn missing(meta: &LogMeta, what: String) -> DataError {
+    DataError::Missing {
+        log: meta.path.clone(),
+        what,
+    }
+}
+
+/// A stale mode's camera frame and primary sweep: the ones closest to the synchronized pair
+/// moved back by the mode's staleness (within half a period), or the synchronized ones where a
+/// modality is not stale.
+fn stale_pair(
+    reader: &LogReader,
+    meta: &LogMeta,
+    key: SampleKey,
+    sync: IndexEntry,
+    key_sweep: Option<IndexEntry>,
+    camera_s: f64,
+    lidar_s: f64,
+) -> Result<(IndexEntry, Option<IndexEntry>)> {
+    let cam = &meta.cameras[key.camera as usize];
+    let primary = &meta.lidars[meta.primary];
+    let tol = meta.period_ns / 2;
+    let frame = if camera_s != 0.0 {
+        let want = shift(sync.publish_time, -camera_s);
+        let topic = names::camera_image_topic(&cam.name);
+        closest_within(reader, &topic, want, tol).ok_or_else(|| {
+            missing(
+                meta,
+                format!("camera {}: no frame near {want} ns", cam.name),
+            )
+        })?
+    } else {
+        sync
+    };
+    let sweep = if lidar_s != 0.0 {
+        let want = shift(t_l_of(meta, key), -lidar_s);
+        let topic = names::lidar_topic(&primary.name);
+        let e = closest_within(reader, &topic, want, tol).ok_or_else(|| {
+            missing(
+                meta,
+                format!("LiDAR {}: no sweep near {want} ns", primary.name),
+            )
+        })?;
+        Some(e)
+    } else {
+        key_sweep
+    };
+    Ok((frame, sweep))
+}
+
+/// The on-vehicle choice at the decision time `T_L + budget`, cycle by cycle: this sweep's
+/// data if it has arrived, older (stale) data if not, never the next cycle's (the camera
+/// frames of a cycle precede its `T_L`).
+fn on_vehicle(
+    reader: &LogReader,
+    meta: &LogMeta,
+    key: SampleKey,
+    budget_s: f64,
+    choice: &mut Choice,
+    warnings: &mut Vec<String>,
+) -> Result<()> {
+    let cam = &meta.cameras[key.camera as usize];
+    let t_l = t_l_of(meta, key);
+    let d = shift(t_l, budget_s);
+    choice.decision = Some(d);
+    let cam_topic = names::camera_image_topic(&cam.name);
+    choice.frame = reader
+        .latest_arrived_captured_by(&cam_topic, d, t_l)
+        .ok_or_else(|| {
+            missing(
+                meta,
+                format!("camera {}: no frame had arrived by {d} ns", cam.name),
+            )
+        })?;
+    for (i, l) in meta.lidars.iter().enumerate() {
+        match reader.latest_arrived_captured_by(&names::lidar_topic(&l.name), d, t_l) {
+            Some(e) => choice.lidar.push((i, e)),
+            None => warnings.push(format!(
+                "LiDAR {}: no sweep had arrived by the decision time {d} ns",
+                l.name
+            )),
+        }
+    }
+    // Primary first, as in the other modes.
+    choice.lidar.sort_by_key(|(i, _)| *i != meta.primary);
+    choice.radar_end = Some(d);
+    choice.arrived_by = Some(d);
+    Ok(())
 }
 
 pub(super) fn t_l_of(meta: &LogMeta, key: SampleKey) -> Nanos {

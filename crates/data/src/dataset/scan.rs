@@ -133,6 +133,9 @@ pub(super) fn scan_log(path: &Path, cfg: &SampleConfig) -> std::result::Result<S
     }
 }
 
+/// Reads what samples of a log need (sensors with their extrinsics, cameras with their
+/// calibration and phase, the primary LiDAR's sweeps) and which `(sweep, camera)` keys the
+/// configured mode can assemble.
 pub(super) fn scan_log_into(
     path: &Path,
     cfg: &SampleConfig,
@@ -152,8 +155,6 @@ pub(super) fn scan_log_into(
     let (Some(&first_pose), Some(&last_pose)) = (pose_times.first(), pose_times.last()) else {
         return Err("no ego poses (world <- ego) on /tf".into());
     };
-    let covered =
-        |t: Nanos| t + MAX_EXTRAPOLATION_NS >= first_pose && t <= last_pose + MAX_EXTRAPOLATION_NS;
     let statics = static_extrinsics(&reader, first_pose);
     let extrinsic = |frame: &str| {
         statics
@@ -161,28 +162,23 @@ pub(super) fn scan_log_into(
             .copied()
             .or_else(|| reader.extrinsic(frame))
     };
-    let sensors =
-        |list: Vec<String>, frame: fn(&str) -> String, kind: &str, notes: &mut Vec<String>| {
-            let mut out = Vec::new();
-            for name in list {
-                match extrinsic(&frame(&name)) {
-                    Some(p) => out.push(Sensor {
-                        name,
-                        ego_from_sensor: p,
-                    }),
-                    None => notes.push(format!(
-                        "{kind} {name}: no extrinsic ego <- {} on /tf; left out",
-                        frame(&name)
-                    )),
-                }
-            }
-            out
-        };
-    let lidars = sensors(reader.lidars(), names::lidar_frame, "LiDAR", notes);
+    let lidars = with_extrinsics(
+        reader.lidars(),
+        names::lidar_frame,
+        "LiDAR",
+        &extrinsic,
+        notes,
+    );
     if lidars.is_empty() {
         return Err("no LiDAR topic with an extrinsic (samples are made per LiDAR sweep)".into());
     }
-    let radars = sensors(reader.radars(), names::radar_frame, "radar", notes);
+    let radars = with_extrinsics(
+        reader.radars(),
+        names::radar_frame,
+        "radar",
+        &extrinsic,
+        notes,
+    );
     if radars.is_empty() {
         notes.push("no radar topic: samples have no radar points".into());
     }
@@ -197,7 +193,68 @@ pub(super) fn scan_log_into(
         .map(|e| e.publish_time)
         .collect();
     let period_ns = median_gap(&sweeps).unwrap_or(DEFAULT_PERIOD_NS);
+    let cameras = usable_cameras(&reader, cfg, &sweeps, period_ns, &extrinsic, notes);
+    if cameras.is_empty() {
+        return Err("no usable camera (calibration, extrinsic and frames)".into());
+    }
+    let covered =
+        |t: Nanos| t + MAX_EXTRAPOLATION_NS >= first_pose && t <= last_pose + MAX_EXTRAPOLATION_NS;
+    let timeline = Timeline {
+        lidar_topic: names::lidar_topic(&lidars[primary].name),
+        sweeps: &sweeps,
+        period_ns,
+        cameras: &cameras,
+    };
+    let keys = sample_keys(&reader, cfg, &timeline, covered, notes);
+    let meta = LogMeta {
+        path: path.to_path_buf(),
+        lidars,
+        primary,
+        radars,
+        cameras,
+        sweeps,
+        period_ns,
+        track: OnceLock::new(),
+        labeled: !reader.labels().is_empty(),
+    };
+    Ok((meta, keys))
+}
 
+/// The sensors of `list` whose extrinsic `ego <- frame(name)` the log has; the others are
+/// left out with a note.
+fn with_extrinsics(
+    list: Vec<String>,
+    frame: fn(&str) -> String,
+    kind: &str,
+    extrinsic: &dyn Fn(&str) -> Option<Pose>,
+    notes: &mut Vec<String>,
+) -> Vec<Sensor> {
+    let mut out = Vec::new();
+    for name in list {
+        match extrinsic(&frame(&name)) {
+            Some(p) => out.push(Sensor {
+                name,
+                ego_from_sensor: p,
+            }),
+            None => notes.push(format!(
+                "{kind} {name}: no extrinsic ego <- {} on /tf; left out",
+                frame(&name)
+            )),
+        }
+    }
+    out
+}
+
+/// The configured cameras that have a calibration, an extrinsic and frames phase-locked to
+/// the sweeps, each with its median phase `T_L - T_C`; the others are left out with a note.
+fn usable_cameras(
+    reader: &LogReader,
+    cfg: &SampleConfig,
+    sweeps: &[Nanos],
+    period_ns: Nanos,
+    extrinsic: &dyn Fn(&str) -> Option<Pose>,
+    notes: &mut Vec<String>,
+) -> Vec<Camera> {
     let mut cameras = Vec::new();
     let in_log = reader.cameras();
     for want in &cfg.cameras {
@@ -248,42 +305,47 @@ pub(super) fn scan_log_into(
             phase_ns: phases[phases.len() / 2],
         });
     }
-    if cameras.is_empty() {
-        return Err("no usable camera (calibration, extrinsic and frames)".into());
-    }
+    cameras
+}
 
-    let lidar_topic = names::lidar_topic(&lidars[primary].name);
+/// The primary LiDAR's sweep times and the cameras samples pair them with.
+struct Timeline<'a> {
+    lidar_topic: String,
+    sweeps: &'a [Nanos],
+    period_ns: Nanos,
+    cameras: &'a [Camera],
+}
+
+/// The `(sweep, camera)` keys whose messages the mode can find, with the pose track covering
+/// the sweep; a note counts the others.
+fn sample_keys(
+    reader: &LogReader,
+    cfg: &SampleConfig,
+    tl: &Timeline<'_>,
+    covered: impl Fn(Nanos) -> bool,
+    notes: &mut Vec<String>,
+) -> Vec<(u32, u16)> {
+    let period_ns = tl.period_ns;
     let mut keys = Vec::new();
     let mut lost = 0usize;
-    for (k, &t_l) in sweeps.iter().enumerate() {
+    for (k, &t_l) in tl.sweeps.iter().enumerate() {
         if !covered(t_l) || !covered(t_l.saturating_sub(period_ns)) {
-            lost += cameras.len();
+            lost += tl.cameras.len();
             continue;
         }
-        for (c, cam) in cameras.iter().enumerate() {
+        for (c, cam) in tl.cameras.iter().enumerate() {
             let frames = reader.camera_frames(&cam.name);
             let topic = names::camera_image_topic(&cam.name);
             let sync = sync_frame(frames, t_l, period_ns);
+            let near = |topic: &str, t: Nanos| closest_within(reader, topic, t, period_ns / 2);
             let ok = match cfg.mode {
                 Mode::Synchronized | Mode::Augmented { .. } => sync.is_some(),
                 Mode::Stale {
                     camera_s, lidar_s, ..
-                } => {
-                    let tol = period_ns / 2;
-                    sync.is_some_and(|s| {
-                        (camera_s == 0.0
-                            || closest_within(
-                                &reader,
-                                &topic,
-                                shift(s.publish_time, -camera_s),
-                                tol,
-                            )
-                            .is_some())
-                            && (lidar_s == 0.0
-                                || closest_within(&reader, &lidar_topic, shift(t_l, -lidar_s), tol)
-                                    .is_some())
-                    })
-                }
+                } => sync.is_some_and(|s| {
+                    (camera_s == 0.0 || near(&topic, shift(s.publish_time, -camera_s)).is_some())
+                        && (lidar_s == 0.0 || near(&tl.lidar_topic, shift(t_l, -lidar_s)).is_some())
+                }),
                 Mode::OnVehicle { budget_s } => reader
                     .latest_arrived(&topic, shift(t_l, budget_s))
                     .is_some(),
@@ -299,20 +361,9 @@ pub(super) fn scan_log_into(
         notes.push(format!(
             "{lost} of {} (sweep, camera) pairs cannot be assembled in mode {} (lost frames, \
              log edges or missing poses)",
-            sweeps.len() * cameras.len(),
+            tl.sweeps.len() * tl.cameras.len(),
             cfg.mode.name()
         ));
     }
-    let meta = LogMeta {
-        path: path.to_path_buf(),
-        lidars,
-        primary,
-        radars,
-        cameras,
-        sweeps,
-        period_ns,
-        track: OnceLock::new(),
-        labeled: !reader.labels().is_empty(),
-    };
-    Ok((meta, keys))
+    keys
 }

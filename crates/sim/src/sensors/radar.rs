@@ -209,7 +209,91 @@ struct Detection {
     origin: RadarOrigin,
 }
 
-/// [`simulate_scan`], plus what produced each detection.
+/// The geometry one scan shares: field of view, range gates and the sensor's pose and
+/// velocity at the scan's instant `t_r`.
+struct ScanGeometry {
+    t_r: Nanos,
+    min_range: f64,
+    max_range: f64,
+    /// Half fields of view, radians.
+    half_h: f64,
+    half_v: f64,
+    world_from_sensor: Pose,
+    sensor_from_world: Pose,
+    /// The sensor's origin in the world.
+    origin: Point3<f64>,
+    /// The sensor's velocity in the world.
+    v_sensor: Vector3<f64>,
+    snr_offset_db: f64,
+}
+
+impl ScanGeometry {
+    /// `None` when the config sees nothing (no points allowed, an empty or NaN range gate).
+    fn new(world: &World, cfg: &RadarConfig, ego_from_radar: &Pose, t_r: Nanos) -> Option<Self> {
+        let max_range = cfg.max_range_m;
+        let min_range = cfg.min_range_m.max(0.0);
+        if cfg.max_points == 0 || max_range.is_nan() || max_range <= min_range {
+            return None;
+        }
+        // Half fields of view; a non-finite config value sees nothing rather than panicking.
+        let half = |deg: f64, max: f64| {
+            let h = deg.to_radians() / 2.0;
+            if h.is_finite() {
+                h.clamp(0.0, max)
+            } else {
+                0.0
+            }
+        };
+        let world_from_sensor = world.ego_pose(t_r) * ego_from_radar;
+        Some(Self {
+            t_r,
+            min_range,
+            max_range,
+            half_h: half(cfg.hfov_deg, std::f64::consts::PI),
+            half_v: half(cfg.vfov_deg, std::f64::consts::FRAC_PI_2),
+            sensor_from_world: world_from_sensor.inverse(),
+            origin: Point3::from(world_from_sensor.translation.vector),
+            world_from_sensor,
+            v_sensor: sensor_velocity(world, ego_from_radar, t_r),
+            snr_offset_db: cfg.snr_offset_db,
+        })
+    }
+
+    fn in_fov(&self, range: f64, az: f64, el: f64) -> bool {
+        (self.min_range..=self.max_range).contains(&range)
+            && az.abs() <= self.half_h
+            && el.abs() <= self.half_v
+    }
+
+    /// The radar equation's SNR of a target of `rcs` dBsm at `range`, dB.
+    fn snr_of(&self, rcs: f64, range: f64) -> f64 {
+        rcs + self.snr_offset_db - 40.0 * range.max(1e-3).log10()
+    }
+
+    /// Objects that may be seen: in range and overlapping the horizontal field of view.
+    fn candidates(&self, world: &World) -> Vec<usize> {
+        world
+            .objects
+            .iter()
+            .enumerate()
+            .filter(|(_, obj)| {
+                let c =
+                    self.sensor_from_world * Point3::from(obj.pose_at(self.t_r).translation.vector);
+                let (d, r) = (c.coords.norm(), obj.bound_radius);
+                if d - r > self.max_range {
+                    return false;
+                }
+                let dh = c.x.hypot(c.y);
+                dh <= r || c.y.atan2(c.x).abs() - (r / dh).asin() <= self.half_h
+            })
+            .map(|(i, _)| i)
+            .collect()
+    }
+}
+
+/// [`simulate_scan`], plus what produced each detection. The stages, in the order they draw
+/// from `rng`: object scattering centres, ghosts of strong ones, clutter, the strongest
+/// `max_points` kept, measurement noise.
 pub fn simulate_scan_with_truth(
     world: &World,
     cfg: &RadarConfig,
@@ -222,58 +306,58 @@ pub fn simulate_scan_with_truth(
         t_r,
         points: Vec::new(),
     };
-    let max_range = cfg.max_range_m;
-    let min_range = cfg.min_range_m.max(0.0);
-    if cfg.max_points == 0 || max_range.is_nan() || max_range <= min_range {
+    let Some(g) = ScanGeometry::new(world, cfg, ego_from_radar, t_r) else {
         return (scan, Vec::new());
+    };
+    let mut dets = object_detections(world, cfg, &g, rng);
+    add_ghosts(cfg, &g, &mut dets, rng);
+    add_clutter(cfg, &g, &mut dets, rng);
+
+    // Keep the strongest; sort_by is stable, so ties keep generation order (determinism).
+    dets.sort_by(|a, b| b.snr.total_cmp(&a.snr));
+    dets.truncate(cfg.max_points as usize);
+
+    let interval = cfg.doppler_interval_mps;
+    let mut origins = Vec::with_capacity(dets.len());
+    for d in &dets {
+        let range = (d.range + gauss(rng, cfg.range_sigma_m)).max(g.min_range);
+        let az = wrap_pi(d.azimuth + gauss(rng, cfg.azimuth_sigma_deg.to_radians()));
+        let el = d.elevation + gauss(rng, cfg.elevation_sigma_deg.to_radians());
+        let doppler = wrap_doppler(d.doppler + gauss(rng, cfg.doppler_sigma_mps), interval);
+        let p = spherical(range, az, el);
+        scan.points.push(RadarPoint {
+            xyz: [p.x as f32, p.y as f32, p.z as f32],
+            // The radar's own RCS estimate: its SNR and range through the radar equation.
+            rcs: (d.snr - cfg.snr_offset_db + 40.0 * range.log10()) as f32,
+            snr: d.snr as f32,
+            doppler: doppler as f32,
+            doppler_interval: interval as f32,
+            t: 0.0,
+        });
+        origins.push(d.origin);
     }
-    // Half fields of view; a non-finite config value sees nothing rather than panicking.
-    let half = |deg: f64, max: f64| {
-        let h = deg.to_radians() / 2.0;
-        if h.is_finite() {
-            h.clamp(0.0, max)
-        } else {
-            0.0
-        }
-    };
-    let half_h = half(cfg.hfov_deg, std::f64::consts::PI);
-    let half_v = half(cfg.vfov_deg, std::f64::consts::FRAC_PI_2);
-    let world_from_sensor = world.ego_pose(t_r) * ego_from_radar;
-    let sensor_from_world = world_from_sensor.inverse();
-    let origin = Point3::from(world_from_sensor.translation.vector);
-    let v_sensor = sensor_velocity(world, ego_from_radar, t_r);
-    let in_fov = |range: f64, az: f64, el: f64| {
-        (min_range..=max_range).contains(&range) && az.abs() <= half_h && el.abs() <= half_v
-    };
-    let snr_of = |rcs: f64, range: f64| rcs + cfg.snr_offset_db - 40.0 * range.max(1e-3).log10();
+    (scan, origins)
+}
 
-    // Objects that may be seen: in range and overlapping the horizontal field of view.
-    let candidates: Vec<usize> = world
-        .objects
-        .iter()
-        .enumerate()
-        .filter(|(_, obj)| {
-            let c = sensor_from_world * Point3::from(obj.pose_at(t_r).translation.vector);
-            let (d, r) = (c.coords.norm(), obj.bound_radius);
-            if d - r > max_range {
-                return false;
-            }
-            let dh = c.x.hypot(c.y);
-            dh <= r || c.y.atan2(c.x).abs() - (r / dh).asin() <= half_h
-        })
-        .map(|(i, _)| i)
-        .collect();
-
+/// Detections of the objects' scattering centres: random points on their parts, kept where
+/// the ray reaches them unoccluded, in the field of view and over the SNR threshold.
+fn object_detections(
+    world: &World,
+    cfg: &RadarConfig,
+    g: &ScanGeometry,
+    rng: &mut impl Rng,
+) -> Vec<Detection> {
+    let candidates = g.candidates(world);
     // All rays of the scan share its instant: freeze the candidates once.
     let mut snap = Snapshot::default();
-    snap.fill(world, &candidates, t_r);
+    snap.fill(world, &candidates, g.t_r);
     let mut dets: Vec<Detection> = Vec::new();
     for &i in &candidates {
         let obj = &world.objects[i];
         if obj.parts.is_empty() {
             continue;
         }
-        let pose = obj.pose_at(t_r);
+        let pose = obj.pose_at(g.t_r);
         // Scattering centres this scan: up to the kind's number (aspect changes them).
         let k = rng.random_range(1..=reflections(obj));
         let rcs_obj = object_rcs_dbsm(obj) - 5.0 * (k as f64).log10();
@@ -284,30 +368,30 @@ pub fn simulate_scan_with_truth(
             }
             let part = &obj.parts[rng.random_range(0..obj.parts.len())];
             let target = pose * part.offset * random_point_in(&part.shape, rng);
-            let to = target - origin;
+            let to = target - g.origin;
             let Some(dir) = to.try_normalize(1e-9) else {
                 continue;
             };
-            let d_s = sensor_from_world.rotation * dir;
+            let d_s = g.sensor_from_world.rotation * dir;
             let (az, el) = (d_s.y.atan2(d_s.x), d_s.z.asin());
-            if !in_fov(to.norm().min(max_range), az, el) {
+            if !g.in_fov(to.norm().min(g.max_range), az, el) {
                 continue;
             }
-            let Some(hit) = snap.raycast(world, &origin, &dir, max_range) else {
+            let Some(hit) = snap.raycast(world, &g.origin, &dir, g.max_range) else {
                 continue;
             };
-            if hit.object != Some(i) || hit.distance < min_range {
+            if hit.object != Some(i) || hit.distance < g.min_range {
                 continue; // occluded by something else, or too close
             }
             found += 1;
-            let p = origin + dir * hit.distance;
+            let p = g.origin + dir * hit.distance;
             let cos_inc = hit.normal.dot(&dir).abs();
             let rcs = rcs_obj + 10.0 * (0.2 + 0.8 * cos_inc).log10() + gauss(rng, cfg.rcs_sigma_db);
-            let snr = snr_of(rcs, hit.distance) + gauss(rng, cfg.snr_sigma_db);
+            let snr = g.snr_of(rcs, hit.distance) + gauss(rng, cfg.snr_sigma_db);
             if snr < cfg.snr_threshold_db {
                 continue;
             }
-            let radial = dir.dot(&(object_point_velocity(world, i, &p, t_r) - v_sensor));
+            let radial = dir.dot(&(object_point_velocity(world, i, &p, g.t_r) - g.v_sensor));
             dets.push(Detection {
                 range: hit.distance,
                 azimuth: az,
@@ -318,8 +402,12 @@ pub fn simulate_scan_with_truth(
             });
         }
     }
+    dets
+}
 
-    // Ghosts of strong detections.
+/// Ghosts of strong object detections: a double bounce (twice the range and Doppler) or a
+/// reflection off the road (the target mirrored under the ground plane).
+fn add_ghosts(cfg: &RadarConfig, g: &ScanGeometry, dets: &mut Vec<Detection>, rng: &mut impl Rng) {
     let n_real = dets.len();
     for j in 0..n_real {
         let RadarOrigin::Object(i) = dets[j].origin else {
@@ -341,10 +429,10 @@ pub fn simulate_scan_with_truth(
             }
         } else {
             // Reflection off the road: the target mirrored under the ground plane.
-            let dir = world_from_sensor.rotation * spherical(1.0, d.azimuth, d.elevation);
-            let p = origin + dir * d.range;
+            let dir = g.world_from_sensor.rotation * spherical(1.0, d.azimuth, d.elevation);
+            let p = g.origin + dir * d.range;
             let mirrored = Point3::new(p.x, p.y, -p.z);
-            let m = sensor_from_world * mirrored;
+            let m = g.sensor_from_world * mirrored;
             let range = m.coords.norm();
             Detection {
                 range,
@@ -355,57 +443,36 @@ pub fn simulate_scan_with_truth(
                 origin: RadarOrigin::Ghost(i),
             }
         };
-        if ghost.snr >= cfg.snr_threshold_db && in_fov(ghost.range, ghost.azimuth, ghost.elevation)
+        if ghost.snr >= cfg.snr_threshold_db
+            && g.in_fov(ghost.range, ghost.azimuth, ghost.elevation)
         {
             dets.push(ghost);
         }
     }
+}
 
-    // Clutter: false alarms spread uniformly over the field of view's area, just over the
-    // threshold, moving with the static world.
+/// Clutter: false alarms spread uniformly over the field of view's area, just over the
+/// threshold, moving with the static world.
+fn add_clutter(cfg: &RadarConfig, g: &ScanGeometry, dets: &mut Vec<Detection>, rng: &mut impl Rng) {
+    let (min_range, max_range) = (g.min_range, g.max_range);
     let n_clutter = poisson(rng, cfg.clutter_rate, cfg.max_points as usize);
     for _ in 0..n_clutter {
         let u: f64 = rng.random();
         let range =
             (min_range * min_range + u * (max_range * max_range - min_range * min_range)).sqrt();
-        let azimuth = rng.random_range(-half_h..=half_h);
-        let elevation = rng.random_range(-half_v..=half_v) * 0.3;
-        let dir = world_from_sensor.rotation * spherical(1.0, azimuth, elevation);
+        let azimuth = rng.random_range(-g.half_h..=g.half_h);
+        let elevation = rng.random_range(-g.half_v..=g.half_v) * 0.3;
+        let dir = g.world_from_sensor.rotation * spherical(1.0, azimuth, elevation);
         let snr = cfg.snr_threshold_db - 2.0 * (1.0 - rng.random::<f64>()).ln();
         dets.push(Detection {
             range,
             azimuth,
             elevation,
             snr,
-            doppler: -dir.dot(&v_sensor),
+            doppler: -dir.dot(&g.v_sensor),
             origin: RadarOrigin::Clutter,
         });
     }
-
-    // Keep the strongest; sort_by is stable, so ties keep generation order (determinism).
-    dets.sort_by(|a, b| b.snr.total_cmp(&a.snr));
-    dets.truncate(cfg.max_points as usize);
-
-    let interval = cfg.doppler_interval_mps;
-    let mut origins = Vec::with_capacity(dets.len());
-    for d in &dets {
-        let range = (d.range + gauss(rng, cfg.range_sigma_m)).max(min_range);
-        let az = wrap_pi(d.azimuth + gauss(rng, cfg.azimuth_sigma_deg.to_radians()));
-        let el = d.elevation + gauss(rng, cfg.elevation_sigma_deg.to_radians());
-        let doppler = wrap_doppler(d.doppler + gauss(rng, cfg.doppler_sigma_mps), interval);
-        let p = spherical(range, az, el);
-        scan.points.push(RadarPoint {
-            xyz: [p.x as f32, p.y as f32, p.z as f32],
-            // The radar's own RCS estimate: its SNR and range through the radar equation.
-            rcs: (d.snr - cfg.snr_offset_db + 40.0 * range.log10()) as f32,
-            snr: d.snr as f32,
-            doppler: doppler as f32,
-            doppler_interval: interval as f32,
-            t: 0.0,
-        });
-        origins.push(d.origin);
-    }
-    (scan, origins)
 }
 
 fn spherical(range: f64, az: f64, el: f64) -> Vector3<f64> {
