@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use stalefusion_data::{Dataset, Mode, Reference, SampleConfig, to_tensors};
+use stalefusion_data::{Dataset, Mode, Reference, Sample, SampleConfig, to_tensors};
 use stalefusion_logs::{LogReader, LogWriter};
 use stalefusion_run::Policy;
 use stalefusion_run::model::{device, load, locate};
@@ -67,28 +67,7 @@ pub fn run(args: Args) -> Result<()> {
     let device = device(&args.device)?;
     let (model, model_cfg) = load(&args.checkpoint, &device)
         .with_context(|| format!("loading the model from {}", args.checkpoint.display()))?;
-    let reference = match &args.reference {
-        Some(name) => Reference::from_name(name).map_err(anyhow::Error::msg)?,
-        None => locate(&args.checkpoint)?
-            .trained_reference()?
-            .unwrap_or_default(),
-    };
-    println!("reference convention: {}", reference.name());
-    let mut sample_cfg = SampleConfig {
-        mode: Mode::OnVehicle {
-            budget_s: args.budget_ms / 1000.0,
-        },
-        reference,
-        ..SampleConfig::default()
-    };
-    if let Some(cams) = &args.cameras {
-        sample_cfg.cameras = cams.clone();
-    }
-    let ds = Dataset::open(std::slice::from_ref(&args.log), sample_cfg)
-        .with_context(|| format!("opening {}", args.log.display()))?;
-    for line in ds.report() {
-        eprintln!("note: {line}");
-    }
+    let ds = open_log(&args)?;
     let reader =
         LogReader::open(&args.log).with_context(|| format!("opening {}", args.log.display()))?;
     let indices = match args.max_frames {
@@ -143,21 +122,12 @@ pub fn run(args: Args) -> Result<()> {
         writer
             .write_detections(&sample.meta.camera, sample.meta.t_ref, &dets, arrival)
             .with_context(|| format!("writing {}", args.out.display()))?;
-        let ms =
-            |v: Option<f64>| v.map_or_else(|| "missing".to_string(), |s| format!("{:.1}", s * 1e3));
-        csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{:.2},{:.2},{}\n",
-            sample.meta.t_l,
-            sample.meta.camera,
-            sample.meta.t_c,
-            sample.meta.t_ref,
-            ms(Some(sample.meta.staleness.camera_s)),
-            ms(sample.meta.staleness.lidar_s),
-            ms(sample.meta.staleness.radar_s),
-            branch.name(),
-            assemble * 1e3,
-            model_s * 1e3,
-            dets.len()
+        csv.push_str(&csv_row(
+            &sample,
+            &branch.name(),
+            assemble,
+            model_s,
+            dets.len(),
         ));
         if let Some(dir) = &args.png_dir
             && let Ok(Some(frame)) =
@@ -175,12 +145,6 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("finishing {}", args.out.display()))?;
     let csv_path = PathBuf::from(format!("{}.frames.csv", args.out.display()));
     std::fs::write(&csv_path, csv).with_context(|| format!("writing {}", csv_path.display()))?;
-    latencies.sort_by(f64::total_cmp);
-    let pct = |p: f64| {
-        latencies
-            .get(((latencies.len() as f64 - 1.0) * p).round() as usize)
-            .map_or(f64::NAN, |v| v * 1e3)
-    };
     println!(
         "{} frames ({failed} failed, policy {}) -> {} and {}",
         latencies.len(),
@@ -188,14 +152,74 @@ pub fn run(args: Args) -> Result<()> {
         args.out.display(),
         csv_path.display()
     );
-    println!(
-        "model latency per frame: median {:.1} ms, p90 {:.1} ms, max {:.1} ms",
-        pct(0.5),
-        pct(0.9),
-        pct(1.0)
-    );
+    println!("{}", latency_line(latencies));
     for (b, n) in &branches {
         println!("  {b}: {n} frames");
     }
     Ok(())
+}
+
+/// The log as an on-vehicle dataset: samples at each decision time, under the reference
+/// convention of `--reference` or of the model's run.
+fn open_log(args: &Args) -> Result<Dataset> {
+    let reference = match &args.reference {
+        Some(name) => Reference::from_name(name).map_err(anyhow::Error::msg)?,
+        None => locate(&args.checkpoint)?
+            .trained_reference()?
+            .unwrap_or_default(),
+    };
+    println!("reference convention: {}", reference.name());
+    let mut sample_cfg = SampleConfig {
+        mode: Mode::OnVehicle {
+            budget_s: args.budget_ms / 1000.0,
+        },
+        reference,
+        ..SampleConfig::default()
+    };
+    if let Some(cams) = &args.cameras {
+        sample_cfg.cameras = cams.clone();
+    }
+    let ds = Dataset::open(std::slice::from_ref(&args.log), sample_cfg)
+        .with_context(|| format!("opening {}", args.log.display()))?;
+    for line in ds.report() {
+        eprintln!("note: {line}");
+    }
+    Ok(ds)
+}
+
+/// One frame's line of the frames CSV (times in ns, staleness and latency in ms).
+fn csv_row(sample: &Sample, branch: &str, assemble_s: f64, model_s: f64, dets: usize) -> String {
+    let ms =
+        |v: Option<f64>| v.map_or_else(|| "missing".to_string(), |s| format!("{:.1}", s * 1e3));
+    let m = &sample.meta;
+    format!(
+        "{},{},{},{},{},{},{},{},{:.2},{:.2},{}\n",
+        m.t_l,
+        m.camera,
+        m.t_c,
+        m.t_ref,
+        ms(Some(m.staleness.camera_s)),
+        ms(m.staleness.lidar_s),
+        ms(m.staleness.radar_s),
+        branch,
+        assemble_s * 1e3,
+        model_s * 1e3,
+        dets
+    )
+}
+
+/// Median, p90 and max of the per-frame model latencies (seconds), as a line in ms.
+fn latency_line(mut latencies: Vec<f64>) -> String {
+    latencies.sort_by(f64::total_cmp);
+    let pct = |p: f64| {
+        latencies
+            .get(((latencies.len() as f64 - 1.0) * p).round() as usize)
+            .map_or(f64::NAN, |v| v * 1e3)
+    };
+    format!(
+        "model latency per frame: median {:.1} ms, p90 {:.1} ms, max {:.1} ms",
+        pct(0.5),
+        pct(0.9),
+        pct(1.0)
+    )
 }

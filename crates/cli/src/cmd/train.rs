@@ -1,16 +1,17 @@
 //! `stalefusion train`: train a detector from a run config.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use indicatif::{ProgressBar, ProgressStyle};
 use stalefusion_data::Dataset;
-use stalefusion_detector::{InputLayout, io};
+use stalefusion_detector::{Detector, InputLayout, io};
 use stalefusion_run::model::{FINAL_MODEL_DIR, ModelSource, locate};
+use stalefusion_run::sources::Logs;
 use stalefusion_run::{DetectorTask, RunConfig, Stage, sources};
-use stalefusion_train::Trainer;
+use stalefusion_train::{TrainSummary, Trainer};
 
 /// Train a detector. Everything is in the run config (data, sample assembly and augmentation,
 /// model preset, optimizer, steps, seed); simulated datasets that do not exist yet are
@@ -92,46 +93,15 @@ pub fn run(args: Args) -> Result<()> {
     );
     let model_cfg = cfg.model_config()?.resolve(&layout)?;
 
-    // The resolved configs, so that evaluation and inference need only the run directory.
     let model_json = serde_json::to_string_pretty(&model_cfg)?;
-    std::fs::write(out.join(io::CONFIG_FILE), &model_json)
-        .with_context(|| format!("writing {}", out.join(io::CONFIG_FILE).display()))?;
-    std::fs::write(out.join("run.toml"), toml::to_string(&cfg)?)
-        .with_context(|| format!("writing {}", out.join("run.toml").display()))?;
-    std::fs::write(
-        out.join("logs.json"),
-        serde_json::to_string_pretty(&serde_json::json!({
-            "train": logs.train, "val": logs.val, "calib": logs.calib
-        }))?,
-    )?;
+    write_run_files(&out, &cfg, &model_json, &logs)?;
 
     let mut devices = cfg.training_devices()?.into_iter().map(|d| d.autodiff());
     let device = devices.next().context("no training device")?;
     let replicas: Vec<_> = devices.collect();
     let mut model = model_cfg.init(&device);
     if let Some(source) = cfg.model.init_from.as_ref().filter(|_| !args.resume) {
-        let dir = match locate(source)? {
-            ModelSource::Model(dir) => dir,
-            ModelSource::Checkpoint { dir, .. } => bail!(
-                "model.init_from = {}: a trainer checkpoint ({}); name a finished run or a \
-                 model directory (model.json + model.bpk)",
-                source.display(),
-                dir.display()
-            ),
-        };
-        let (loaded, report) = io::init_from(model, &dir, &cfg.model.init_only)?;
-        model = loaded;
-        eprintln!(
-            "initialized {} tensors from {}; {} kept their initialization{}, {} of it unused",
-            report.loaded,
-            dir.display(),
-            report.kept.len(),
-            report
-                .kept
-                .first()
-                .map_or(String::new(), |k| format!(" (e.g. {k})")),
-            report.unused.len()
-        );
+        model = init_from(model, source, &cfg.model.init_only)?;
     }
     let fingerprint = serde_json::to_string(&(&cfg.data, &model_json))?;
     let samples = train.len();
@@ -183,14 +153,7 @@ pub fn run(args: Args) -> Result<()> {
     if s.end_step >= s.total_steps {
         let dir = out.join(FINAL_MODEL_DIR);
         io::save(&output.model.valid(), &model_cfg, &dir)?;
-        println!(
-            "trained {} steps ({} this time) in {:.1} s, final loss {:.4}; model in {}",
-            s.end_step,
-            s.end_step - s.start_step,
-            s.wall_s,
-            s.final_loss.unwrap_or(f64::NAN),
-            dir.display()
-        );
+        println!("{}", finished(s, &dir));
     } else {
         println!(
             "stopped after step {} of {}; continue with --resume",
@@ -220,4 +183,60 @@ pub fn run(args: Args) -> Result<()> {
         ))?;
     }
     Ok(())
+}
+
+/// The resolved configs and the log lists, so that calibration, evaluation and inference need
+/// only the run directory.
+fn write_run_files(out: &Path, cfg: &RunConfig, model_json: &str, logs: &Logs) -> Result<()> {
+    let write = |name: &str, text: String| {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    };
+    write(io::CONFIG_FILE, model_json.to_string())?;
+    write("run.toml", toml::to_string(cfg)?)?;
+    write(
+        "logs.json",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "train": logs.train, "val": logs.val, "calib": logs.calib
+        }))?,
+    )
+}
+
+/// `[model] init_from`: the tensors of a finished run or model directory loaded into `model`
+/// (those of `only` alone when it is not empty), with a report of what was loaded.
+fn init_from(model: Detector, source: &Path, only: &[String]) -> Result<Detector> {
+    let dir = match locate(source)? {
+        ModelSource::Model(dir) => dir,
+        ModelSource::Checkpoint { dir, .. } => bail!(
+            "model.init_from = {}: a trainer checkpoint ({}); name a finished run or a \
+             model directory (model.json + model.bpk)",
+            source.display(),
+            dir.display()
+        ),
+    };
+    let (loaded, report) = io::init_from(model, &dir, only)?;
+    eprintln!(
+        "initialized {} tensors from {}; {} kept their initialization{}, {} of it unused",
+        report.loaded,
+        dir.display(),
+        report.kept.len(),
+        report
+            .kept
+            .first()
+            .map_or(String::new(), |k| format!(" (e.g. {k})")),
+        report.unused.len()
+    );
+    Ok(loaded)
+}
+
+/// The line a finished run prints.
+fn finished(s: &TrainSummary, dir: &Path) -> String {
+    format!(
+        "trained {} steps ({} this time) in {:.1} s, final loss {:.4}; model in {}",
+        s.end_step,
+        s.end_step - s.start_step,
+        s.wall_s,
+        s.final_loss.unwrap_or(f64::NAN),
+        dir.display()
+    )
 }

@@ -213,8 +213,17 @@ impl WorldConfig {
         self.lanes_per_direction as f64 * self.lane_width_m + self.parking_lane_width_m
     }
 
-    /// Checks every field; the error names the first offending one.
+    /// Checks every field; the error names the first offending one (roads, clutter, traffic,
+    /// ego, in that order).
     pub fn validate(&self) -> Result<(), WorldError> {
+        self.validate_roads()?;
+        self.validate_clutter()?;
+        self.validate_traffic()?;
+        self.validate_ego()
+    }
+
+    /// The road grid: lanes, parking, sidewalks, corners, blocks, signals.
+    fn validate_roads(&self) -> Result<(), WorldError> {
         in_range("lane_width_m", self.lane_width_m, 2.0, 6.0)?;
         if !(1..=6).contains(&self.lanes_per_direction) {
             return Err(invalid(
@@ -246,13 +255,11 @@ impl WorldConfig {
                 ),
             ));
         }
-        in_range("block_size_min_m", self.block_size_min_m, 20.0, 1000.0)?;
-        in_range("block_size_max_m", self.block_size_max_m, 20.0, 1000.0)?;
-        ordered(
-            "block_size_min_m",
-            self.block_size_min_m,
-            "block_size_max_m",
-            self.block_size_max_m,
+        range_pair(
+            ("block_size_min_m", self.block_size_min_m),
+            ("block_size_max_m", self.block_size_max_m),
+            20.0,
+            1000.0,
         )?;
         // Every road segment between two intersections needs some straight length.
         let min_block = 2.0 * (self.half_road() + self.corner_radius_m) + 20.0;
@@ -266,32 +273,26 @@ impl WorldConfig {
                 ),
             ));
         }
-        in_range("signal_cycle_s", self.signal_cycle_s, 12.0, 600.0)?;
+        in_range("signal_cycle_s", self.signal_cycle_s, 12.0, 600.0)
+    }
 
+    /// Buildings, poles, trees and parked cars.
+    fn validate_clutter(&self) -> Result<(), WorldError> {
         in_range("clutter_radius_m", self.clutter_radius_m, 0.0, 2000.0)?;
         in_range("buildings_per_100m", self.buildings_per_100m, 0.0, 20.0)?;
-        in_range(
-            "building_height_min_m",
-            self.building_height_min_m,
+        range_pair(
+            ("building_height_min_m", self.building_height_min_m),
+            ("building_height_max_m", self.building_height_max_m),
             2.0,
             500.0,
-        )?;
-        in_range(
-            "building_height_max_m",
-            self.building_height_max_m,
-            2.0,
-            500.0,
-        )?;
-        ordered(
-            "building_height_min_m",
-            self.building_height_min_m,
-            "building_height_max_m",
-            self.building_height_max_m,
         )?;
         in_range("poles_per_100m", self.poles_per_100m, 0.0, 50.0)?;
         in_range("trees_per_100m", self.trees_per_100m, 0.0, 50.0)?;
-        in_range("parked_cars_per_100m", self.parked_cars_per_100m, 0.0, 20.0)?;
+        in_range("parked_cars_per_100m", self.parked_cars_per_100m, 0.0, 20.0)
+    }
 
+    /// The agents: counts, spawn radius, speeds and behaviour probabilities.
+    fn validate_traffic(&self) -> Result<(), WorldError> {
         for (field, v) in [
             ("moving_cars", self.moving_cars),
             ("cyclists", self.cyclists),
@@ -302,49 +303,23 @@ impl WorldConfig {
             }
         }
         in_range("spawn_radius_m", self.spawn_radius_m, 10.0, 2000.0)?;
-        in_range("car_speed_min_mps", self.car_speed_min_mps, 0.5, 40.0)?;
-        in_range("car_speed_max_mps", self.car_speed_max_mps, 0.5, 40.0)?;
-        ordered(
-            "car_speed_min_mps",
-            self.car_speed_min_mps,
-            "car_speed_max_mps",
-            self.car_speed_max_mps,
+        range_pair(
+            ("car_speed_min_mps", self.car_speed_min_mps),
+            ("car_speed_max_mps", self.car_speed_max_mps),
+            0.5,
+            40.0,
         )?;
-        in_range(
-            "cyclist_speed_min_mps",
-            self.cyclist_speed_min_mps,
+        range_pair(
+            ("cyclist_speed_min_mps", self.cyclist_speed_min_mps),
+            ("cyclist_speed_max_mps", self.cyclist_speed_max_mps),
             0.5,
             20.0,
         )?;
-        in_range(
-            "cyclist_speed_max_mps",
-            self.cyclist_speed_max_mps,
-            0.5,
-            20.0,
-        )?;
-        ordered(
-            "cyclist_speed_min_mps",
-            self.cyclist_speed_min_mps,
-            "cyclist_speed_max_mps",
-            self.cyclist_speed_max_mps,
-        )?;
-        in_range(
-            "pedestrian_speed_min_mps",
-            self.pedestrian_speed_min_mps,
+        range_pair(
+            ("pedestrian_speed_min_mps", self.pedestrian_speed_min_mps),
+            ("pedestrian_speed_max_mps", self.pedestrian_speed_max_mps),
             0.1,
             4.0,
-        )?;
-        in_range(
-            "pedestrian_speed_max_mps",
-            self.pedestrian_speed_max_mps,
-            0.1,
-            4.0,
-        )?;
-        ordered(
-            "pedestrian_speed_min_mps",
-            self.pedestrian_speed_min_mps,
-            "pedestrian_speed_max_mps",
-            self.pedestrian_speed_max_mps,
         )?;
         for (field, p) in [
             (
@@ -368,8 +343,11 @@ impl WorldConfig {
             self.turn_lateral_accel_mps2,
             0.5,
             10.0,
-        )?;
+        )
+    }
 
+    /// The ego vehicle's limits and body.
+    fn validate_ego(&self) -> Result<(), WorldError> {
         in_range("ego_max_speed_mps", self.ego_max_speed_mps, 1.0, 40.0)?;
         in_range("ego_max_accel_mps2", self.ego_max_accel_mps2, 0.3, 10.0)?;
         in_range(
@@ -385,7 +363,18 @@ impl WorldConfig {
             self.ego_rear_overhang_m,
             0.0,
             self.ego_length_m / 2.0,
-        )?;
-        Ok(())
+        )
     }
+}
+
+/// A `(min, max)` pair of fields: each in `[lo, hi]`, and `min <= max`.
+fn range_pair(
+    (lo_field, lo_v): (&'static str, f64),
+    (hi_field, hi_v): (&'static str, f64),
+    lo: f64,
+    hi: f64,
+) -> Result<(), WorldError> {
+    in_range(lo_field, lo_v, lo, hi)?;
+    in_range(hi_field, hi_v, lo, hi)?;
+    ordered(lo_field, lo_v, hi_field, hi_v)
 }
