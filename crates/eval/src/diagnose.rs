@@ -275,6 +275,116 @@ fn best_iou<'a>(
     best.map(|(_, i)| i)
 }
 
+/// One frame's detections as the diagnoser sees them: the non-NaN ones (`kept`), split by the
+/// class thresholds into `above` and `below` (indices into `kept`).
+struct FrameView<'a> {
+    criterion: &'a MatchCriterion,
+    kept: &'a [Detection],
+    above: &'a [usize],
+    below: &'a [usize],
+}
+
+impl FrameView<'_> {
+    /// The detections above the threshold of `gt`'s class.
+    fn same_class<'b>(&'b self, gt: &'b GroundTruth) -> impl Iterator<Item = &'b usize> + 'b {
+        self.above
+            .iter()
+            .filter(move |&&i| self.kept[i].class == gt.class)
+    }
+
+    /// Whether detection `i` matches `gt` under the criterion.
+    fn fits(&self, i: usize, gt: &GroundTruth) -> bool {
+        self.criterion.quality(&self.kept[i], gt).is_some()
+    }
+
+    /// Whether `det` is `gt` but for its class: it overlaps in 2D, or would match with `gt`'s
+    /// class.
+    fn right_but_class(&self, det: &Detection, gt: &GroundTruth) -> bool {
+        let relabelled = Detection {
+            class: gt.class,
+            ..*det
+        };
+        det.box2.iou(&gt.box2) >= FOUND_IOU || self.criterion.quality(&relabelled, gt).is_some()
+    }
+
+    /// Why the unmatched `gt` was missed; `found` is the depth and lateral error of its best
+    /// same-class detection in 2D, if any.
+    fn miss_cause(&self, gt: &GroundTruth, found: Option<(f64, f64)>) -> MissCause {
+        let kept = self.kept;
+        if self.same_class(gt).any(|&i| self.fits(i, gt)) {
+            MissCause::Taken
+        } else if let Some((depth, lateral)) = found {
+            if depth.abs() >= lateral.abs() {
+                MissCause::Depth
+            } else {
+                MissCause::Lateral
+            }
+        } else if self
+            .above
+            .iter()
+            .filter(|&&i| kept[i].class != gt.class)
+            .any(|&i| self.right_but_class(&kept[i], gt))
+        {
+            MissCause::Class
+        } else if self
+            .below
+            .iter()
+            .filter(|&&i| kept[i].class == gt.class)
+            .any(|&i| self.fits(i, gt))
+        {
+            MissCause::Score
+        } else if best_iou(kept, self.same_class(gt), gt, OVERLAP_IOU).is_some() {
+            MissCause::Box2d
+        } else {
+            MissCause::Nothing
+        }
+    }
+
+    /// Why detection `i`, a false positive, is one; `gt_match` is the frame's matching.
+    fn fp_cause(
+        &self,
+        i: usize,
+        ground_truth: &[GroundTruth],
+        gt_match: &[Option<usize>],
+    ) -> FpCause {
+        let det = &self.kept[i];
+        let same_class = |gt: &&GroundTruth| gt.class == det.class;
+        if ground_truth
+            .iter()
+            .enumerate()
+            .any(|(j, gt)| gt.class == det.class && gt_match[j].is_some() && self.fits(i, gt))
+        {
+            FpCause::Duplicate
+        } else if let Some(gt) = ground_truth
+            .iter()
+            .filter(same_class)
+            .filter(|gt| det.box2.iou(&gt.box2) >= FOUND_IOU)
+            .max_by(|a, b| det.box2.iou(&a.box2).total_cmp(&det.box2.iou(&b.box2)))
+        {
+            let (depth, lateral) = depth_lateral_error(det, gt);
+            if depth.abs() >= lateral.abs() {
+                FpCause::Depth
+            } else {
+                FpCause::Lateral
+            }
+        } else if ground_truth
+            .iter()
+            .filter(|gt| gt.class != det.class)
+            .any(|gt| self.right_but_class(det, gt))
+        {
+            FpCause::Class
+        } else if ground_truth
+            .iter()
+            .filter(same_class)
+            .any(|gt| det.box2.iou(&gt.box2) >= OVERLAP_IOU)
+        {
+            FpCause::Box2d
+        } else {
+            FpCause::Background
+        }
+    }
+}
+
 impl Diagnoser {
     /// An empty diagnoser at one threshold per class index ([`Class::ALL`] order). The
     /// criterion is assumed valid (as [`crate::Evaluator::new`] checks).
@@ -305,9 +415,12 @@ impl Diagnoser {
         // above the threshold gives the evaluator's outcomes.
         let high: Vec<Detection> = above.iter().map(|&i| kept[i]).collect();
         let m = match_frame(&self.criterion, &high, ground_truth);
-        let same = |gt: &GroundTruth, i: &&usize| kept[**i].class == gt.class;
-        let other = |gt: &GroundTruth, i: &&usize| kept[**i].class != gt.class;
-        let fits = |i: usize, gt: &GroundTruth| self.criterion.quality(&kept[i], gt).is_some();
+        let view = FrameView {
+            criterion: &self.criterion,
+            kept: &kept,
+            above: &above,
+            below: &below,
+        };
 
         for (j, gt) in ground_truth.iter().enumerate() {
             if gt.ignore {
@@ -322,105 +435,26 @@ impl Diagnoser {
                 acc.tp += 1;
                 acc.range_tp[bucket] += 1;
             }
-            let found = best_iou(&kept, above.iter().filter(|i| same(gt, i)), gt, FOUND_IOU)
+            let found = best_iou(&kept, view.same_class(gt), gt, FOUND_IOU)
                 .map(|i| (i, depth_lateral_error(&kept[i], gt)));
             if let Some((i, (depth, lateral))) = found {
                 acc.found_2d += 1;
-                acc.found_2d_and_3d += usize::from(fits(i, gt));
+                acc.found_2d_and_3d += usize::from(view.fits(i, gt));
                 acc.depth.push(depth.abs());
                 acc.depth_rel.push(depth.abs() / range_m(gt).max(1e-9));
                 acc.lateral.push(lateral.abs());
                 acc.depth_signed += depth;
             }
-            if matched {
-                continue;
+            if !matched {
+                acc.misses[view.miss_cause(gt, found.map(|(_, e)| e)) as usize] += 1;
             }
-            let cause = if above.iter().filter(|i| same(gt, i)).any(|&i| fits(i, gt)) {
-                MissCause::Taken
-            } else if let Some((_, (depth, lateral))) = found {
-                if depth.abs() >= lateral.abs() {
-                    MissCause::Depth
-                } else {
-                    MissCause::Lateral
-                }
-            } else if above.iter().filter(|i| other(gt, i)).any(|&i| {
-                kept[i].box2.iou(&gt.box2) >= FOUND_IOU
-                    || self
-                        .criterion
-                        .quality(
-                            &Detection {
-                                class: gt.class,
-                                ..kept[i]
-                            },
-                            gt,
-                        )
-                        .is_some()
-            }) {
-                MissCause::Class
-            } else if below.iter().filter(|i| same(gt, i)).any(|&i| fits(i, gt)) {
-                MissCause::Score
-            } else if best_iou(&kept, above.iter().filter(|i| same(gt, i)), gt, OVERLAP_IOU)
-                .is_some()
-            {
-                MissCause::Box2d
-            } else {
-                MissCause::Nothing
-            };
-            acc.misses[cause as usize] += 1;
         }
 
         for (h, &i) in above.iter().enumerate() {
-            if m.outcomes[h] != Outcome::FalsePositive {
-                continue;
+            if m.outcomes[h] == Outcome::FalsePositive {
+                let cause = view.fp_cause(i, ground_truth, &m.gt_match);
+                self.classes[kept[i].class.index()].fps[cause as usize] += 1;
             }
-            let det = &kept[i];
-            let same_class = |gt: &&GroundTruth| gt.class == det.class;
-            let cause = if ground_truth
-                .iter()
-                .enumerate()
-                .any(|(j, gt)| gt.class == det.class && m.gt_match[j].is_some() && fits(i, gt))
-            {
-                FpCause::Duplicate
-            } else if let Some(gt) = ground_truth
-                .iter()
-                .filter(same_class)
-                .filter(|gt| det.box2.iou(&gt.box2) >= FOUND_IOU)
-                .max_by(|a, b| det.box2.iou(&a.box2).total_cmp(&det.box2.iou(&b.box2)))
-            {
-                let (depth, lateral) = depth_lateral_error(det, gt);
-                if depth.abs() >= lateral.abs() {
-                    FpCause::Depth
-                } else {
-                    FpCause::Lateral
-                }
-            } else if ground_truth
-                .iter()
-                .filter(|gt| gt.class != det.class)
-                .any(|gt| {
-                    det.box2.iou(&gt.box2) >= FOUND_IOU
-                        || self
-                            .criterion
-                            .quality(
-                                &Detection {
-                                    class: gt.class,
-                                    ..*det
-                                },
-                                gt,
-                            )
-                            .is_some()
-                })
-            {
-                FpCause::Class
-            } else if ground_truth
-                .iter()
-                .filter(same_class)
-                .any(|gt| det.box2.iou(&gt.box2) >= OVERLAP_IOU)
-            {
-                FpCause::Box2d
-            } else {
-                FpCause::Background
-            };
-            self.classes[det.class.index()].fps[cause as usize] += 1;
         }
     }
 

@@ -151,7 +151,38 @@ pub fn evaluate(
     unthresholded.postprocess.class_score_thresholds.clear();
     let mut out = Vec::with_capacity(opts.sets.len());
     for (set, ds) in opts.sets.iter().zip(&datasets) {
-        let assemblable: HashSet<SampleKey> = ds.keys().iter().copied().collect();
+        let run = SetRun {
+            model,
+            cfg: &unthresholded,
+            set,
+            ds,
+            opts,
+            device,
+        };
+        out.push(run.evaluate(&keys, progress)?);
+    }
+    Ok(out)
+}
+
+/// One set's evaluation over the evaluated keys it can assemble.
+struct SetRun<'a> {
+    model: &'a Detector,
+    /// The model's config with its thresholds off.
+    cfg: &'a DetectorConfig,
+    set: &'a EvalSet,
+    ds: &'a Dataset,
+    opts: &'a EvalOptions,
+    device: &'a Device,
+}
+
+impl SetRun<'_> {
+    fn evaluate(
+        &self,
+        keys: &[SampleKey],
+        progress: &dyn Fn(&str, usize, usize),
+    ) -> Result<SetResult, RunError> {
+        let opts = self.opts;
+        let assemblable: HashSet<SampleKey> = self.ds.keys().iter().copied().collect();
         let set_keys: Vec<SampleKey> = keys
             .iter()
             .copied()
@@ -173,7 +204,7 @@ pub fn evaluate(
                 .par_iter()
                 .map(|&key| {
                     let mut rng = ChaCha8Rng::seed_from_u64(key_seed(key));
-                    ds.sample(key, &mut rng).map_err(|e| e.to_string())
+                    self.ds.sample(key, &mut rng).map_err(|e| e.to_string())
                 })
                 .collect();
             let samples: Vec<Sample> = samples
@@ -184,49 +215,19 @@ pub fn evaluate(
             if samples.is_empty() {
                 continue;
             }
-            let detections = match &set.policy {
-                None => {
-                    let batch = to_tensors(&samples, device)?;
-                    model.detect(&batch, &set.drop, &unthresholded)?
-                }
-                Some(policy) => {
-                    let (dets, chosen) = detect_by_policy(
-                        model,
-                        &samples,
-                        &set.drop,
-                        policy,
-                        &unthresholded,
-                        device,
-                    )?;
-                    for b in chosen {
-                        *branches.entry(b.name()).or_default() += 1;
-                    }
-                    dets
-                }
-            };
+            let detections = self.detect(&samples, &mut branches)?;
             for (sample, dets) in samples.iter().zip(&detections) {
                 let gt = ground_truth(sample);
                 evaluator.add_frame(dets, &gt);
                 diagnoser.add_frame(dets, &gt);
                 for (bucket, ev) in ranges.iter_mut().enumerate() {
-                    let in_bucket = |p| range_bucket(ground_range_m(p)) == bucket;
-                    let d: Vec<Detection> = dets
-                        .iter()
-                        .filter(|d| in_bucket(&d.box3.center))
-                        .copied()
-                        .collect();
-                    let g: Vec<GroundTruth> = gt
-                        .iter()
-                        .filter(|g| in_bucket(&g.box3.center))
-                        .copied()
-                        .collect();
-                    ev.add_frame(&d, &g);
+                    add_in_bucket(ev, bucket, dets, &gt);
                 }
             }
-            progress(&set.name, done, set_keys.len());
+            progress(&self.set.name, done, set_keys.len());
         }
-        out.push(SetResult {
-            set: set.name.clone(),
+        Ok(SetResult {
+            set: self.set.name.clone(),
             result: evaluator.finish_at(opts.score_thresholds),
             best_f1: Class::ALL.map(|c| best_f1_threshold(&evaluator.pr_curve(c))),
             diagnosis: diagnoser.finish(),
@@ -239,9 +240,54 @@ pub fn evaluate(
             failed,
             unassembled: keys.len() - set_keys.len(),
             branches: branches.into_iter().collect(),
-        });
+        })
     }
-    Ok(out)
+
+    /// The detections of one batch: the set's dropped modalities for all, plus what the set's
+    /// policy drops per sample (its branches counted into `branches`).
+    fn detect(
+        &self,
+        samples: &[Sample],
+        branches: &mut BTreeMap<String, usize>,
+    ) -> Result<Vec<Vec<Detection>>, RunError> {
+        let set = self.set;
+        match &set.policy {
+            None => {
+                let batch = to_tensors(samples, self.device)?;
+                Ok(self.model.detect(&batch, &set.drop, self.cfg)?)
+            }
+            Some(policy) => {
+                let (dets, chosen) = detect_by_policy(
+                    self.model,
+                    samples,
+                    &set.drop,
+                    policy,
+                    self.cfg,
+                    self.device,
+                )?;
+                for b in chosen {
+                    *branches.entry(b.name()).or_default() += 1;
+                }
+                Ok(dets)
+            }
+        }
+    }
+}
+
+/// Adds the detections and ground truth of one frame whose centres lie in range `bucket`.
+fn add_in_bucket(ev: &mut Evaluator, bucket: usize, dets: &[Detection], gt: &[GroundTruth]) {
+    let in_bucket = |p| range_bucket(ground_range_m(p)) == bucket;
+    let d: Vec<Detection> = dets
+        .iter()
+        .filter(|d| in_bucket(&d.box3.center))
+        .copied()
+        .collect();
+    let g: Vec<GroundTruth> = gt
+        .iter()
+        .filter(|g| in_bucket(&g.box3.center))
+        .copied()
+        .collect();
+    ev.add_frame(&d, &g);
 }
 
 /// Detects on `samples` with the modality `policy` drops for each sample dropped (on top of
