@@ -229,14 +229,58 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
     };
     let b = samples.len();
     let (w, h) = (first.image.width as usize, first.image.height as usize);
+    let image = stack_images(samples, w, h)?;
+    let intrinsics = stack_intrinsics(samples)?;
+    let lidar = stack_pillars(samples, "LiDAR", |s| &s.lidar_pillars)?;
+    let radar = stack_pillars(samples, "radar", |s| &s.radar_pillars)?;
+    if lidar.grid != radar.grid {
+        return Err(batch_error(format!(
+            "LiDAR pillar grid {} x {} differs from the radar grid {} x {}",
+            lidar.grid.0, lidar.grid.1, radar.grid.0, radar.grid.1
+        )));
+    }
+    let p = lidar.grid.0 * lidar.grid.1;
+
+    let num_targets: Vec<usize> = samples.iter().map(|s| s.targets.len()).collect();
+    let t = stack_targets(samples, &num_targets, w, h)?;
+    let m = t.slots_per_sample;
+    let (nl, dl, nr, dr) = (
+        lidar.max_points,
+        lidar.num_features,
+        radar.max_points,
+        radar.num_features,
+    );
+    Ok(SampleBatch {
+        image: Tensor::from_data(TensorData::new(image, [b, 3, h, w]), device),
+        lidar_points: Tensor::from_data(TensorData::new(lidar.features, [b, p, nl, dl]), device),
+        lidar_mask: Tensor::from_data(TensorData::new(lidar.mask, [b, p, nl]), device),
+        radar_points: Tensor::from_data(TensorData::new(radar.features, [b, p, nr, dr]), device),
+        radar_mask: Tensor::from_data(TensorData::new(radar.mask, [b, p, nr]), device),
+        classes: Tensor::from_data(TensorData::new(t.classes, [b, m]), device),
+        boxes2d: Tensor::from_data(TensorData::new(t.boxes2d, [b, m, 4]), device),
+        boxes3d: Tensor::from_data(TensorData::new(t.boxes3d, [b, m, BOX3_VALUES]), device),
+        velocities: Tensor::from_data(TensorData::new(t.velocities, [b, m, 3]), device),
+        valid: Tensor::from_data(TensorData::new(t.valid, [b, m]), device),
+        ignore: Tensor::from_data(TensorData::new(t.ignore, [b, m]), device),
+        intrinsics: Tensor::from_data(TensorData::new(intrinsics, [b, 4]), device),
+        num_targets,
+        grid: lidar.grid,
+        image_size: (w, h),
+        keys: samples.iter().map(|s| s.key).collect(),
+        meta: samples.iter().map(|s| s.meta.clone()).collect(),
+    })
+}
+
+/// The images as one `[B, 3, H, W]` buffer; every image must be `w x h` with its data.
+fn stack_images(samples: &[Sample], w: usize, h: usize) -> Result<Vec<f32>> {
     if w == 0 || h == 0 {
         return Err(batch_error(format!(
             "{}: empty {w} x {h} image",
-            describe(0, first)
+            describe(0, &samples[0])
         )));
     }
     let plane = product(&[3, h, w])?;
-    let mut image = Vec::with_capacity(product(&[b, plane])?);
+    let mut image = Vec::with_capacity(product(&[samples.len(), plane])?);
     for (i, s) in samples.iter().enumerate() {
         let (sw, sh) = (s.image.width as usize, s.image.height as usize);
         if (sw, sh) != (w, h) {
@@ -254,6 +298,11 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
         }
         image.extend_from_slice(&s.image.data);
     }
+    Ok(image)
+}
+
+/// `[B, 4]` intrinsics `fx / W, fy / H, cx / W, cy / H`, all finite.
+fn stack_intrinsics(samples: &[Sample]) -> Result<Vec<f32>> {
     let intrinsics: Vec<f32> = samples
         .iter()
         .flat_map(|s| {
@@ -270,44 +319,56 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
             samples[i / 4].camera.height
         )));
     }
+    Ok(intrinsics)
+}
 
-    let lidar = stack_pillars(samples, "LiDAR", |s| &s.lidar_pillars)?;
-    let radar = stack_pillars(samples, "radar", |s| &s.radar_pillars)?;
-    if lidar.grid != radar.grid {
-        return Err(batch_error(format!(
-            "LiDAR pillar grid {} x {} differs from the radar grid {} x {}",
-            lidar.grid.0, lidar.grid.1, radar.grid.0, radar.grid.1
-        )));
-    }
-    let p = lidar.grid.0 * lidar.grid.1;
+/// The targets of a batch as flat buffers, padded to the largest count (at least one slot).
+struct StackedTargets {
+    slots_per_sample: usize,
+    classes: Vec<i64>,
+    boxes2d: Vec<f32>,
+    boxes3d: Vec<f32>,
+    velocities: Vec<f32>,
+    valid: Vec<bool>,
+    ignore: Vec<bool>,
+}
 
-    // Targets, padded to the largest count (at least one slot).
-    let num_targets: Vec<usize> = samples.iter().map(|s| s.targets.len()).collect();
+/// Stacks the targets: 2D boxes as normalized `cx, cy, w, h` of the `w x h` image, 3D boxes
+/// as [`BOX3_VALUES`] values (centre, size, `sin` and `cos` of the yaw), velocities.
+fn stack_targets(
+    samples: &[Sample],
+    num_targets: &[usize],
+    w: usize,
+    h: usize,
+) -> Result<StackedTargets> {
     let m = num_targets.iter().copied().max().unwrap_or(0).max(1);
-    let slots = product(&[b, m])?;
-    let mut classes = vec![-1i64; slots];
-    let mut boxes2d = vec![0.0f32; slots * 4];
-    let mut boxes3d = vec![0.0f32; slots * BOX3_VALUES];
-    let mut velocities = vec![0.0f32; slots * 3];
-    let mut valid = vec![false; slots];
-    let mut ignore = vec![false; slots];
+    let slots = product(&[samples.len(), m])?;
+    let mut t = StackedTargets {
+        slots_per_sample: m,
+        classes: vec![-1i64; slots],
+        boxes2d: vec![0.0f32; slots * 4],
+        boxes3d: vec![0.0f32; slots * BOX3_VALUES],
+        velocities: vec![0.0f32; slots * 3],
+        valid: vec![false; slots],
+        ignore: vec![false; slots],
+    };
     let (wf, hf) = (w as f64, h as f64);
     for (bi, s) in samples.iter().enumerate() {
-        for (ti, t) in s.targets.iter().enumerate() {
+        for (ti, target) in s.targets.iter().enumerate() {
             let k = bi * m + ti;
-            classes[k] = t.class_index() as i64;
-            valid[k] = true;
-            ignore[k] = t.ignore;
-            let b2 = &t.box2;
-            boxes2d[k * 4..(k + 1) * 4].copy_from_slice(&[
+            t.classes[k] = target.class_index() as i64;
+            t.valid[k] = true;
+            t.ignore[k] = target.ignore;
+            let b2 = &target.box2;
+            t.boxes2d[k * 4..(k + 1) * 4].copy_from_slice(&[
                 ((b2.x1 + b2.x2) / 2.0 / wf) as f32,
                 ((b2.y1 + b2.y2) / 2.0 / hf) as f32,
                 ((b2.x2 - b2.x1) / wf) as f32,
                 ((b2.y2 - b2.y1) / hf) as f32,
             ]);
-            let b3 = &t.box3;
-            let (sin, cos) = t.rotation_y.sin_cos();
-            boxes3d[k * BOX3_VALUES..(k + 1) * BOX3_VALUES].copy_from_slice(&[
+            let b3 = &target.box3;
+            let (sin, cos) = target.rotation_y.sin_cos();
+            t.boxes3d[k * BOX3_VALUES..(k + 1) * BOX3_VALUES].copy_from_slice(&[
                 b3.center.x as f32,
                 b3.center.y as f32,
                 b3.center.z as f32,
@@ -317,37 +378,12 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
                 sin as f32,
                 cos as f32,
             ]);
-            velocities[k * 3..(k + 1) * 3].copy_from_slice(&[
+            t.velocities[k * 3..(k + 1) * 3].copy_from_slice(&[
                 b3.velocity.x as f32,
                 b3.velocity.y as f32,
                 b3.velocity.z as f32,
             ]);
         }
     }
-
-    let (nl, dl, nr, dr) = (
-        lidar.max_points,
-        lidar.num_features,
-        radar.max_points,
-        radar.num_features,
-    );
-    Ok(SampleBatch {
-        image: Tensor::from_data(TensorData::new(image, [b, 3, h, w]), device),
-        lidar_points: Tensor::from_data(TensorData::new(lidar.features, [b, p, nl, dl]), device),
-        lidar_mask: Tensor::from_data(TensorData::new(lidar.mask, [b, p, nl]), device),
-        radar_points: Tensor::from_data(TensorData::new(radar.features, [b, p, nr, dr]), device),
-        radar_mask: Tensor::from_data(TensorData::new(radar.mask, [b, p, nr]), device),
-        classes: Tensor::from_data(TensorData::new(classes, [b, m]), device),
-        boxes2d: Tensor::from_data(TensorData::new(boxes2d, [b, m, 4]), device),
-        boxes3d: Tensor::from_data(TensorData::new(boxes3d, [b, m, BOX3_VALUES]), device),
-        velocities: Tensor::from_data(TensorData::new(velocities, [b, m, 3]), device),
-        valid: Tensor::from_data(TensorData::new(valid, [b, m]), device),
-        ignore: Tensor::from_data(TensorData::new(ignore, [b, m]), device),
-        intrinsics: Tensor::from_data(TensorData::new(intrinsics, [b, 4]), device),
-        num_targets,
-        grid: lidar.grid,
-        image_size: (w, h),
-        keys: samples.iter().map(|s| s.key).collect(),
-        meta: samples.iter().map(|s| s.meta.clone()).collect(),
-    })
+    Ok(t)
 }
