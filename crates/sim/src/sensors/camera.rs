@@ -424,146 +424,199 @@ fn shade(
     noise_seed: u64,
 ) -> RenderedImage {
     let (w, h) = (model.width as usize, model.height as usize);
-    let sample = |r: f64| row_time(model, t_c, r);
-    let max_dist = if cfg.max_distance_m > 0.0 {
-        cfg.max_distance_m
-    } else {
-        300.0
+    let finish = Finish {
+        fog_dist: if cfg.fog_distance_m > 0.0 {
+            cfg.fog_distance_m
+        } else {
+            350.0
+        },
+        sigma: if cfg.noise.is_finite() {
+            cfg.noise.clamp(0.0, 64.0) as f32
+        } else {
+            0.0
+        },
+        noise_seed,
     };
-    let fog_dist = if cfg.fog_distance_m > 0.0 {
-        cfg.fog_distance_m
-    } else {
-        350.0
-    };
-    let sigma = if cfg.noise.is_finite() {
-        cfg.noise.clamp(0.0, 64.0) as f32
-    } else {
-        0.0
-    };
-    let sun = Vector3::from(SUN).normalize();
-    let ground_light = (AMBIENT + DIFFUSE * sun.z + SKYLIGHT) as f32;
-    // Texture detail: cells smaller than ~2 pixels alias into noise, so cell sizes grow with
-    // distance in powers of two.
-    let pixel_angle = 1.0 / model.fx;
     let mut rgb = vec![0u8; w * h * 3];
     let mut ids = vec![-1i32; w * h];
-    // Fog, sensor noise and quantization of one pixel.
-    let finish = |rgb: &mut [u8], i: usize, mut color: [f32; 3], dist: f64| {
+    let pass = ShadePass {
+        world,
+        model,
+        finish: &finish,
+        // Texture detail: cells smaller than ~2 pixels alias into noise, so cell sizes grow
+        // with distance in powers of two.
+        pixel_angle: 1.0 / model.fx,
+    };
+    pass.objects_and_sky(cfg, ego_from_cam, t_c, shades, gb, gs, &mut rgb, &mut ids);
+    pass.ground(gs, &mut rgb);
+    let rgb = RgbImage::from_raw(w as u32, h as u32, rgb).expect("buffer sized to the image");
+    RenderedImage {
+        rgb,
+        object_ids: ids,
+    }
+}
+
+/// Fog, sensor noise and quantization of one pixel.
+struct Finish {
+    fog_dist: f64,
+    /// Noise standard deviation, grey levels.
+    sigma: f32,
+    noise_seed: u64,
+}
+
+impl Finish {
+    #[inline]
+    fn apply(&self, rgb: &mut [u8], i: usize, mut color: [f32; 3], dist: f64) {
         if dist > 0.0 {
             // Fog fraction d / (d + fog distance): half at the fog distance, one division.
-            let f = (dist / (dist + fog_dist)) as f32;
+            let f = (dist / (dist + self.fog_dist)) as f32;
             for c in 0..3 {
                 color[c] += (HORIZON[c] - color[c]) * f;
             }
         }
         // A triangular (near-Gaussian) deviate per channel from a hash of the pixel and the
         // frame's seed, so noise costs no RNG draws.
-        let hsh = hash64(noise_seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let hsh = hash64(self.noise_seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let out = &mut rgb[i * 3..i * 3 + 3];
         for (c, v) in color.iter().enumerate() {
             let u1 = ((hsh >> (c * 20)) & 0x3FF) as f32 / 1024.0;
             let u2 = ((hsh >> (c * 20 + 10)) & 0x3FF) as f32 / 1024.0;
-            let n = (u1 + u2 - 1.0) * 2.449 * sigma;
+            let n = (u1 + u2 - 1.0) * 2.449 * self.sigma;
             // Rounds: the cast truncates, saturates to 0..=255 and maps NaN to 0.
             out[c] = (v + n + 0.5) as u8;
         }
-    };
-
-    // Pass 1: objects and sky are shaded at once; ground pixels keep their ground point.
-    gs.x.resize(w * h, 0.0);
-    gs.y.resize(w * h, 0.0);
-    gs.dist.clear();
-    gs.dist.resize(w * h, -1.0);
-    for row in 0..h {
-        let world_from_cam = world.ego_pose(sample(row as f64)) * ego_from_cam;
-        let rot: Matrix3<f64> = world_from_cam.rotation.to_rotation_matrix().into_inner();
-        let o = world_from_cam.translation.vector;
-        let yn = (row as f64 + 0.5 - model.cy) / model.fy;
-        let d_row = rot * Vector3::new(-model.cx / model.fx, yn, 1.0);
-        let d_col = rot.column(0) / model.fx;
-        for col in 0..w {
-            let i = row * w + col;
-            let d = d_row + d_col * (col as f64 + 0.5);
-            let norm = d.norm();
-            // Inverse depth of the ground along this pixel's ray (the ray has camera z = 1).
-            let ground_w = if d.z < -1e-9 && o.z > 0.0 {
-                -d.z / o.z
-            } else {
-                0.0
-            };
-            let face = gb.face[i];
-            if face != u32::MAX && gb.inv_z[i] as f64 >= ground_w {
-                let sh = shades[face as usize];
-                let dist = norm / gb.inv_z[i] as f64;
-                let color = texture(&sh, gb.s[i], gb.t[i], lod_scale(dist * pixel_angle));
-                ids[i] = sh.object;
-                finish(&mut rgb, i, color, dist);
-            } else if ground_w > 0.0 && norm / ground_w < max_dist {
-                let p = o + d / ground_w;
-                gs.x[i] = p.x;
-                gs.y[i] = p.y;
-                gs.dist[i] = (norm / ground_w) as f32;
-            } else {
-                // Sky (and ground beyond the draw distance: haze at the horizon).
-                let a = ((d.z / norm).max(0.0) as f32).sqrt();
-                let color = std::array::from_fn(|c| HORIZON[c] + (ZENITH[c] - HORIZON[c]) * a);
-                finish(&mut rgb, i, color, 0.0);
-            }
-        }
     }
+}
 
-    // Pass 2: one ground-map sample per 2x2 block.
-    let (bw, bh) = (w.div_ceil(2), h.div_ceil(2));
-    let block_pixels = |bx: usize, by: usize| {
-        (2 * by..(2 * by + 2).min(h))
-            .flat_map(move |r| (2 * bx..(2 * bx + 2).min(w)).map(move |c| r * w + c))
-    };
-    gs.block.clear();
-    gs.block.resize(bw * bh, None);
-    for by in 0..bh {
-        for bx in 0..bw {
-            if let Some(i) = block_pixels(bx, by).find(|&i| gs.dist[i] >= 0.0) {
-                gs.block[by * bw + bx] = Some(world.ground.surface(gs.x[i], gs.y[i]));
-            }
-        }
-    }
+/// What the shading passes of one frame share.
+struct ShadePass<'a> {
+    world: &'a World,
+    model: &'a CameraModel,
+    finish: &'a Finish,
+    /// The angle of one pixel, radians (texture level of detail).
+    pixel_angle: f64,
+}
 
-    // Pass 3: shade the ground, reusing the block sample where the material is uniform.
-    for by in 0..bh {
-        for bx in 0..bw {
-            let Some((material, color)) = gs.block[by * bw + bx] else {
-                continue;
-            };
-            let same = |nx: usize, ny: usize| {
-                nx >= bw || ny >= bh || gs.block[ny * bw + nx].is_none_or(|(m, _)| m == material)
-            };
-            let uniform = same(bx + 1, by)
-                && same(bx, by + 1)
-                && (bx == 0 || same(bx - 1, by))
-                && (by == 0 || same(bx, by - 1));
-            let mut first = true;
-            for i in block_pixels(bx, by) {
-                if gs.dist[i] < 0.0 {
-                    continue;
-                }
-                let (x, y) = (gs.x[i], gs.y[i]);
-                let (m, base) = if uniform || first {
-                    (material, color)
+impl ShadePass<'_> {
+    /// Pass 1: objects and sky are shaded at once; ground pixels keep their ground point in
+    /// `gs` (distance < 0 where a pixel is not ground).
+    #[allow(clippy::too_many_arguments)]
+    fn objects_and_sky(
+        &self,
+        cfg: &CameraConfig,
+        ego_from_cam: &Pose,
+        t_c: Nanos,
+        shades: &[Shade],
+        gb: &GBuffer,
+        gs: &mut GroundScratch,
+        rgb: &mut [u8],
+        ids: &mut [i32],
+    ) {
+        let model = self.model;
+        let (w, h) = (model.width as usize, model.height as usize);
+        let max_dist = if cfg.max_distance_m > 0.0 {
+            cfg.max_distance_m
+        } else {
+            300.0
+        };
+        gs.x.resize(w * h, 0.0);
+        gs.y.resize(w * h, 0.0);
+        gs.dist.clear();
+        gs.dist.resize(w * h, -1.0);
+        for row in 0..h {
+            let world_from_cam =
+                self.world.ego_pose(row_time(model, t_c, row as f64)) * ego_from_cam;
+            let rot: Matrix3<f64> = world_from_cam.rotation.to_rotation_matrix().into_inner();
+            let o = world_from_cam.translation.vector;
+            let yn = (row as f64 + 0.5 - model.cy) / model.fy;
+            let d_row = rot * Vector3::new(-model.cx / model.fx, yn, 1.0);
+            let d_col = rot.column(0) / model.fx;
+            for col in 0..w {
+                let i = row * w + col;
+                let d = d_row + d_col * (col as f64 + 0.5);
+                let norm = d.norm();
+                // Inverse depth of the ground along this pixel's ray (the ray has camera z = 1).
+                let ground_w = if d.z < -1e-9 && o.z > 0.0 {
+                    -d.z / o.z
                 } else {
-                    world.ground.surface(x, y)
+                    0.0
                 };
-                first = false;
-                let dist = gs.dist[i] as f64;
-                let f = ground_texture(m, x, y, lod_scale(dist * pixel_angle));
-                let c = base.map(|c| c as f32 * ground_light * f);
-                finish(&mut rgb, i, c, dist);
+                let face = gb.face[i];
+                if face != u32::MAX && gb.inv_z[i] as f64 >= ground_w {
+                    let sh = shades[face as usize];
+                    let dist = norm / gb.inv_z[i] as f64;
+                    let color = texture(&sh, gb.s[i], gb.t[i], lod_scale(dist * self.pixel_angle));
+                    ids[i] = sh.object;
+                    self.finish.apply(rgb, i, color, dist);
+                } else if ground_w > 0.0 && norm / ground_w < max_dist {
+                    let p = o + d / ground_w;
+                    gs.x[i] = p.x;
+                    gs.y[i] = p.y;
+                    gs.dist[i] = (norm / ground_w) as f32;
+                } else {
+                    // Sky (and ground beyond the draw distance: haze at the horizon).
+                    let a = ((d.z / norm).max(0.0) as f32).sqrt();
+                    let color = std::array::from_fn(|c| HORIZON[c] + (ZENITH[c] - HORIZON[c]) * a);
+                    self.finish.apply(rgb, i, color, 0.0);
+                }
             }
         }
     }
-    let rgb = RgbImage::from_raw(w as u32, h as u32, rgb).expect("buffer sized to the image");
-    RenderedImage {
-        rgb,
-        object_ids: ids,
+
+    /// Passes 2 and 3: one ground-map sample per 2x2 block, then the ground shaded, reusing
+    /// the block's sample where the material is uniform.
+    fn ground(&self, gs: &mut GroundScratch, rgb: &mut [u8]) {
+        let (w, h) = (self.model.width as usize, self.model.height as usize);
+        let world = self.world;
+        let sun = Vector3::from(SUN).normalize();
+        let ground_light = (AMBIENT + DIFFUSE * sun.z + SKYLIGHT) as f32;
+        let (bw, bh) = (w.div_ceil(2), h.div_ceil(2));
+        let block_pixels = |bx: usize, by: usize| {
+            (2 * by..(2 * by + 2).min(h))
+                .flat_map(move |r| (2 * bx..(2 * bx + 2).min(w)).map(move |c| r * w + c))
+        };
+        gs.block.clear();
+        gs.block.resize(bw * bh, None);
+        for by in 0..bh {
+            for bx in 0..bw {
+                if let Some(i) = block_pixels(bx, by).find(|&i| gs.dist[i] >= 0.0) {
+                    gs.block[by * bw + bx] = Some(world.ground.surface(gs.x[i], gs.y[i]));
+                }
+            }
+        }
+        for by in 0..bh {
+            for bx in 0..bw {
+                let Some((material, color)) = gs.block[by * bw + bx] else {
+                    continue;
+                };
+                let same = |nx: usize, ny: usize| {
+                    nx >= bw
+                        || ny >= bh
+                        || gs.block[ny * bw + nx].is_none_or(|(m, _)| m == material)
+                };
+                let uniform = same(bx + 1, by)
+                    && same(bx, by + 1)
+                    && (bx == 0 || same(bx - 1, by))
+                    && (by == 0 || same(bx, by - 1));
+                let mut first = true;
+                for i in block_pixels(bx, by) {
+                    if gs.dist[i] < 0.0 {
+                        continue;
+                    }
+                    let (x, y) = (gs.x[i], gs.y[i]);
+                    let (m, base) = if uniform || first {
+                        (material, color)
+                    } else {
+                        world.ground.surface(x, y)
+                    };
+                    first = false;
+                    let dist = gs.dist[i] as f64;
+                    let f = ground_texture(m, x, y, lod_scale(dist * self.pixel_angle));
+                    let c = base.map(|c| c as f32 * ground_light * f);
+                    self.finish.apply(rgb, i, c, dist);
+                }
+            }
+        }
     }
 }
 

@@ -184,6 +184,159 @@ fn cyclist(motion: Motion) -> Object {
     }
 }
 
+/// Buildings along one side of the street (`side` = -1 right, +1 left).
+fn buildings(rng: &mut ChaCha8Rng, side: f64, objects: &mut Vec<Object>) {
+    let mut x = -100.0;
+    while x < 300.0 {
+        let (l, d, h) = (
+            rng.random_range(10.0..16.0),
+            rng.random_range(8.0..14.0),
+            rng.random_range(6.0..24.0),
+        );
+        let colors = [
+            [150, 80, 60],
+            [190, 180, 160],
+            [120, 120, 125],
+            [170, 140, 100],
+        ];
+        let color = colors[rng.random_range(0..colors.len())];
+        objects.push(Object {
+            kind: ObjectKind::Building,
+            track_id: None,
+            parts: vec![part(
+                cuboid(l, d, h),
+                planar_pose(0.0, 0.0, h / 2.0, 0.0),
+                Material::Brick,
+                color,
+            )],
+            label_size: Vector3::new(l, d, h),
+            motion: Motion::Static(planar_pose(x + l / 2.0, side * (12.0 + d / 2.0), 0.0, 0.0)),
+            bound_radius: (l / 2.0).hypot(d / 2.0).hypot(h),
+        });
+        x += l + rng.random_range(2.0..8.0);
+    }
+}
+
+/// Street lights every 25 m along one side, and trees between them.
+fn lights_and_trees(rng: &mut ChaCha8Rng, side: f64, objects: &mut Vec<Object>) {
+    for i in 0..16 {
+        let x = -100.0 + i as f64 * 25.0;
+        objects.push(Object {
+            kind: ObjectKind::Pole,
+            track_id: None,
+            parts: vec![part(
+                Shape::Cylinder {
+                    radius: 0.12,
+                    height: 7.0,
+                },
+                planar_pose(0.0, 0.0, 0.0, 0.0),
+                Material::Metal,
+                [110, 110, 115],
+            )],
+            label_size: Vector3::new(0.24, 0.24, 7.0),
+            motion: Motion::Static(planar_pose(x, side * 8.0, 0.0, 0.0)),
+            bound_radius: 7.0,
+        });
+        let r = rng.random_range(1.5..2.5);
+        objects.push(Object {
+            kind: ObjectKind::Tree,
+            track_id: None,
+            parts: vec![
+                part(
+                    Shape::Cylinder {
+                        radius: 0.2,
+                        height: 3.0,
+                    },
+                    planar_pose(0.0, 0.0, 0.0, 0.0),
+                    Material::Bark,
+                    [90, 60, 40],
+                ),
+                part(
+                    Shape::Sphere { radius: r },
+                    planar_pose(0.0, 0.0, 3.0 + r * 0.8, 0.0),
+                    Material::Foliage,
+                    [50, 120, 40],
+                ),
+            ],
+            label_size: Vector3::new(2.0 * r, 2.0 * r, 3.0 + 1.8 * r),
+            motion: Motion::Static(planar_pose(x + 12.5, side * 9.0, 0.0, 0.0)),
+            bound_radius: 3.0 + 2.0 * r,
+        });
+    }
+}
+
+/// Parked cars along one kerb and moving traffic in one lane: the ego's lane (y = -1.75)
+/// flows at the ego's 10 m/s, the oncoming lane (y = +1.75) at random speeds.
+fn cars(rng: &mut ChaCha8Rng, side: f64, span: f64, objects: &mut Vec<Object>) {
+    for i in 0..14 {
+        let x = -60.0 + i as f64 * 22.0 + rng.random_range(-3.0..3.0);
+        let yaw = if side > 0.0 {
+            0.0
+        } else {
+            std::f64::consts::PI
+        };
+        objects.push(car(
+            rng,
+            Motion::Static(planar_pose(x, side * 6.0, 0.0, yaw)),
+        ));
+    }
+    // Moving traffic: the ego's lane (y = -1.75) flows at the ego's 10 m/s, the oncoming
+    // lane (y = +1.75) at random speeds.
+    for i in 0..12 {
+        let x = -85.0 + i as f64 * 30.0 + rng.random_range(-5.0..5.0);
+        if side < 0.0 && x.abs() < 12.0 {
+            continue; // keep the ego's own spot free
+        }
+        let (yaw, lane, speed) = if side < 0.0 {
+            (0.0, -1.75, 10.0)
+        } else {
+            (std::f64::consts::PI, 1.75, rng.random_range(5.0..15.0))
+        };
+        objects.push(car(
+            rng,
+            Motion::Moving(straight(x, lane, yaw, speed, span)),
+        ));
+    }
+}
+
+/// Cyclists near one kerb and pedestrians on its sidewalk (some crossing).
+fn vulnerable(rng: &mut ChaCha8Rng, side: f64, span: f64, objects: &mut Vec<Object>) {
+    for i in 0..5 {
+        let x = -40.0 + i as f64 * 60.0;
+        let yaw = if side < 0.0 {
+            0.0
+        } else {
+            std::f64::consts::PI
+        };
+        objects.push(cyclist(Motion::Moving(straight(
+            x,
+            side * 4.4,
+            yaw,
+            rng.random_range(2.0..7.0),
+            span,
+        ))));
+    }
+    for i in 0..10 {
+        let x = -50.0 + i as f64 * 30.0 + rng.random_range(-4.0..4.0);
+        let crossing = i % 4 == 0;
+        let yaw = if crossing {
+            -side * std::f64::consts::FRAC_PI_2
+        } else {
+            rng.random_range(-3.1..3.1)
+        };
+        let speed = if crossing {
+            1.4
+        } else {
+            rng.random_range(0.0..2.0)
+        };
+        let y = side * if crossing { 9.5 } else { 8.5 };
+        objects.push(pedestrian(
+            Motion::Moving(straight(x, y, yaw, speed, span)),
+            [rng.random_range(20..220), 60, rng.random_range(20..220)],
+        ));
+    }
+}
+
 /// The demo street: buildings along both sides, street lights, trees, parked and moving cars,
 /// cyclists and pedestrians — about 200 objects over x in [-100, 300] m — and the ego driving
 /// along the road at 10 m/s from x = 0, all over `[0, span_s]` seconds.
@@ -191,147 +344,12 @@ pub fn demo_world(seed: u64, span_s: f64) -> World {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut objects = Vec::new();
     let span = span_s.max(0.1);
+    // Per side, in this order (the draws from `rng` follow it).
     for side in [-1.0f64, 1.0] {
-        // Buildings.
-        let mut x = -100.0;
-        while x < 300.0 {
-            let (l, d, h) = (
-                rng.random_range(10.0..16.0),
-                rng.random_range(8.0..14.0),
-                rng.random_range(6.0..24.0),
-            );
-            let colors = [
-                [150, 80, 60],
-                [190, 180, 160],
-                [120, 120, 125],
-                [170, 140, 100],
-            ];
-            let color = colors[rng.random_range(0..colors.len())];
-            objects.push(Object {
-                kind: ObjectKind::Building,
-                track_id: None,
-                parts: vec![part(
-                    cuboid(l, d, h),
-                    planar_pose(0.0, 0.0, h / 2.0, 0.0),
-                    Material::Brick,
-                    color,
-                )],
-                label_size: Vector3::new(l, d, h),
-                motion: Motion::Static(planar_pose(x + l / 2.0, side * (12.0 + d / 2.0), 0.0, 0.0)),
-                bound_radius: (l / 2.0).hypot(d / 2.0).hypot(h),
-            });
-            x += l + rng.random_range(2.0..8.0);
-        }
-        // Street lights every 25 m and trees between them.
-        for i in 0..16 {
-            let x = -100.0 + i as f64 * 25.0;
-            objects.push(Object {
-                kind: ObjectKind::Pole,
-                track_id: None,
-                parts: vec![part(
-                    Shape::Cylinder {
-                        radius: 0.12,
-                        height: 7.0,
-                    },
-                    planar_pose(0.0, 0.0, 0.0, 0.0),
-                    Material::Metal,
-                    [110, 110, 115],
-                )],
-                label_size: Vector3::new(0.24, 0.24, 7.0),
-                motion: Motion::Static(planar_pose(x, side * 8.0, 0.0, 0.0)),
-                bound_radius: 7.0,
-            });
-            let r = rng.random_range(1.5..2.5);
-            objects.push(Object {
-                kind: ObjectKind::Tree,
-                track_id: None,
-                parts: vec![
-                    part(
-                        Shape::Cylinder {
-                            radius: 0.2,
-                            height: 3.0,
-                        },
-                        planar_pose(0.0, 0.0, 0.0, 0.0),
-                        Material::Bark,
-                        [90, 60, 40],
-                    ),
-                    part(
-                        Shape::Sphere { radius: r },
-                        planar_pose(0.0, 0.0, 3.0 + r * 0.8, 0.0),
-                        Material::Foliage,
-                        [50, 120, 40],
-                    ),
-                ],
-                label_size: Vector3::new(2.0 * r, 2.0 * r, 3.0 + 1.8 * r),
-                motion: Motion::Static(planar_pose(x + 12.5, side * 9.0, 0.0, 0.0)),
-                bound_radius: 3.0 + 2.0 * r,
-            });
-        }
-        // Parked cars along the kerb.
-        for i in 0..14 {
-            let x = -60.0 + i as f64 * 22.0 + rng.random_range(-3.0..3.0);
-            let yaw = if side > 0.0 {
-                0.0
-            } else {
-                std::f64::consts::PI
-            };
-            objects.push(car(
-                &mut rng,
-                Motion::Static(planar_pose(x, side * 6.0, 0.0, yaw)),
-            ));
-        }
-        // Moving traffic: the ego's lane (y = -1.75) flows at the ego's 10 m/s, the oncoming
-        // lane (y = +1.75) at random speeds.
-        for i in 0..12 {
-            let x = -85.0 + i as f64 * 30.0 + rng.random_range(-5.0..5.0);
-            if side < 0.0 && x.abs() < 12.0 {
-                continue; // keep the ego's own spot free
-            }
-            let (yaw, lane, speed) = if side < 0.0 {
-                (0.0, -1.75, 10.0)
-            } else {
-                (std::f64::consts::PI, 1.75, rng.random_range(5.0..15.0))
-            };
-            objects.push(car(
-                &mut rng,
-                Motion::Moving(straight(x, lane, yaw, speed, span)),
-            ));
-        }
-        // Cyclists near the kerb and pedestrians on the sidewalks (some crossing).
-        for i in 0..5 {
-            let x = -40.0 + i as f64 * 60.0;
-            let yaw = if side < 0.0 {
-                0.0
-            } else {
-                std::f64::consts::PI
-            };
-            objects.push(cyclist(Motion::Moving(straight(
-                x,
-                side * 4.4,
-                yaw,
-                rng.random_range(2.0..7.0),
-                span,
-            ))));
-        }
-        for i in 0..10 {
-            let x = -50.0 + i as f64 * 30.0 + rng.random_range(-4.0..4.0);
-            let crossing = i % 4 == 0;
-            let yaw = if crossing {
-                -side * std::f64::consts::FRAC_PI_2
-            } else {
-                rng.random_range(-3.1..3.1)
-            };
-            let speed = if crossing {
-                1.4
-            } else {
-                rng.random_range(0.0..2.0)
-            };
-            let y = side * if crossing { 9.5 } else { 8.5 };
-            objects.push(pedestrian(
-                Motion::Moving(straight(x, y, yaw, speed, span)),
-                [rng.random_range(20..220), 60, rng.random_range(20..220)],
-            ));
-        }
+        buildings(&mut rng, side, &mut objects);
+        lights_and_trees(&mut rng, side, &mut objects);
+        cars(&mut rng, side, span, &mut objects);
+        vulnerable(&mut rng, side, span, &mut objects);
     }
     // Track ids for the agents, in order.
     let agents = objects
