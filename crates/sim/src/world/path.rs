@@ -254,7 +254,6 @@ pub(crate) fn build_route(
     } = start;
     let mut path = Path { pieces: Vec::new() };
     let (mut node, mut d) = (start, dir);
-    let reach = grid.reach();
     let mut first_edge = true;
     while let (Some(len), Some(next)) = (grid.edge_len(node, d), grid.neighbour(node, d)) {
         // Decide the turn at the end of this road first: a lane change on the way may be
@@ -294,73 +293,90 @@ pub(crate) fn build_route(
         if path.len() >= min_len {
             break;
         }
-        let c = grid.node_pos(next);
-        let (v, r) = (d.vec(), d.right());
-        let entry = [
-            c[0] - v[0] * reach + r[0] * o,
-            c[1] - v[1] * reach + r[1] * o,
-        ];
-        let s_entry = path.len();
-        let stop_s = if walker {
-            s_entry + reach - (grid.kerb_dist_at(o) + 0.1)
-        } else {
-            s_entry + reach - grid.stop_line_dist()
-        };
-        let (geom, len, yield_s) = match turn {
-            Turn::Straight => (
-                Geom::Line {
-                    start: entry,
-                    dir: v,
-                },
-                2.0 * reach,
-                stop_s,
-            ),
-            Turn::Right => {
-                // Concentric with the kerb arc of the corner on the right.
-                let center = [c[0] + (r[0] - v[0]) * reach, c[1] + (r[1] - v[1]) * reach];
-                let radius = reach - o;
-                let angle0 = (-r[1]).atan2(-r[0]);
-                (
-                    Geom::Arc {
-                        center,
-                        radius,
-                        angle0,
-                        sign: -1.0,
-                    },
-                    radius * FRAC_PI_2,
-                    stop_s,
-                )
-            }
-            Turn::Left => {
-                let center = [c[0] + (-r[0] - v[0]) * reach, c[1] + (-r[1] - v[1]) * reach];
-                let radius = reach + o;
-                let angle0 = r[1].atan2(r[0]);
-                // Wait just before the arc reaches the centre line, where oncoming lanes begin.
-                let to_centre = radius * (reach / radius).clamp(-1.0, 1.0).acos();
-                (
-                    Geom::Arc {
-                        center,
-                        radius,
-                        angle0,
-                        sign: 1.0,
-                    },
-                    radius * FRAC_PI_2,
-                    s_entry + to_centre - 0.8,
-                )
-            }
-        };
-        let junction = Junction {
-            node: next,
-            approach: d,
-            turn,
-            stop_s,
-            yield_s,
-        };
+        let (geom, len, junction) = junction_piece(grid, next, d, turn, o, path.len(), walker);
         path.push(geom, len, Some(junction));
         node = next;
         d = d.after(turn);
     }
     path
+}
+
+/// The piece through intersection `next`, approached in direction `d` at lateral offset `o`
+/// and left by `turn`, starting at arc length `s_entry` of the route: its geometry, length
+/// and the junction's stop and yield points (a walker waits at the kerb, not a stop line).
+#[allow(clippy::too_many_arguments)]
+fn junction_piece(
+    grid: &Grid,
+    next: Node,
+    d: Dir,
+    turn: Turn,
+    o: f64,
+    s_entry: f64,
+    walker: bool,
+) -> (Geom, f64, Junction) {
+    let reach = grid.reach();
+    let c = grid.node_pos(next);
+    let (v, r) = (d.vec(), d.right());
+    let entry = [
+        c[0] - v[0] * reach + r[0] * o,
+        c[1] - v[1] * reach + r[1] * o,
+    ];
+    let stop_s = if walker {
+        s_entry + reach - (grid.kerb_dist_at(o) + 0.1)
+    } else {
+        s_entry + reach - grid.stop_line_dist()
+    };
+    let (geom, len, yield_s) = match turn {
+        Turn::Straight => (
+            Geom::Line {
+                start: entry,
+                dir: v,
+            },
+            2.0 * reach,
+            stop_s,
+        ),
+        Turn::Right => {
+            // Concentric with the kerb arc of the corner on the right.
+            let center = [c[0] + (r[0] - v[0]) * reach, c[1] + (r[1] - v[1]) * reach];
+            let radius = reach - o;
+            let angle0 = (-r[1]).atan2(-r[0]);
+            (
+                Geom::Arc {
+                    center,
+                    radius,
+                    angle0,
+                    sign: -1.0,
+                },
+                radius * FRAC_PI_2,
+                stop_s,
+            )
+        }
+        Turn::Left => {
+            let center = [c[0] + (-r[0] - v[0]) * reach, c[1] + (-r[1] - v[1]) * reach];
+            let radius = reach + o;
+            let angle0 = r[1].atan2(r[0]);
+            // Wait just before the arc reaches the centre line, where oncoming lanes begin.
+            let to_centre = radius * (reach / radius).clamp(-1.0, 1.0).acos();
+            (
+                Geom::Arc {
+                    center,
+                    radius,
+                    angle0,
+                    sign: 1.0,
+                },
+                radius * FRAC_PI_2,
+                s_entry + to_centre - 0.8,
+            )
+        }
+    };
+    let junction = Junction {
+        node: next,
+        approach: d,
+        turn,
+        stop_s,
+        yield_s,
+    };
+    (geom, len, junction)
 }
 
 /// Shortest straight length over which a lane change is made.

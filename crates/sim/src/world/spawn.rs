@@ -336,36 +336,15 @@ impl<'a> Spawner<'a> {
     pub fn vehicle(&mut self, rng: &mut ChaCha8Rng, role: Role) -> Option<(Mover, AgentLook)> {
         let cfg = self.config;
         let g = self.grid;
-        let (body, class, lane, o, v0, idm_a, idm_b, t, s0) = match role {
-            Role::Car => {
-                let lane = rng.random_range(0..g.lanes);
-                let v0 = rng.random_range(cfg.car_speed_min_mps..=cfg.car_speed_max_mps);
-                let body = bodies::car(rng, g.lane_w - 0.3);
-                let (a, b, t, s0) = (
-                    rng.random_range(1.4..2.6),
-                    rng.random_range(2.0..3.2),
-                    rng.random_range(1.0..1.8),
-                    rng.random_range(1.5..2.5),
-                );
-                (body, Class::Car, lane, g.lane_offset(lane), v0, a, b, t, s0)
-            }
-            _ => {
-                let lane = g.lanes - 1;
-                let v0 = rng.random_range(cfg.cyclist_speed_min_mps..=cfg.cyclist_speed_max_mps);
-                let body = bodies::cyclist(rng);
-                // At the kerb side of the kerb lane, leaving room for cars to pass.
-                let o = g.lanes as f64 * g.lane_w - 0.4;
-                (body, Class::Cyc, lane, o, v0, 1.0, 1.5, 1.0, 1.0)
-            }
-        };
-        let (l, w) = (body.size.x, body.size.y);
+        let k = self.vehicle_kind(rng, role);
+        let (l, w) = (k.body.size.x, k.body.size.y);
         for _ in 0..60 {
             let (n, d, len) = self.pick_edge(rng)?;
             if len < l + 6.5 {
                 continue;
             }
             let s = rng.random_range(l / 2.0 + 3.0..len - l / 2.0 - 3.0);
-            let p = g.edge_point(n, d, s, o);
+            let p = g.edge_point(n, d, s, k.offset);
             if nearest2(&self.route, p) > cfg.spawn_radius_m.powi(2) {
                 continue;
             }
@@ -379,73 +358,42 @@ impl<'a> Spawner<'a> {
                 continue;
             }
             self.occupied.push(rect);
-            let p_turn = cfg.turn_probability;
             let cv = cfg.kinematics == Kinematics::ConstantVelocity;
-            let (path, s_path) = if cv {
-                (Path::line(p, d.yaw(), v0 * self.duration + 50.0), 0.0)
+            let (path, s_path, stop) = if cv {
+                let line = Path::line(p, d.yaw(), k.idm.v0 * self.duration + 50.0);
+                (line, 0.0, None)
             } else {
-                let min_len = s + v0 * self.duration + 150.0;
-                let route = &self.route;
-                let stay2 = (cfg.spawn_radius_m + 20.0).powi(2);
-                (
-                    build_route(
-                        g,
-                        RouteStart {
-                            node: n,
-                            dir: d,
-                            offset: o,
-                            lane: Some(lane),
-                            walker: false,
-                            lane_changes: role == Role::Car,
-                        },
-                        min_len,
-                        |node, approach, opts| {
-                            // Prefer turns that keep the agent near the ego's route, so the agents
-                            // stay around the ego instead of driving off.
-                            let keep: Vec<Turn> = opts
-                                .iter()
-                                .copied()
-                                .filter(|&t| {
-                                    g.neighbour(node, approach.after(t))
-                                        .is_some_and(|m| nearest2(route, g.node_pos(m)) <= stay2)
-                                })
-                                .collect();
-                            random_turn(rng, if keep.is_empty() { opts } else { &keep }, p_turn)
-                        },
-                    ),
-                    s,
-                )
-            };
-            let stop = if cv {
-                None
-            } else {
-                random_stop(
+                let start = RouteStart {
+                    node: n,
+                    dir: d,
+                    offset: k.offset,
+                    lane: Some(k.lane),
+                    walker: false,
+                    lane_changes: role == Role::Car,
+                };
+                let path = self.route_near_ego(rng, start, s + k.idm.v0 * self.duration + 150.0);
+                let stop = random_stop(
                     rng,
                     &path,
-                    s_path,
-                    v0 * self.duration * 0.4,
+                    s,
+                    k.idm.v0 * self.duration * 0.4,
                     0.0,
                     cfg.stop_probability,
                     (1.0, 6.0),
-                )
+                );
+                (path, s, stop)
             };
             let v = if cv {
-                v0
+                k.idm.v0
             } else {
-                v0 * rng.random_range(0.5..1.0)
+                k.idm.v0 * rng.random_range(0.5..1.0)
             };
             let mover = Mover {
                 role,
                 path,
                 s: s_path,
                 v,
-                idm: Idm {
-                    v0,
-                    a: idm_a,
-                    b: idm_b,
-                    t,
-                    s0,
-                },
+                idm: k.idm,
                 length: l,
                 width: w,
                 center_ahead: 0.0,
@@ -456,9 +404,79 @@ impl<'a> Spawner<'a> {
                 halted: None,
                 states: Vec::new(),
             };
-            return Some((mover, AgentLook { body, class }));
+            return Some((
+                mover,
+                AgentLook {
+                    body: k.body,
+                    class: k.class,
+                },
+            ));
         }
         None
+    }
+
+    /// A vehicle's body, lane, lateral offset and driver (IDM parameters), drawn for `role`.
+    fn vehicle_kind(&self, rng: &mut ChaCha8Rng, role: Role) -> VehicleKind {
+        let cfg = self.config;
+        let g = self.grid;
+        match role {
+            Role::Car => {
+                let lane = rng.random_range(0..g.lanes);
+                let v0 = rng.random_range(cfg.car_speed_min_mps..=cfg.car_speed_max_mps);
+                let body = bodies::car(rng, g.lane_w - 0.3);
+                let (a, b, t, s0) = (
+                    rng.random_range(1.4..2.6),
+                    rng.random_range(2.0..3.2),
+                    rng.random_range(1.0..1.8),
+                    rng.random_range(1.5..2.5),
+                );
+                VehicleKind {
+                    body,
+                    class: Class::Car,
+                    lane,
+                    offset: g.lane_offset(lane),
+                    idm: Idm { v0, a, b, t, s0 },
+                }
+            }
+            _ => {
+                let v0 = rng.random_range(cfg.cyclist_speed_min_mps..=cfg.cyclist_speed_max_mps);
+                let body = bodies::cyclist(rng);
+                VehicleKind {
+                    body,
+                    class: Class::Cyc,
+                    lane: g.lanes - 1,
+                    // At the kerb side of the kerb lane, leaving room for cars to pass.
+                    offset: g.lanes as f64 * g.lane_w - 0.4,
+                    idm: Idm {
+                        v0,
+                        a: 1.0,
+                        b: 1.5,
+                        t: 1.0,
+                        s0: 1.0,
+                    },
+                }
+            }
+        }
+    }
+
+    /// A route of at least `min_len` metres from `start` whose turns prefer to keep the agent
+    /// near the ego's route, so the agents stay around the ego instead of driving off.
+    fn route_near_ego(&self, rng: &mut ChaCha8Rng, start: RouteStart, min_len: f64) -> Path {
+        let g = self.grid;
+        let route = &self.route;
+        let p_turn = self.config.turn_probability;
+        let stay2 = (self.config.spawn_radius_m + 20.0).powi(2);
+        build_route(g, start, min_len, |node, approach, opts| {
+            let keep: Vec<Turn> = opts
+                .iter()
+                .copied()
+                .filter(|&t| {
+                    g.neighbour(node, approach.after(t))
+                        .is_some_and(|m| nearest2(route, g.node_pos(m)) <= stay2)
+                })
+                .collect();
+            random_turn(rng, if keep.is_empty() { opts } else { &keep }, p_turn)
+        })
     }
 
     /// Lateral offset band of walkers: they keep right, one direction on each half of the
@@ -606,4 +624,14 @@ impl<'a> Spawner<'a> {
         }
         None
     }
+}
+
+/// What [`Spawner::vehicle`] draws before it looks for a spot.
+struct VehicleKind {
+    body: Body,
+    class: Class,
+    lane: usize,
+    /// Lateral offset from the road's centre line, metres.
+    offset: f64,
+    idm: Idm,
 }
