@@ -106,6 +106,59 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     let dataset = &datasets[0];
     let reader = LogReader::open(&args.log)?;
+    let key = key_near(args, dataset, &reader)?;
+    let mut samples = Vec::new();
+    for ds in &datasets {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+        samples.push(ds.sample(key, &mut rng)?);
+    }
+    // One picture where the conventions agree (the frame is the on-time one).
+    if samples.len() == 2 && samples[0].meta.t_ref == samples[1].meta.t_ref {
+        samples.truncate(1);
+    }
+    let img = draw_panels(&reader, &args.camera, &samples)?;
+    let sample = &samples[0];
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    img.save_with_format(&args.out, image::ImageFormat::Png)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    let st = &sample.meta.staleness;
+    println!(
+        "mode {} ({}): T_C = {:.3} s (on time {:.3} s), staleness camera {:.0} ms, LiDAR {}, \
+         radar {}; {} LiDAR + {} radar points, {} targets ({} ignored); wrote {}",
+        sample.meta.mode,
+        samples
+            .iter()
+            .map(|s| s.meta.reference.name())
+            .collect::<Vec<_>>()
+            .join(" | "),
+        sample.meta.t_c as f64 * 1e-9,
+        sample.meta.t_c_on_time as f64 * 1e-9,
+        st.camera_s * 1e3,
+        st.lidar_s
+            .map_or("-".into(), |x| format!("{:.0} ms", x * 1e3)),
+        st.radar_s
+            .map_or("-".into(), |x| format!("{:.0} ms", x * 1e3)),
+        sample.lidar.len(),
+        sample.radar.len(),
+        sample.targets.len(),
+        sample.targets.iter().filter(|t| t.ignore).count(),
+        args.out.display()
+    );
+    for w in &sample.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(())
+}
+
+/// The sample key of `--camera` whose sweep is closest to `--time` (seconds from the log's
+/// first pose).
+fn key_near(
+    args: &Args,
+    dataset: &stalefusion_data::Dataset,
+    reader: &LogReader,
+) -> Result<stalefusion_data::SampleKey> {
     let cameras = dataset.cameras(0);
     let cam = cameras
         .iter()
@@ -141,19 +194,20 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
         })
         .copied()
         .context("no sample can be assembled for this camera")?;
-    let mut samples = Vec::new();
-    for ds in &datasets {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-        samples.push(ds.sample(key, &mut rng)?);
-    }
-    // One picture where the conventions agree (the frame is the on-time one).
-    if samples.len() == 2 && samples[0].meta.t_ref == samples[1].meta.t_ref {
-        samples.truncate(1);
-    }
+    Ok(key)
+}
+
+/// The samples drawn on their camera frames, side by side under captions when there are
+/// several (one per reference convention).
+fn draw_panels(
+    reader: &LogReader,
+    camera: &str,
+    samples: &[stalefusion_data::Sample],
+) -> Result<image::RgbImage> {
     let mut panels = Vec::new();
-    for s in &samples {
+    for s in samples {
         let frame = reader
-            .closest_camera_frame(&args.camera, s.meta.t_c)?
+            .closest_camera_frame(camera, s.meta.t_c)?
             .context("the sample's camera frame is not in the log")?;
         let caption = format!(
             "{}: points and boxes at {:.3} s, image at {:.3} s",
@@ -173,37 +227,5 @@ fn show_sample(args: &Args, mode: &str) -> Result<()> {
             panels.iter().map(|(c, i)| (c.as_str(), i)).collect();
         stalefusion_viz::plot::captioned_row(&row)?
     };
-    let sample = &samples[0];
-    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    img.save_with_format(&args.out, image::ImageFormat::Png)
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    let st = &sample.meta.staleness;
-    println!(
-        "mode {} ({}): T_C = {:.3} s (on time {:.3} s), staleness camera {:.0} ms, LiDAR {}, \
-         radar {}; {} LiDAR + {} radar points, {} targets ({} ignored); wrote {}",
-        sample.meta.mode,
-        samples
-            .iter()
-            .map(|s| s.meta.reference.name())
-            .collect::<Vec<_>>()
-            .join(" | "),
-        sample.meta.t_c as f64 * 1e-9,
-        sample.meta.t_c_on_time as f64 * 1e-9,
-        st.camera_s * 1e3,
-        st.lidar_s
-            .map_or("-".into(), |x| format!("{:.0} ms", x * 1e3)),
-        st.radar_s
-            .map_or("-".into(), |x| format!("{:.0} ms", x * 1e3)),
-        sample.lidar.len(),
-        sample.radar.len(),
-        sample.targets.len(),
-        sample.targets.iter().filter(|t| t.ignore).count(),
-        args.out.display()
-    );
-    for w in &sample.warnings {
-        eprintln!("warning: {w}");
-    }
-    Ok(())
+    Ok(img)
 }
