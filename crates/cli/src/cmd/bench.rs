@@ -84,13 +84,46 @@ fn model(args: ModelArgs) -> Result<()> {
         args.device,
         stalefusion_bench::model::machine_words()
     );
+    print_table(args.batch, &figures);
+    print_parts(&figures);
+    if args.dt_ablation {
+        print_dt_overhead(&args.presets, &figures);
+    }
+    // Training must never wait for data: the loader (2 workers, as the run configs) against
+    // the training consumption measured above.
+    let loader = loader_samples_per_s(
+        dir.path(),
+        SampleConfig::default(),
+        args.batch.max(1),
+        2,
+        20,
+        &device,
+    )?;
+    for f in figures.iter().filter(|f| f.dt_feature) {
+        let consumed = f.train_batch as f64 / f.train_step_s;
+        println!(
+            "{}: loader {loader:.1} samples/s (2 workers, batched to tensors) vs training {consumed:.2} \
+             samples/s: {:.0}x",
+            f.preset,
+            loader / consumed
+        );
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&figures)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The figures as a markdown table, one row per preset and `dt` setting.
+fn print_table(batch: usize, figures: &[ModelFigures]) {
     println!(
         "| preset | image | dt | params (M) | GFLOPs/frame | inference, batch 1 (ms) | GFLOP/s | \
          train step, batch {} (s) | samples/s | GFLOP/s |",
-        args.batch
+        batch
     );
     println!("|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
-    for f in &figures {
+    for f in figures {
         println!(
             "| {} | {}x{} | {} | {:.2} | {:.2} | {:.1} | {:.1} | {:.3} | {:.2} | {:.1} |",
             f.preset,
@@ -106,6 +139,10 @@ fn model(args: ModelArgs) -> Result<()> {
             f.train_gflops_per_s(),
         );
     }
+}
+
+/// Per part and per phase, memory and GFLOPs of each preset (with the `dt` feature).
+fn print_parts(figures: &[ModelFigures]) {
     for f in figures.iter().filter(|f| f.dt_feature) {
         let ms = f.infer_parts_s.map(|s| s * 1e3);
         println!(
@@ -135,44 +172,22 @@ fn model(args: ModelArgs) -> Result<()> {
             f.preset
         );
     }
-    if args.dt_ablation {
-        for preset in &args.presets {
-            let with = figures.iter().find(|f| &f.preset == preset && f.dt_feature);
-            let without = figures
-                .iter()
-                .find(|f| &f.preset == preset && !f.dt_feature);
-            if let (Some(a), Some(b)) = (with, without) {
-                println!(
-                    "{preset}: dt feature inference overhead {:+.2} % ({:.1} vs {:.1} ms)",
-                    100.0 * (a.infer_s / b.infer_s - 1.0),
-                    a.infer_s * 1e3,
-                    b.infer_s * 1e3
-                );
-            }
+}
+
+/// What the `dt` feature costs at inference, per preset.
+fn print_dt_overhead(presets: &[String], figures: &[ModelFigures]) {
+    for preset in presets {
+        let with = figures.iter().find(|f| &f.preset == preset && f.dt_feature);
+        let without = figures
+            .iter()
+            .find(|f| &f.preset == preset && !f.dt_feature);
+        if let (Some(a), Some(b)) = (with, without) {
+            println!(
+                "{preset}: dt feature inference overhead {:+.2} % ({:.1} vs {:.1} ms)",
+                100.0 * (a.infer_s / b.infer_s - 1.0),
+                a.infer_s * 1e3,
+                b.infer_s * 1e3
+            );
         }
     }
-    // Training must never wait for data: the loader (2 workers, as the run configs) against
-    // the training consumption measured above.
-    let loader = loader_samples_per_s(
-        dir.path(),
-        SampleConfig::default(),
-        args.batch.max(1),
-        2,
-        20,
-        &device,
-    )?;
-    for f in figures.iter().filter(|f| f.dt_feature) {
-        let consumed = f.train_batch as f64 / f.train_step_s;
-        println!(
-            "{}: loader {loader:.1} samples/s (2 workers, batched to tensors) vs training {consumed:.2} \
-             samples/s: {:.0}x",
-            f.preset,
-            loader / consumed
-        );
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&figures)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
 }
