@@ -426,6 +426,39 @@ pub fn measure_layers(
     let x = uniform([b, c, h, w], -1.0, 1.0, device);
     let x_ad = x.clone().autodiff();
 
+    conv_cases(&mut run, &x, &x_ad, device, &ad)?;
+    batch_norm_cases(&mut run, &x, &x_ad, device, &ad)?;
+    batch_norm_silu_cases(&mut run, &x, &x_ad, device, &ad)?;
+    silu_cases(&mut run, &x, &x_ad, device, &ad)?;
+    drop((x, x_ad));
+
+    deform_attn_cases(&mut run, device, &ad)?;
+    yolox_cases(&mut run, opts, device, &ad)?;
+
+    let (cfg, image) = yolox_of_preset(&opts.preset)?;
+    Ok(LayerReport {
+        framework: "burn".to_string(),
+        // The workspace pins `burn = "=0.22.1"`.
+        version: "0.22.1".to_string(),
+        device: format!("{device:?}"),
+        threads: rayon::current_num_threads(),
+        machine: crate::model::machine_words(),
+        yolox_params: Some(trainable_params(&cfg.init(device))),
+        yolox: yolox_words(&cfg, image, b),
+        records: run.records,
+    })
+}
+
+/// 3x3 convolutions at strides 1 and 2, forward and backward, through Burn's `conv2d` and
+/// through `stalefusion_kernels`.
+fn conv_cases(
+    run: &mut Runner<'_>,
+    x: &Tensor<4>,
+    x_ad: &Tensor<4>,
+    device: &Device,
+    ad: &Device,
+) -> Result<(), BenchError> {
+    let [b, c, h, w] = x.dims();
     // Convolutions: no bias, as every YOLOX conv (the batch norm after it removes one).
     for stride in [1, 2] {
         let weight = uniform([c, c, 3, 3], -0.05, 0.05, device);
@@ -449,8 +482,8 @@ pub fn measure_layers(
             format!("{shape}; grads of input and weight (forward untimed)"),
             || {
                 let loss = conv2d(x_grad.clone(), weight_ad.clone(), None, options.clone()).sum();
-                sync(&ad)?;
-                timed(&ad, || {
+                sync(ad)?;
+                timed(ad, || {
                     let grads = loss.backward();
                     std::hint::black_box((x_grad.grad(&grads), weight_ad.grad(&grads)));
                 })
@@ -470,7 +503,7 @@ pub fn measure_layers(
             None,
             format!("{kernel_shape}, input and weight require grads"),
             || {
-                timed(&ad, || {
+                timed(ad, || {
                     std::hint::black_box(stalefusion_kernels::conv::conv2d(&conv, x_grad.clone()));
                 })
             },
@@ -481,15 +514,26 @@ pub fn measure_layers(
             format!("{kernel_shape}; grads of input and weight (forward untimed)"),
             || {
                 let loss = stalefusion_kernels::conv::conv2d(&conv, x_grad.clone()).sum();
-                sync(&ad)?;
-                timed(&ad, || {
+                sync(ad)?;
+                timed(ad, || {
                     let grads = loss.backward();
                     std::hint::black_box((x_grad.grad(&grads), conv.weight.grad(&grads)));
                 })
             },
         )?;
     }
+    Ok(())
+}
 
+/// Batch norm with batch statistics, forward and forward + backward.
+fn batch_norm_cases(
+    run: &mut Runner<'_>,
+    x: &Tensor<4>,
+    x_ad: &Tensor<4>,
+    device: &Device,
+    ad: &Device,
+) -> Result<(), BenchError> {
+    let [b, c, h, w] = x.dims();
     // Batch norm with batch statistics (what training computes).
     let gamma = uniform([c], 0.5, 1.5, device);
     let beta = uniform([c], -0.5, 0.5, device);
@@ -509,7 +553,7 @@ pub fn measure_layers(
             None,
             format!("{shape}; grads of input, gamma, beta"),
             || {
-                timed(&ad, || {
+                timed(ad, || {
                     let out = batch_norm_train(x.clone(), gamma.clone(), beta.clone(), BN_EPSILON);
                     let grads = out.output.sum().backward();
                     std::hint::black_box((x.grad(&grads), gamma.grad(&grads), beta.grad(&grads)));
@@ -517,8 +561,18 @@ pub fn measure_layers(
             },
         )?;
     }
+    Ok(())
+}
 
-    batch_norm_silu_cases(&mut run, &x, &x_ad, device, &ad)?;
+/// SiLU, forward and forward + backward.
+fn silu_cases(
+    run: &mut Runner<'_>,
+    x: &Tensor<4>,
+    x_ad: &Tensor<4>,
+    device: &Device,
+    ad: &Device,
+) -> Result<(), BenchError> {
+    let [b, c, h, w] = x.dims();
 
     // SiLU.
     let shape = format!("[{b}, {c}, {h}, {w}]");
@@ -534,30 +588,14 @@ pub fn measure_layers(
             None,
             format!("{shape}; grad of input"),
             || {
-                timed(&ad, || {
+                timed(ad, || {
                     let grads = silu(x.clone()).sum().backward();
                     std::hint::black_box(x.grad(&grads));
                 })
             },
         )?;
     }
-    drop((x, x_ad));
-
-    deform_attn_cases(&mut run, device, &ad)?;
-    yolox_cases(&mut run, opts, device, &ad)?;
-
-    let (cfg, image) = yolox_of_preset(&opts.preset)?;
-    Ok(LayerReport {
-        framework: "burn".to_string(),
-        // The workspace pins `burn = "=0.22.1"`.
-        version: "0.22.1".to_string(),
-        device: format!("{device:?}"),
-        threads: rayon::current_num_threads(),
-        machine: crate::model::machine_words(),
-        yolox_params: Some(trainable_params(&cfg.init(device))),
-        yolox: yolox_words(&cfg, image, b),
-        records: run.records,
-    })
+    Ok(())
 }
 
 /// A 3x3 convolution without bias, padding 1, whose weight is `weight` (as YOLOX's `BaseConv`).

@@ -6,8 +6,8 @@ use std::time::Instant;
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
-use stalefusion_data::{Dataset, Sample, SampleConfig, to_tensors};
-use stalefusion_detector::{InputLayout, ModelConfig, flops};
+use stalefusion_data::{Dataset, Sample, SampleBatch, SampleConfig, to_tensors};
+use stalefusion_detector::{Detector, DetectorConfig, InputLayout, ModelConfig, flops};
 use stalefusion_sim::config::SimConfig;
 use stalefusion_sim::segment::simulate_segment;
 
@@ -206,7 +206,54 @@ pub fn measure(
 
     let one = to_tensors(&samples[..1], device)?;
     reset_peak_rss();
-    // Per part (the CPU backends run eagerly, so wall time per call is the part's time).
+    let infer_parts_s = infer_by_part(&model, &model_cfg, &one, iters);
+    let mut infer = Vec::with_capacity(iters);
+    for i in 0..iters + 1 {
+        let t = Instant::now();
+        let dets = model.detect(&one, &[], &model_cfg)?;
+        std::hint::black_box(dets);
+        if i > 0 {
+            infer.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let infer_peak_rss = peak_rss();
+
+    reset_peak_rss();
+    let batch = to_tensors(&samples[..train_batch], &device.clone().autodiff())?;
+    let (train, train_parts_s) = train_steps(&model_cfg, &batch, iters, device)?;
+    let train_peak_rss = peak_rss();
+    Ok(ModelFigures {
+        preset: preset.to_string(),
+        image,
+        dt_feature: sample_cfg.dt_feature,
+        params,
+        gflops: report.total().gflops(),
+        gflops_parts: [
+            report.lidar.gflops(),
+            report.radar.gflops(),
+            report.backbone.gflops(),
+            report.neck.gflops(),
+            report.head.gflops(),
+        ],
+        infer_s: median(infer),
+        train_batch,
+        train_step_s: median(train),
+        infer_parts_s,
+        train_parts_s,
+        infer_peak_rss,
+        train_peak_rss,
+    })
+}
+
+/// Median inference time per part over `iters` timed runs (after one warm-up): LiDAR, radar,
+/// image backbone, fusion neck, DINO head, post-processing, seconds. The CPU backends run
+/// eagerly, so wall time per call is the part's time.
+fn infer_by_part(
+    model: &Detector,
+    model_cfg: &DetectorConfig,
+    one: &SampleBatch,
+    iters: usize,
+) -> [f64; 6] {
     let mut parts: Vec<[f64; 6]> = Vec::with_capacity(iters);
     for i in 0..iters + 1 {
         let mut t = Instant::now();
@@ -246,33 +293,28 @@ pub fn measure(
             parts.push([a, b, c, d, e, g]);
         }
     }
-    let part = |k: usize| median(parts.iter().map(|p| p[k]).collect());
-    let infer_parts_s = [part(0), part(1), part(2), part(3), part(4), part(5)];
-    let mut infer = Vec::with_capacity(iters);
-    for i in 0..iters + 1 {
-        let t = Instant::now();
-        let dets = model.detect(&one, &[], &model_cfg)?;
-        std::hint::black_box(dets);
-        if i > 0 {
-            infer.push(t.elapsed().as_secs_f64());
-        }
-    }
+    std::array::from_fn(|k| median(parts.iter().map(|p| p[k]).collect()))
+}
 
-    let infer_peak_rss = peak_rss();
-
-    reset_peak_rss();
+/// `iters` timed AdamW training steps on `batch` (after one warm-up) of a fresh model: each
+/// step's time and the median forward + losses, backward and optimizer phases, seconds.
+fn train_steps(
+    model_cfg: &DetectorConfig,
+    batch: &SampleBatch,
+    iters: usize,
+    device: &Device,
+) -> Result<(Vec<f64>, [f64; 3]), BenchError> {
     let ad = device.clone().autodiff();
     ad.seed(1);
     let mut train_model = model_cfg.init(&ad);
     let criterion = model_cfg.criterion();
     let dropout = model_cfg.modality_dropout();
-    let batch = to_tensors(&samples[..train_batch], &ad)?;
     let mut optim = AdamWConfig::new().init();
     let mut train = Vec::with_capacity(iters);
     let mut phases: Vec<[f64; 3]> = Vec::with_capacity(iters);
     for i in 0..iters + 1 {
         let t = Instant::now();
-        let losses = train_model.loss(&batch, &criterion, &dropout, i as u64)?;
+        let losses = train_model.loss(batch, &criterion, &dropout, i as u64)?;
         let _ = losses.total.clone().into_scalar::<f32>();
         let forward = t.elapsed().as_secs_f64();
         let raw = losses.total.backward();
@@ -287,30 +329,10 @@ pub fn measure(
             phases.push([forward, backward, total - forward - backward]);
         }
     }
-    let train_peak_rss = peak_rss();
-    let phase = |k: usize| median(phases.iter().map(|p| p[k]).collect());
-    let train_parts_s = [phase(0), phase(1), phase(2)];
-    Ok(ModelFigures {
-        preset: preset.to_string(),
-        image,
-        dt_feature: sample_cfg.dt_feature,
-        params,
-        gflops: report.total().gflops(),
-        gflops_parts: [
-            report.lidar.gflops(),
-            report.radar.gflops(),
-            report.backbone.gflops(),
-            report.neck.gflops(),
-            report.head.gflops(),
-        ],
-        infer_s: median(infer),
-        train_batch,
-        train_step_s: median(train),
-        infer_parts_s,
-        train_parts_s,
-        infer_peak_rss,
-        train_peak_rss,
-    })
+    Ok((
+        train,
+        std::array::from_fn(|k| median(phases.iter().map(|p| p[k]).collect())),
+    ))
 }
 
 #[cfg(test)]
