@@ -4,8 +4,9 @@
 
 use super::{
     Check, Mount, SectorIndex, SensorConfigError, Snapshot, chance, gauss, offset_time,
-    sensor_velocity, wrap_pi,
+    sensor_velocity,
 };
+use crate::num::wrap_pi;
 use crate::scene::World;
 use nalgebra::{Point3, Vector3};
 use rand::Rng;

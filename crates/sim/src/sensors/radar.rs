@@ -20,8 +20,9 @@
 
 use super::{
     Check, Mount, SensorConfigError, Snapshot, chance, gauss, object_point_velocity, poisson,
-    sensor_velocity, wrap_pi,
+    sensor_velocity,
 };
+use crate::num::wrap_pi;
 use crate::scene::{Object, ObjectKind, Shape, World};
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, RngExt};
