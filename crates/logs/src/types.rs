@@ -113,6 +113,50 @@ pub struct LabelSet {
     pub objects: Vec<Label>,
 }
 
+/// One message of a log as a plain value, for writers that gather messages before writing
+/// them in log-time order ([`crate::LogWriter::write`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Message {
+    /// A LiDAR sweep on `/lidar_<name>`.
+    Lidar(LidarSweep),
+    /// A radar scan on `/radar_<name>`.
+    Radar(RadarScan),
+    /// A camera frame on `/cam_<name>/image`.
+    Camera(CameraFrame),
+    /// A calibration on `/cam_<name>/camera_info`.
+    CameraInfo(CameraInfo),
+    /// A transform on `/tf`.
+    Transform(Transform),
+    /// Ground truth on `/labels`.
+    Labels(LabelSet),
+}
+
+impl Message {
+    /// The message's capture (or label) time, its `publish_time` in the log.
+    pub fn capture_time(&self) -> Nanos {
+        match self {
+            Message::Lidar(m) => m.t_l,
+            Message::Radar(m) => m.t_r,
+            Message::Camera(m) => m.t_c,
+            Message::CameraInfo(m) => m.t,
+            Message::Transform(m) => m.t,
+            Message::Labels(m) => m.t,
+        }
+    }
+
+    /// The topic it is written on.
+    pub fn topic(&self) -> String {
+        match self {
+            Message::Lidar(m) => names::lidar_topic(&m.name),
+            Message::Radar(m) => names::radar_topic(&m.name),
+            Message::Camera(m) => names::camera_image_topic(&m.name),
+            Message::CameraInfo(m) => names::camera_info_topic(&m.name),
+            Message::Transform(_) => names::TF.to_string(),
+            Message::Labels(_) => names::LABELS.to_string(),
+        }
+    }
+}
+
 /// Frame ids and topics, the contract of `docs/log-format.md`.
 pub mod names {
     /// The fixed world frame.

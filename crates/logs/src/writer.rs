@@ -7,12 +7,14 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use foxglove::Encode;
-use stalefusion_geom::Nanos;
+use stalefusion_geom::{CameraModel, Nanos, Pose};
 
 use crate::codec::{self, CodecError};
 use crate::error::{LogError, Result};
 use crate::fastindex::{self, ChannelTimes};
-use crate::types::{CameraFrame, CameraInfo, LabelSet, LidarSweep, RadarScan, Transform, names};
+use crate::types::{
+    CameraFrame, CameraInfo, LabelSet, LidarSweep, Message, RadarScan, Transform, names,
+};
 
 /// MCAP header profile of stalefusion logs.
 pub const PROFILE: &str = "stalefusion";
@@ -279,6 +281,47 @@ impl LogWriter {
     pub fn write_labels(&mut self, labels: &LabelSet, log_time: Nanos) -> Result<()> {
         let msg = codec::encode_labels(labels).map_err(|e| self.encode_err(names::LABELS, e))?;
         self.write_message(names::LABELS, &msg, labels.t, log_time)
+    }
+
+    /// Writes `message` on its topic, arriving at `log_time` (the typed writers above, by kind).
+    pub fn write(&mut self, message: &Message, log_time: Nanos) -> Result<()> {
+        match message {
+            Message::Lidar(m) => self.write_lidar(m, log_time),
+            Message::Radar(m) => self.write_radar(m, log_time),
+            Message::Camera(m) => self.write_camera_frame(m, log_time),
+            Message::CameraInfo(m) => self.write_camera_info(m, log_time),
+            Message::Transform(m) => self.write_transform(m, log_time),
+            Message::Labels(m) => self.write_labels(m, log_time),
+        }
+    }
+
+    /// Writes a rig's static records at `t` (capture and arrival): every `(frame, ego <- sensor)`
+    /// extrinsic on `/tf` (capture time 0: valid at every time), then every `(camera name,
+    /// intrinsics)` calibration.
+    pub fn write_rig(
+        &mut self,
+        extrinsics: &[(String, Pose)],
+        cameras: &[(String, CameraModel)],
+        t: Nanos,
+    ) -> Result<()> {
+        for (child, pose) in extrinsics {
+            let tf = Transform {
+                t: 0,
+                parent: names::EGO.into(),
+                child: child.clone(),
+                pose: *pose,
+            };
+            self.write_transform(&tf, t)?;
+        }
+        for (name, model) in cameras {
+            let info = CameraInfo {
+                name: name.clone(),
+                t,
+                model: *model,
+            };
+            self.write_camera_info(&info, t)?;
+        }
+        Ok(())
     }
 
     /// Writes one camera image's detections: the 3D boxes on `/cam_<camera>/detections`

@@ -150,13 +150,13 @@ fn python_mcap_reader_decodes_the_log() {
                 "crc32": crc32fast::hash(&f.jpeg), "mean_rgb": means[&(f.name.clone(), f.t_c)],
                 "mean_tolerance": 1.5,
             }),
-            Msg::Info(i) => {
+            Msg::CameraInfo(i) => {
                 let c = &i.model;
                 json!({"kind": "camera_info", "frame_id": format!("cam_{}", i.name), "width": c.width,
                        "height": c.height, "distortion_model": "plumb_bob", "K": c.k(),
                        "P": [c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0]})
             }
-            Msg::Tf(t) => {
+            Msg::Transform(t) => {
                 let (v, q) = (t.pose.translation.vector, t.pose.rotation);
                 json!({"kind": "tf", "parent": t.parent, "child": t.child,
                        "translation": [v.x, v.y, v.z], "rotation": [q.i, q.j, q.k, q.w]})
@@ -176,7 +176,7 @@ fn python_mcap_reader_decodes_the_log() {
                 json!({"kind": "labels", "entities": entities})
             }
         };
-        e["publish_time"] = json!(m.capture());
+        e["publish_time"] = json!(m.capture_time());
         e["log_time"] = json!(log);
         first.insert(topic, e);
     }

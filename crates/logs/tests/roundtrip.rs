@@ -36,11 +36,15 @@ fn check_round_trip(options: WriterOptions, expect_source: IndexSource) {
             .filter(|(_, m)| m.topic() == topic)
             .map(|(l, m)| (*l, m))
             .collect();
-        expected.sort_by_key(|(l, m)| (m.capture(), *l));
+        expected.sort_by_key(|(l, m)| (m.capture_time(), *l));
         let entries = r.topic_index(&topic);
         assert_eq!(entries.len(), expected.len(), "{topic}");
         for (e, (log, m)) in entries.iter().zip(expected) {
-            assert_eq!((e.publish_time, e.log_time), (m.capture(), log), "{topic}");
+            assert_eq!(
+                (e.publish_time, e.log_time),
+                (m.capture_time(), log),
+                "{topic}"
+            );
             match m {
                 Msg::Lidar(x) => {
                     let back = r.lidar_sweep(e).unwrap();
@@ -57,8 +61,8 @@ fn check_round_trip(options: WriterOptions, expect_source: IndexSource) {
                     assert_eq!(a, b);
                 }
                 Msg::Camera(x) => assert_eq!(&r.camera_frame(e).unwrap(), x),
-                Msg::Info(_) => {}
-                Msg::Tf(x) => {
+                Msg::CameraInfo(_) => {}
+                Msg::Transform(x) => {
                     let back = r.transform(e).unwrap();
                     assert_eq!(
                         (back.t, &back.parent, &back.child),
@@ -186,7 +190,7 @@ fn unfinished_writer_leaves_no_log() {
     {
         let mut w = LogWriter::create(&path).unwrap();
         for (log, m) in syn.messages.iter().take(20) {
-            write_msg(&mut w, m, *log);
+            w.write(m, *log).unwrap();
         }
         // While writing, only the .tmp exists.
         assert!(tmp.exists() && !path.exists());

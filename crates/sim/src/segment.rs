@@ -19,9 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use stalefusion_config::seed::splitmix64;
 use stalefusion_geom::{Nanos, Pose, to_nanos};
-use stalefusion_logs::types::{
-    CameraFrame, CameraInfo, Label, LabelSet, LidarSweep, RadarScan, Transform, names,
-};
+use stalefusion_logs::types::{Label, LabelSet, Message, Transform, names};
 use stalefusion_logs::{LogError, LogWriter};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -117,15 +115,6 @@ impl Event {
             Event::Pose { t, .. } | Event::Labels { t } => t,
         }
     }
-}
-
-/// A simulated message waiting to be written.
-enum Message {
-    Lidar(LidarSweep),
-    Camera(CameraFrame),
-    Radar(RadarScan),
-    Pose(Transform),
-    Labels(LabelSet),
 }
 
 struct Pending {
@@ -228,7 +217,7 @@ fn simulate_event(
                 child: names::EGO.into(),
                 pose,
             };
-            (Message::Pose(tf), Some(Modality::Pose), 300, k)
+            (Message::Transform(tf), Some(Modality::Pose), 300, k)
         }
         Event::Labels { t } => (
             Message::Labels(labels_at(world, t, cfg.label_range_m)),
@@ -272,16 +261,6 @@ pub fn labels_at(world: &World, t: Nanos, range: f64) -> LabelSet {
     LabelSet { t, objects }
 }
 
-fn write(writer: &mut LogWriter, p: &Pending) -> Result<(), LogError> {
-    match &p.message {
-        Message::Lidar(m) => writer.write_lidar(m, p.log_time),
-        Message::Camera(m) => writer.write_camera_frame(m, p.log_time),
-        Message::Radar(m) => writer.write_radar(m, p.log_time),
-        Message::Pose(m) => writer.write_transform(m, p.log_time),
-        Message::Labels(m) => writer.write_labels(m, p.log_time),
-    }
-}
-
 /// Writes the static records: extrinsics, camera calibrations, rig and segment metadata.
 fn write_static(
     writer: &mut LogWriter,
@@ -307,23 +286,12 @@ fn write_static(
             .iter()
             .map(|r| (names::radar_frame(&r.name), r.mount.pose())),
     );
-    for (child, pose) in statics {
-        let tf = Transform {
-            t: 0,
-            parent: names::EGO.into(),
-            child,
-            pose,
-        };
-        writer.write_transform(&tf, t0)?;
-    }
-    for cam in &rig.cameras {
-        let info = CameraInfo {
-            name: cam.name.clone(),
-            t: t0,
-            model: cam.model(),
-        };
-        writer.write_camera_info(&info, t0)?;
-    }
+    let cameras: Vec<_> = rig
+        .cameras
+        .iter()
+        .map(|c| (c.name.clone(), c.model()))
+        .collect();
+    writer.write_rig(&statics, &cameras, t0)?;
     let mut meta = BTreeMap::new();
     meta.insert("seed".to_string(), seed.to_string());
     meta.insert("dataset_seed".to_string(), cfg.seed.to_string());
@@ -380,7 +348,7 @@ pub fn simulate_segment(
         pending.sort_by_key(|p| (p.log_time, p.capture, p.order));
         let ready = pending.partition_point(|p| p.log_time < window_end);
         for p in pending.drain(..ready) {
-            write(&mut writer, &p)?;
+            writer.write(&p.message, p.log_time)?;
             messages += 1;
         }
         start = end;
@@ -388,7 +356,7 @@ pub fn simulate_segment(
         progress(((window_end - t_first) as f64 / (t_last - t_first + 1) as f64).min(1.0));
     }
     for p in pending.drain(..) {
-        write(&mut writer, &p)?;
+        writer.write(&p.message, p.log_time)?;
         messages += 1;
     }
     writer.finish()?;

@@ -11,7 +11,7 @@ use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use stalefusion_geom::{Box3, CameraModel, Class, Nanos, Pose, planar_pose, to_nanos};
 use stalefusion_logs::LogWriter;
 use stalefusion_logs::types::{
-    CameraFrame, CameraInfo, Label, LabelSet, LidarPoint, LidarSweep, RadarPoint, RadarScan,
+    CameraFrame, Label, LabelSet, LidarPoint, LidarSweep, Message, RadarPoint, RadarScan,
     Transform, names,
 };
 
@@ -129,32 +129,10 @@ pub fn write_log(path: &Path, sweeps: u64) {
             planar_pose(2.0, 0.0, 0.5, f64::to_radians(yaw)),
         ));
     }
-    for (child, pose) in statics {
-        let tf = Transform {
-            t: 0,
-            parent: names::EGO.into(),
-            child,
-            pose,
-        };
-        w.write_transform(&tf, t_static).expect("tf");
-    }
     let model = CameraModel::from_fov(384, 192, 70f64.to_radians(), 25e-6, 0.01);
-    for c in cams {
-        let info = CameraInfo {
-            name: c.into(),
-            t: t_static,
-            model,
-        };
-        w.write_camera_info(&info, t_static).expect("info");
-    }
-    enum M {
-        L(LidarSweep),
-        C(CameraFrame),
-        R(RadarScan),
-        T(Transform),
-        B(LabelSet),
-    }
-    let mut msgs: Vec<(Nanos, M)> = Vec::new();
+    let cameras: Vec<_> = cams.iter().map(|c| (c.to_string(), model)).collect();
+    w.write_rig(&statics, &cameras, t_static).expect("rig");
+    let mut msgs: Vec<(Nanos, Message)> = Vec::new();
     let end = T0 + sweeps * 100 * MS;
     let mut t = T0 - 900 * MS;
     while t <= end + 100 * MS {
@@ -164,12 +142,12 @@ pub fn write_log(path: &Path, sweeps: u64) {
             child: names::EGO.into(),
             pose: ego(t),
         };
-        msgs.push((t + 2 * MS, M::T(tf)));
+        msgs.push((t + 2 * MS, Message::Transform(tf)));
         t += 10 * MS;
     }
     for k in 0..sweeps {
         let t_l = T0 + (k + 1) * 100 * MS;
-        msgs.push((t_l + 30 * MS, M::L(sweep(k, t_l))));
+        msgs.push((t_l + 30 * MS, Message::Lidar(sweep(k, t_l))));
         for (c, (name, h)) in cams.iter().zip(headings).enumerate() {
             let d = (PI - h.to_radians()).rem_euclid(TAU);
             let t_c = t_l - to_nanos(0.1 * d / TAU);
@@ -178,7 +156,7 @@ pub fn write_log(path: &Path, sweeps: u64) {
                 t_c,
                 jpeg: image_for(k, c),
             };
-            msgs.push((t_c + 25 * MS, M::C(f)));
+            msgs.push((t_c + 25 * MS, Message::Camera(f)));
         }
         let objects = (0..20u64)
             .map(|i| {
@@ -197,7 +175,7 @@ pub fn write_log(path: &Path, sweeps: u64) {
                 }
             })
             .collect();
-        msgs.push((t_l, M::B(LabelSet { t: t_l, objects })));
+        msgs.push((t_l, Message::Labels(LabelSet { t: t_l, objects })));
     }
     for (ri, (name, _, rate)) in radars.iter().enumerate() {
         let mut j = 0u64;
@@ -225,20 +203,13 @@ pub fn write_log(path: &Path, sweeps: u64) {
                 t_r,
                 points,
             };
-            msgs.push((t_r + 15 * MS, M::R(scan)));
+            msgs.push((t_r + 15 * MS, Message::Radar(scan)));
             j += 1;
         }
     }
     msgs.sort_by_key(|m| m.0);
     for (lt, m) in &msgs {
-        match m {
-            M::L(s) => w.write_lidar(s, *lt),
-            M::C(f) => w.write_camera_frame(f, *lt),
-            M::R(s) => w.write_radar(s, *lt),
-            M::T(t) => w.write_transform(t, *lt),
-            M::B(b) => w.write_labels(b, *lt),
-        }
-        .expect("write");
+        w.write(m, *lt).expect("write");
     }
     w.finish().expect("finish");
 }

@@ -11,7 +11,7 @@ use std::path::Path;
 use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use stalefusion_geom::{Box3, CameraModel, Class, Nanos, Pose, planar_pose, to_nanos};
 use stalefusion_logs::types::{
-    CameraFrame, CameraInfo, Label, LabelSet, LidarPoint, LidarSweep, RadarPoint, RadarScan,
+    CameraFrame, Label, LabelSet, LidarPoint, LidarSweep, Message, RadarPoint, RadarScan,
     Transform, names,
 };
 use stalefusion_logs::{LogWriter, WriterOptions};
@@ -379,14 +379,6 @@ pub fn jpeg(model: &CameraModel) -> Vec<u8> {
     out
 }
 
-enum Msg {
-    Lidar(LidarSweep),
-    Radar(RadarScan),
-    Camera(CameraFrame),
-    Tf(Transform),
-    Labels(LabelSet),
-}
-
 /// Writes the log of `spec` to `path`.
 pub fn write(spec: &Spec, path: &Path) {
     // Small chunks, so that a sweep has a chunk of its own as in full-size logs.
@@ -406,29 +398,18 @@ pub fn write(spec: &Spec, path: &Path) {
     for c in &spec.cameras {
         statics.push((names::camera_frame(c.name), camera_extrinsic(c)));
     }
-    for (child, pose) in statics {
-        let tf = Transform {
-            t: 0,
-            parent: names::EGO.into(),
-            child,
-            pose,
-        };
-        w.write_transform(&tf, T0 - 500 * MS).expect("tf");
-    }
-    for c in &spec.cameras {
-        let info = CameraInfo {
-            name: c.name.into(),
-            t: T0 - 500 * MS,
-            model,
-        };
-        w.write_camera_info(&info, T0 - 500 * MS).expect("info");
-    }
+    let cameras: Vec<_> = spec
+        .cameras
+        .iter()
+        .map(|c| (c.name.to_string(), model))
+        .collect();
+    w.write_rig(&statics, &cameras, T0 - 500 * MS).expect("rig");
     let mut meta = BTreeMap::new();
     meta.insert("primary_lidar".to_string(), "top".to_string());
     w.write_metadata("stalefusion.segment", &meta)
         .expect("meta");
 
-    let mut msgs: Vec<(Nanos, Nanos, Msg)> = Vec::new();
+    let mut msgs: Vec<(Nanos, Nanos, Message)> = Vec::new();
     // Poses at 100 Hz from T0 - 1.1 s to the last sweep + 200 ms.
     let mut t = T0 - 1_100 * MS;
     while t <= t_l(spec.sweeps - 1) + 200 * MS {
@@ -438,7 +419,7 @@ pub fn write(spec: &Spec, path: &Path) {
             child: names::EGO.into(),
             pose: ego_pose_with(spec.speed, spec.yaw_rate, t),
         };
-        msgs.push((t + 2 * MS, t, Msg::Tf(tf)));
+        msgs.push((t + 2 * MS, t, Message::Transform(tf)));
         t += 10 * MS;
     }
     let jpeg = jpeg(&model);
@@ -447,14 +428,14 @@ pub fn write(spec: &Spec, path: &Path) {
         msgs.push((
             tl + spec.lidar_delay,
             tl,
-            Msg::Lidar(sweep(spec, "top", &lidar_extrinsic(), k, tl)),
+            Message::Lidar(sweep(spec, "top", &lidar_extrinsic(), k, tl)),
         ));
         if spec.second_lidar {
             let tr = tl - 3 * MS;
             msgs.push((
                 tr + spec.lidar_delay,
                 tr,
-                Msg::Lidar(sweep(spec, "rear", &rear_lidar_extrinsic(), k, tr)),
+                Message::Lidar(sweep(spec, "rear", &rear_lidar_extrinsic(), k, tr)),
             ));
         }
         for (ci, c) in spec.cameras.iter().enumerate() {
@@ -473,7 +454,7 @@ pub fn write(spec: &Spec, path: &Path) {
                 t_c: tc,
                 jpeg: jpeg.clone(),
             };
-            msgs.push((tc + spec.camera_delay + extra, tc, Msg::Camera(frame)));
+            msgs.push((tc + spec.camera_delay + extra, tc, Message::Camera(frame)));
         }
         if spec.labels {
             let labels = LabelSet {
@@ -488,7 +469,7 @@ pub fn write(spec: &Spec, path: &Path) {
                     })
                     .collect(),
             };
-            msgs.push((tl, tl, Msg::Labels(labels)));
+            msgs.push((tl, tl, Message::Labels(labels)));
         }
     }
     if spec.radar {
@@ -496,20 +477,13 @@ pub fn write(spec: &Spec, path: &Path) {
             msgs.push((
                 tr + spec.radar_delay,
                 tr,
-                Msg::Radar(radar_scan(spec, j, tr)),
+                Message::Radar(radar_scan(spec, j, tr)),
             ));
         }
     }
     msgs.sort_by_key(|m| (m.0, m.1));
     for (log_time, _, m) in &msgs {
-        match m {
-            Msg::Lidar(s) => w.write_lidar(s, *log_time),
-            Msg::Radar(s) => w.write_radar(s, *log_time),
-            Msg::Camera(f) => w.write_camera_frame(f, *log_time),
-            Msg::Tf(tf) => w.write_transform(tf, *log_time),
-            Msg::Labels(l) => w.write_labels(l, *log_time),
-        }
-        .expect("write");
+        w.write(m, *log_time).expect("write");
     }
     w.finish().expect("finish");
 }

@@ -16,40 +16,8 @@ use stalefusion_logs::{LogWriter, WriterOptions};
 pub const T0: Nanos = 1_700_000_000_000_000_000;
 pub const MS: Nanos = 1_000_000;
 
-/// One message of the synthetic log, with its arrival time.
-#[derive(Debug, Clone)]
-pub enum Msg {
-    Lidar(LidarSweep),
-    Radar(RadarScan),
-    Camera(CameraFrame),
-    Info(CameraInfo),
-    Tf(Transform),
-    Labels(LabelSet),
-}
-
-impl Msg {
-    pub fn capture(&self) -> Nanos {
-        match self {
-            Msg::Lidar(m) => m.t_l,
-            Msg::Radar(m) => m.t_r,
-            Msg::Camera(m) => m.t_c,
-            Msg::Info(m) => m.t,
-            Msg::Tf(m) => m.t,
-            Msg::Labels(m) => m.t,
-        }
-    }
-
-    pub fn topic(&self) -> String {
-        match self {
-            Msg::Lidar(m) => names::lidar_topic(&m.name),
-            Msg::Radar(m) => names::radar_topic(&m.name),
-            Msg::Camera(m) => names::camera_image_topic(&m.name),
-            Msg::Info(m) => names::camera_info_topic(&m.name),
-            Msg::Tf(_) => names::TF.to_string(),
-            Msg::Labels(_) => names::LABELS.to_string(),
-        }
-    }
-}
+/// One message of the synthetic log (the library's own message value).
+pub use stalefusion_logs::types::Message as Msg;
 
 pub struct Synthetic {
     /// `(log_time, message)` in the order they are written (sorted by log_time).
@@ -145,7 +113,7 @@ pub fn synthetic() -> Synthetic {
             child: frame.to_string(),
             pose: planar_pose(1.0 + i as f64 * 0.1, -0.3, 1.7, 0.25 * i as f64),
         };
-        msgs.push((T0, Msg::Tf(tf)));
+        msgs.push((T0, Msg::Transform(tf)));
     }
     for name in ["front", "back"] {
         let info = CameraInfo {
@@ -153,7 +121,7 @@ pub fn synthetic() -> Synthetic {
             t: T0,
             model: cam,
         };
-        msgs.push((T0, Msg::Info(info)));
+        msgs.push((T0, Msg::CameraInfo(info)));
     }
     // Ego poses at 100 Hz, 5 ms transport delay.
     for k in 0..50u64 {
@@ -165,7 +133,7 @@ pub fn synthetic() -> Synthetic {
             child: names::EGO.into(),
             pose: planar_pose(100.0 + 10.0 * s, -20.0 + 0.5 * s * s, 0.0, 0.3 + 0.2 * s),
         };
-        msgs.push((t + 5 * MS, Msg::Tf(tf)));
+        msgs.push((t + 5 * MS, Msg::Transform(tf)));
     }
     // LiDARs at 10 Hz; the rear one is late by 120 ms once (an old sweep arriving late).
     for k in 0..4u64 {
@@ -246,7 +214,7 @@ impl Synthetic {
         w.write_metadata("stalefusion.segment", &self.segment)
             .unwrap();
         for (log, m) in &self.messages {
-            write_msg(&mut w, m, *log);
+            w.write(m, *log).unwrap();
         }
         w.finish().unwrap();
     }
@@ -264,18 +232,6 @@ impl Synthetic {
         t.dedup();
         t
     }
-}
-
-pub fn write_msg(w: &mut LogWriter, m: &Msg, log: Nanos) {
-    match m {
-        Msg::Lidar(x) => w.write_lidar(x, log),
-        Msg::Radar(x) => w.write_radar(x, log),
-        Msg::Camera(x) => w.write_camera_frame(x, log),
-        Msg::Info(x) => w.write_camera_info(x, log),
-        Msg::Tf(x) => w.write_transform(x, log),
-        Msg::Labels(x) => w.write_labels(x, log),
-    }
-    .unwrap()
 }
 
 /// Bitwise equality of LiDAR points (NaN == NaN when the bits match).
