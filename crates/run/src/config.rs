@@ -278,12 +278,14 @@ fn base_chain(path: &Path) -> Result<Vec<(PathBuf, toml::Table)>, RunError> {
     while let Some(file) = next.take() {
         if chain.iter().any(|(c, _)| same_file(c, &file)) {
             let names: Vec<String> = chain.iter().map(|(c, _)| c.display().to_string()).collect();
-            return Err(RunError::Config(format!(
-                "{}: `base` makes a cycle: {} -> {}",
-                path.display(),
-                names.join(" -> "),
-                file.display()
-            )));
+            return Err(RunError::Invalid {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "`base` makes a cycle: {} -> {}",
+                    names.join(" -> "),
+                    file.display()
+                ),
+            });
         }
         let mut table: toml::Table = stalefusion_config::load(&file)?;
         match table.remove("base") {
@@ -292,10 +294,10 @@ fn base_chain(path: &Path) -> Result<Vec<(PathBuf, toml::Table)>, RunError> {
                 next = Some(file.parent().unwrap_or(Path::new("")).join(b));
             }
             Some(other) => {
-                return Err(RunError::Config(format!(
-                    "invalid config {}: key `base`: a file name (string) expected, got {other}",
-                    file.display()
-                )));
+                return Err(RunError::Invalid {
+                    path: file,
+                    reason: format!("key `base`: a file name (string) expected, got {other}"),
+                });
             }
         }
         chain.push((file, table));
@@ -353,8 +355,10 @@ impl RunConfig {
             for (_, t) in &chain {
                 merge(&mut table, t);
             }
-            let text = toml::to_string(&table)
-                .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+            let text = toml::to_string(&table).map_err(|source| RunError::Toml {
+                path: path.to_path_buf(),
+                source,
+            })?;
             stalefusion_config::from_str(&text, path).map_err(|e| match e {
                 // Lines of the merged text would mislead: name the file that wrote the key.
                 stalefusion_config::ConfigError::Invalid { key, message, .. } => {
@@ -372,10 +376,12 @@ impl RunConfig {
                     } else {
                         format!("a base of {}", path.display())
                     };
-                    RunError::Config(format!(
-                        "invalid config {} ({role}): key `{key}`: {message}",
-                        owner.display()
-                    ))
+                    RunError::Key {
+                        path: owner.to_path_buf(),
+                        role,
+                        key,
+                        message,
+                    }
                 }
                 other => RunError::ConfigFile(other),
             })?
@@ -387,8 +393,10 @@ impl RunConfig {
         if cfg.name.is_none() {
             cfg.name = path.file_stem().map(|s| s.to_string_lossy().into_owned());
         }
-        cfg.validate()
-            .map_err(|m| RunError::Config(format!("{}: {m}", path.display())))?;
+        cfg.validate().map_err(|reason| RunError::Invalid {
+            path: path.to_path_buf(),
+            reason,
+        })?;
         Ok(cfg)
     }
 
@@ -400,23 +408,30 @@ impl RunConfig {
         if overrides.is_empty() {
             return Ok(cfg);
         }
-        let mut table = toml::Table::try_from(&cfg)
-            .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+        let mut table = toml::Table::try_from(&cfg).map_err(|source| RunError::Toml {
+            path: path.to_path_buf(),
+            source,
+        })?;
         for (key, value) in overrides {
             let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
                 .ok()
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or_else(|| toml::Value::String(value.clone()));
-            set_dotted(&mut table, key, parsed).map_err(|m| {
-                RunError::Config(format!("{}: --set {key}={value}: {m}", path.display()))
+            set_dotted(&mut table, key, parsed).map_err(|m| RunError::Invalid {
+                path: path.to_path_buf(),
+                reason: format!("--set {key}={value}: {m}"),
             })?;
         }
         let origin = PathBuf::from(format!("{} (with --set)", path.display()));
-        let text = toml::to_string(&table)
-            .map_err(|e| RunError::Config(format!("{}: {e}", origin.display())))?;
+        let text = toml::to_string(&table).map_err(|source| RunError::Toml {
+            path: origin.clone(),
+            source,
+        })?;
         let cfg: RunConfig = stalefusion_config::from_str(&text, &origin)?;
-        cfg.validate()
-            .map_err(|m| RunError::Config(format!("{}: {m}", origin.display())))?;
+        cfg.validate().map_err(|reason| RunError::Invalid {
+            path: origin,
+            reason,
+        })?;
         Ok(cfg)
     }
 
@@ -466,11 +481,15 @@ impl RunConfig {
         if self.model.overrides.is_empty() {
             return Ok(base);
         }
-        let mut table = toml::Table::try_from(&base)
-            .map_err(|e| RunError::Config(format!("model preset: {e}")))?;
+        let mut table = toml::Table::try_from(&base).map_err(|source| RunError::Toml {
+            path: PathBuf::from(format!("model preset {}", self.model.preset)),
+            source,
+        })?;
         merge(&mut table, &self.model.overrides);
-        let text = toml::to_string(&table)
-            .map_err(|e| RunError::Config(format!("model override: {e}")))?;
+        let text = toml::to_string(&table).map_err(|source| RunError::Toml {
+            path: PathBuf::from("[model.override]"),
+            source,
+        })?;
         Ok(stalefusion_config::from_str(
             &text,
             Path::new("[model.override]"),

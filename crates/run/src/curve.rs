@@ -50,7 +50,9 @@ pub fn staleness_curve(
     for modality in CURVE_MODALITIES {
         let sets = offsets
             .iter()
-            .map(|ms| EvalSet::parse(&format!("{modality}-stale-{ms}ms")).map_err(RunError::Config))
+            .map(|ms| {
+                EvalSet::parse(&format!("{modality}-stale-{ms}ms")).map_err(RunError::EvalSet)
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let opts = EvalOptions {
             sets,

@@ -6,9 +6,56 @@ use std::path::PathBuf;
 /// below keep their kind and source; the message names the file (and key) where there is one.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
-    /// A config value is wrong (the message names the file and key).
+    /// A config value is wrong: the file (or `--set` origin) and what is wrong with which key.
+    #[error("{}: {reason}", path.display())]
+    Invalid {
+        /// The config file, or where the value came from.
+        path: PathBuf,
+        /// What is wrong, naming the key.
+        reason: String,
+    },
+    /// A key of a merged config (a `base` chain) is wrong: the file that wrote it.
+    #[error("invalid config {} ({role}): key `{key}`: {message}", path.display())]
+    Key {
+        /// The file that wrote the key.
+        path: PathBuf,
+        /// Its place in the chain (`over its base ...`, `a base of ...`).
+        role: String,
+        /// The dotted key.
+        key: String,
+        /// What is wrong with its value.
+        message: String,
+    },
+    /// A config could not be written back to TOML to merge it (a base, `--set`, an override).
+    #[error("{}: {source}", path.display())]
+    Toml {
+        /// The config, or where it came from.
+        path: PathBuf,
+        /// Why.
+        source: toml::ser::Error,
+    },
+    /// A run's saved `run.toml` is not TOML.
+    #[error("{}: {source}", path.display())]
+    RunFile {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: toml::de::Error,
+    },
+    /// A device name this build cannot run on.
     #[error("{0}")]
-    Config(String),
+    Device(String),
+    /// A path is neither a model, a checkpoint nor a run directory.
+    #[error("{}: {reason}", path.display())]
+    NotAModel {
+        /// The path.
+        path: PathBuf,
+        /// What it is not.
+        reason: String,
+    },
+    /// An evaluation set name that does not parse.
+    #[error("eval set: {0}")]
+    EvalSet(String),
     /// A config file could not be read or parsed (the error names the file and key).
     #[error(transparent)]
     ConfigFile(#[from] stalefusion_config::ConfigError),

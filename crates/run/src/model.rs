@@ -59,21 +59,28 @@ impl ModelSource {
         let Ok(text) = std::fs::read_to_string(&path) else {
             return Ok(None);
         };
-        let value: toml::Value = toml::from_str(&text)
-            .map_err(|e| RunError::Config(format!("{}: {e}", path.display())))?;
+        let value: toml::Value = toml::from_str(&text).map_err(|source| RunError::RunFile {
+            path: path.clone(),
+            source,
+        })?;
         match value
             .get("data")
             .and_then(|d| d.get("sample"))
             .and_then(|s| s.get("reference"))
         {
             None => Ok(Some(Reference::default())),
-            Some(toml::Value::String(name)) => Reference::from_name(name).map(Some).map_err(|m| {
-                RunError::Config(format!("{}: data.sample.reference: {m}", path.display()))
+            Some(toml::Value::String(name)) => {
+                Reference::from_name(name)
+                    .map(Some)
+                    .map_err(|m| RunError::Invalid {
+                        path: path.clone(),
+                        reason: format!("data.sample.reference: {m}"),
+                    })
+            }
+            Some(other) => Err(RunError::Invalid {
+                path,
+                reason: format!("data.sample.reference must be a string, got {other}"),
             }),
-            Some(other) => Err(RunError::Config(format!(
-                "{}: data.sample.reference must be a string, got {other}",
-                path.display()
-            ))),
         }
     }
 }
@@ -84,12 +91,13 @@ pub fn locate(path: &Path) -> Result<ModelSource, RunError> {
         return Ok(ModelSource::Model(path.to_path_buf()));
     }
     if path.join("state.json").is_file() {
-        let run = path.parent().and_then(Path::parent).ok_or_else(|| {
-            RunError::Config(format!(
-                "{}: a checkpoint outside a run directory",
-                path.display()
-            ))
-        })?;
+        let run = path
+            .parent()
+            .and_then(Path::parent)
+            .ok_or_else(|| RunError::NotAModel {
+                path: path.to_path_buf(),
+                reason: "a checkpoint outside a run directory".into(),
+            })?;
         return Ok(ModelSource::Checkpoint {
             dir: path.to_path_buf(),
             config: run.join(io::CONFIG_FILE),
@@ -102,13 +110,15 @@ pub fn locate(path: &Path) -> Result<ModelSource, RunError> {
     if let Some(latest) = stalefusion_train::checkpoint::latest(path) {
         return locate(&latest);
     }
-    Err(RunError::Config(format!(
-        "{}: neither a model directory ({} + {}), a checkpoint (state.json) nor a run \
-         directory with a model or checkpoints",
-        path.display(),
-        io::CONFIG_FILE,
-        io::WEIGHTS_FILE
-    )))
+    Err(RunError::NotAModel {
+        path: path.to_path_buf(),
+        reason: format!(
+            "neither a model directory ({} + {}), a checkpoint (state.json) nor a run \
+             directory with a model or checkpoints",
+            io::CONFIG_FILE,
+            io::WEIGHTS_FILE
+        ),
+    })
 }
 
 /// Loads the model at `path` (see [`locate`]) onto `device`.
@@ -134,7 +144,7 @@ pub fn device(name: &str) -> Result<Device, RunError> {
     let parse_index = |i: Option<&str>| -> Result<usize, RunError> {
         i.map_or(Ok(0), |i| {
             i.parse()
-                .map_err(|_| RunError::Config(format!("device {name:?}: {i:?} is not an index")))
+                .map_err(|_| RunError::Device(format!("device {name:?}: {i:?} is not an index")))
         })
     };
     // Only the GPU backends take an index; without them these are unused.
@@ -157,10 +167,10 @@ pub fn device(name: &str) -> Result<Device, RunError> {
         "cuda" => Ok(Device::cuda(parse_index(index)?)),
         // (Backends built in are matched above.)
         #[allow(unreachable_patterns)]
-        "ndarray" | "wgpu" | "cuda" => Err(RunError::Config(format!(
+        "ndarray" | "wgpu" | "cuda" => Err(RunError::Device(format!(
             "device {name:?} is not in this build; rebuild with `--features {name}` or use \"flex\""
         ))),
-        other => Err(RunError::Config(format!(
+        other => Err(RunError::Device(format!(
             "unknown device {other:?}: expected \"flex\", \"ndarray\", \"wgpu\" or \"cuda\""
         ))),
     }
