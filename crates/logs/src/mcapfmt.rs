@@ -1,12 +1,20 @@
-//! A small, bounds-checked parser for the MCAP records the reader needs.
+//! The MCAP records the reader needs: a damage-tolerant envelope of our own, record bodies
+//! parsed by the `mcap` crate.
 //!
 //! Why not the `mcap` crate's readers: the reader must report the byte offset of every damaged
 //! record, keep going past damage, decompress chunks lazily out of a memory map, and never panic
-//! on arbitrary bytes. Every function here returns `Err(reason)` instead of panicking; the
-//! caller attaches the file and offset. (The writer does use the `mcap` crate.)
+//! on arbitrary bytes. So the framing ([`record_at`]: opcode, length, bounds), the footer's
+//! place, chunk decompression with its size cap and CRC, and the offsets stay here, and each
+//! record *body* is handed to [`mcap::parse_record`] (as rerun's `re_mcap` does). One body is
+//! still parsed here: the attachment, whose parser in `mcap` 0.26 slices `body.len() - 4`
+//! before checking the length and so panics on a short attachment body (a truncated or
+//! corrupt file); ours checks every length. Every function returns `Err(reason)` instead of
+//! panicking; the caller attaches the file and offset.
 
 use std::collections::BTreeMap;
 use std::io::Read;
+
+use mcap::records::Record;
 
 /// MCAP magic bytes, at the start and end of a file.
 pub const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
@@ -35,7 +43,8 @@ pub const MAX_CHUNK_SIZE: u64 = 1 << 30;
 
 pub type PResult<T> = Result<T, String>;
 
-/// A cursor over a record body; every read is bounds-checked.
+/// A cursor over a body of bytes; every read is bounds-checked (the attachment record and the
+/// writer's index attachment).
 pub struct Cur<'a> {
     buf: &'a [u8],
     pos: usize,
@@ -85,23 +94,20 @@ impl<'a> Cur<'a> {
         let b = self.bytes(n as u64)?;
         String::from_utf8(b.to_vec()).map_err(|_| "string is not UTF-8".to_string())
     }
+}
 
-    pub fn string_map(&mut self) -> PResult<BTreeMap<String, String>> {
-        let n = self.u32()?;
-        let mut inner = Cur::new(self.bytes(n as u64)?);
-        let mut map = BTreeMap::new();
-        while inner.pos < inner.buf.len() {
-            let k = inner.string()?;
-            let v = inner.string()?;
-            map.insert(k, v);
-        }
-        Ok(map)
-    }
+/// A record body parsed by the `mcap` crate; `what` names the record in the error.
+fn parse<'a>(opcode: u8, body: &'a [u8], what: &str) -> PResult<Record<'a>> {
+    mcap::parse_record(opcode, body).map_err(|e| format!("{what} record: {e}"))
+}
 
-    pub fn rest(&mut self) -> &'a [u8] {
-        let s = &self.buf[self.pos..];
-        self.pos = self.buf.len();
-        s
+/// Where `part`, a slice of `body` (the parser borrows record data), starts in `body`.
+fn offset_in(body: &[u8], part: &[u8]) -> PResult<usize> {
+    let start = (part.as_ptr() as usize).wrapping_sub(body.as_ptr() as usize);
+    if start <= body.len() && part.len() <= body.len() - start {
+        Ok(start)
+    } else {
+        Err("record data not borrowed from the record".to_string())
     }
 }
 
@@ -157,12 +163,14 @@ pub struct Schema {
 }
 
 pub fn schema(body: &[u8]) -> PResult<Schema> {
-    let mut c = Cur::new(body);
-    Ok(Schema {
-        id: c.u16()?,
-        name: c.string()?,
-        encoding: c.string()?,
-    })
+    match parse(op::SCHEMA, body, "schema")? {
+        Record::Schema { header, .. } => Ok(Schema {
+            id: header.id,
+            name: header.name,
+            encoding: header.encoding,
+        }),
+        _ => Err("not a schema record".to_string()),
+    }
 }
 
 pub struct Channel {
@@ -173,15 +181,15 @@ pub struct Channel {
 }
 
 pub fn channel(body: &[u8]) -> PResult<Channel> {
-    let mut c = Cur::new(body);
-    let ch = Channel {
-        id: c.u16()?,
-        schema_id: c.u16()?,
-        topic: c.string()?,
-        message_encoding: c.string()?,
-    };
-    c.string_map()?;
-    Ok(ch)
+    match parse(op::CHANNEL, body, "channel")? {
+        Record::Channel(c) => Ok(Channel {
+            id: c.id,
+            schema_id: c.schema_id,
+            topic: c.topic,
+            message_encoding: c.message_encoding,
+        }),
+        _ => Err("not a channel record".to_string()),
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -193,15 +201,17 @@ pub struct MessageHeader {
 
 /// A message record body: header and payload.
 pub fn message(body: &[u8]) -> PResult<(MessageHeader, &[u8])> {
-    let mut c = Cur::new(body);
-    let channel_id = c.u16()?;
-    let _sequence = c.u32()?;
-    let h = MessageHeader {
-        channel_id,
-        log_time: c.u64()?,
-        publish_time: c.u64()?,
-    };
-    Ok((h, c.rest()))
+    match parse(op::MESSAGE, body, "message")? {
+        Record::Message { header, data } => {
+            let h = MessageHeader {
+                channel_id: header.channel_id,
+                log_time: header.log_time,
+                publish_time: header.publish_time,
+            };
+            Ok((h, &body[offset_in(body, &data)?..]))
+        }
+        _ => Err("not a message record".to_string()),
+    }
 }
 
 /// Compression of a chunk.
@@ -229,20 +239,21 @@ pub struct ChunkRef {
 
 /// Parses the chunk record at `offset` (a record already framed by the caller as `rec`).
 pub fn chunk(offset: u64, rec: &Rec<'_>) -> PResult<ChunkRef> {
-    let mut c = Cur::new(rec.body);
-    let _start = c.u64()?;
-    let _end = c.u64()?;
-    let uncompressed_size = c.u64()?;
-    let uncompressed_crc = c.u32()?;
-    let compression = match c.string()?.as_str() {
+    let Record::Chunk { header, data } = parse(op::CHUNK, rec.body, "chunk")? else {
+        return Err("not a chunk record".to_string());
+    };
+    let compression = match header.compression.as_str() {
         "" => Compression::None,
         "zstd" => Compression::Zstd,
         "lz4" => Compression::Lz4,
         other => return Err(format!("unsupported chunk compression {other:?}")),
     };
-    let n = c.u64()?;
-    let body_start = c.pos();
-    c.bytes(n)?;
+    let body_start = offset_in(rec.body, &data)?;
+    let (n, uncompressed_size, uncompressed_crc) = (
+        data.len(),
+        header.uncompressed_size,
+        header.uncompressed_crc,
+    );
     if uncompressed_size > MAX_CHUNK_SIZE {
         return Err(format!(
             "uncompressed chunk size {uncompressed_size} is implausible"
@@ -252,7 +263,7 @@ pub fn chunk(offset: u64, rec: &Rec<'_>) -> PResult<ChunkRef> {
         offset,
         record_len: (rec.end as u64).saturating_sub(offset),
         data_start: offset as usize + 9 + body_start,
-        data_len: n as usize,
+        data_len: n,
         uncompressed_size,
         uncompressed_crc,
         compression,
@@ -315,13 +326,13 @@ pub fn footer(file: &[u8]) -> PResult<Footer> {
     if r.end != file.len() - MAGIC.len() {
         return Err("footer record has the wrong length".to_string());
     }
-    let mut c = Cur::new(r.body);
-    let summary_start = c.u64()?;
-    let _summary_offset_start = c.u64()?;
-    Ok(Footer {
-        summary_start,
-        summary_crc: c.u32()?,
-    })
+    match parse(op::FOOTER, r.body, "footer")? {
+        Record::Footer(f) => Ok(Footer {
+            summary_start: f.summary_start,
+            summary_crc: f.summary_crc,
+        }),
+        _ => Err("not a footer record".to_string()),
+    }
 }
 
 pub struct ChunkIndex {
@@ -331,35 +342,25 @@ pub struct ChunkIndex {
 }
 
 pub fn chunk_index(body: &[u8]) -> PResult<ChunkIndex> {
-    let mut c = Cur::new(body);
-    let _start = c.u64()?;
-    let _end = c.u64()?;
-    let chunk_start_offset = c.u64()?;
-    let chunk_length = c.u64()?;
-    let n = c.u32()?;
-    let mut inner = Cur::new(c.bytes(n as u64)?);
-    let mut message_index_offsets = Vec::new();
-    while inner.pos < inner.buf.len() {
-        message_index_offsets.push((inner.u16()?, inner.u64()?));
+    match parse(op::CHUNK_INDEX, body, "chunk index")? {
+        Record::ChunkIndex(ci) => Ok(ChunkIndex {
+            chunk_start_offset: ci.chunk_start_offset,
+            chunk_length: ci.chunk_length,
+            message_index_offsets: ci.message_index_offsets.into_iter().collect(),
+        }),
+        _ => Err("not a chunk index record".to_string()),
     }
-    Ok(ChunkIndex {
-        chunk_start_offset,
-        chunk_length,
-        message_index_offsets,
-    })
 }
 
 /// A message index record: channel and `(log_time, offset in the decompressed chunk)` pairs.
 pub fn message_index(body: &[u8]) -> PResult<(u16, Vec<(u64, u64)>)> {
-    let mut c = Cur::new(body);
-    let channel = c.u16()?;
-    let n = c.u32()?;
-    let mut inner = Cur::new(c.bytes(n as u64)?);
-    let mut entries = Vec::with_capacity(n as usize / 16);
-    while inner.pos < inner.buf.len() {
-        entries.push((inner.u64()?, inner.u64()?));
+    match parse(op::MESSAGE_INDEX, body, "message index")? {
+        Record::MessageIndex(mi) => Ok((
+            mi.channel_id,
+            mi.records.iter().map(|e| (e.log_time, e.offset)).collect(),
+        )),
+        _ => Err("not a message index record".to_string()),
     }
-    Ok((channel, entries))
 }
 
 pub struct OffsetIndex {
@@ -369,33 +370,32 @@ pub struct OffsetIndex {
 
 /// An attachment index: offset, name.
 pub fn attachment_index(body: &[u8]) -> PResult<OffsetIndex> {
-    let mut c = Cur::new(body);
-    let offset = c.u64()?;
-    let _length = c.u64()?;
-    let _log_time = c.u64()?;
-    let _create_time = c.u64()?;
-    let _data_size = c.u64()?;
-    Ok(OffsetIndex {
-        offset,
-        name: c.string()?,
-    })
+    match parse(op::ATTACHMENT_INDEX, body, "attachment index")? {
+        Record::AttachmentIndex(ai) => Ok(OffsetIndex {
+            offset: ai.offset,
+            name: ai.name,
+        }),
+        _ => Err("not an attachment index record".to_string()),
+    }
 }
 
 /// A metadata index: offset, name.
 pub fn metadata_index(body: &[u8]) -> PResult<OffsetIndex> {
-    let mut c = Cur::new(body);
-    let offset = c.u64()?;
-    let _length = c.u64()?;
-    Ok(OffsetIndex {
-        offset,
-        name: c.string()?,
-    })
+    match parse(op::METADATA_INDEX, body, "metadata index")? {
+        Record::MetadataIndex(mi) => Ok(OffsetIndex {
+            offset: mi.offset,
+            name: mi.name,
+        }),
+        _ => Err("not a metadata index record".to_string()),
+    }
 }
 
 /// A metadata record: name and map.
 pub fn metadata(body: &[u8]) -> PResult<(String, BTreeMap<String, String>)> {
-    let mut c = Cur::new(body);
-    Ok((c.string()?, c.string_map()?))
+    match parse(op::METADATA, body, "metadata")? {
+        Record::Metadata(m) => Ok((m.name, m.metadata)),
+        _ => Err("not a metadata record".to_string()),
+    }
 }
 
 /// An attachment record: name and data, CRC-checked when it has a CRC.
@@ -437,5 +437,24 @@ mod tests {
         let mut c = Cur::new(&[0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff]);
         assert!(c.u64().is_ok());
         assert!(c.bytes(u64::MAX).is_err());
+        // Short bodies are errors from the `mcap` parser too, never panics.
+        for opcode in [
+            op::FOOTER,
+            op::SCHEMA,
+            op::CHANNEL,
+            op::MESSAGE,
+            op::CHUNK,
+            op::MESSAGE_INDEX,
+            op::CHUNK_INDEX,
+            op::ATTACHMENT_INDEX,
+            op::METADATA,
+            op::METADATA_INDEX,
+        ] {
+            for len in 0..40 {
+                let body = vec![0xffu8; len];
+                let _ = parse(opcode, &body, "test");
+            }
+        }
+        assert!(attachment(&[0u8; 30]).is_err());
     }
 }
