@@ -33,7 +33,7 @@ use burn::tensor::activation::sigmoid;
 
 use crate::deform_attn::LevelShapes;
 use crate::depth::DepthMap;
-use crate::encoder::{Ffn, MsDeformAttn, MsDeformAttnConfig, Reference};
+use crate::encoder::{Ffn, MsDeformAttn, MsDeformAttnConfig, Reference, post_norm_ffn};
 use crate::mlp::{Mlp, MlpConfig};
 use crate::output::{BOX3_ENCODED, HeadOutput};
 use crate::position::{inverse_sigmoid, sine_embedding_boxes};
@@ -207,9 +207,7 @@ impl DecoderLayer {
             memory,
             shapes,
         );
-        let tgt = self.norm1.forward(tgt + attn);
-        let ffn = self.ffn.forward(tgt.clone());
-        self.norm3.forward(tgt + ffn)
+        post_norm_ffn(&self.norm1, &self.ffn, &self.norm3, tgt, attn)
     }
 }
 

@@ -253,10 +253,22 @@ impl EncoderLayer {
             x.clone(),
             shapes,
         );
-        let x = self.norm1.forward(x + attn);
-        let ffn = self.ffn.forward(x.clone());
-        self.norm2.forward(x + ffn)
+        post_norm_ffn(&self.norm1, &self.ffn, &self.norm2, x, attn)
     }
+}
+
+/// The post-norm residual tail of an attention layer: `x = norm_a(x + attn)`, then
+/// `norm_b(x + ffn(x))` (shared by the encoder's and the decoder's layers).
+pub(crate) fn post_norm_ffn(
+    norm_a: &LayerNorm,
+    ffn: &Ffn,
+    norm_b: &LayerNorm,
+    x: Tensor<3>,
+    attn: Tensor<3>,
+) -> Tensor<3> {
+    let x = norm_a.forward(x + attn);
+    let f = ffn.forward(x.clone());
+    norm_b.forward(x + f)
 }
 
 /// The encoder: a stack of [`EncoderLayer`]s over the flattened multi-scale memory.

@@ -328,6 +328,13 @@ impl<'a> Spawner<'a> {
         }
     }
 
+    /// The footprint `rect` at `rect.c` if that point is within the spawn radius of the ego's
+    /// route and the footprint overlaps nothing placed yet.
+    fn free_near_route(&self, rect: Rect) -> Option<Rect> {
+        let near = nearest2(&self.route, rect.c) <= self.config.spawn_radius_m.powi(2);
+        (near && self.free(&rect)).then_some(rect)
+    }
+
     fn free(&self, r: &Rect) -> bool {
         !self.occupied.iter().any(|o| o.overlaps(r))
     }
@@ -345,18 +352,14 @@ impl<'a> Spawner<'a> {
             }
             let s = rng.random_range(l / 2.0 + 3.0..len - l / 2.0 - 3.0);
             let p = g.edge_point(n, d, s, k.offset);
-            if nearest2(&self.route, p) > cfg.spawn_radius_m.powi(2) {
-                continue;
-            }
-            let rect = Rect {
+            let Some(rect) = self.free_near_route(Rect {
                 c: p,
                 yaw: d.yaw(),
                 hl: l / 2.0 + 3.0,
                 hw: w / 2.0 + 0.2,
-            };
-            if !self.free(&rect) {
+            }) else {
                 continue;
-            }
+            };
             self.occupied.push(rect);
             let cv = cfg.kinematics == Kinematics::ConstantVelocity;
             let (path, s_path, stop) = if cv {
@@ -505,18 +508,14 @@ impl<'a> Spawner<'a> {
                 rng.random_range(1.0..len - 1.0)
             };
             let p = g.edge_point(n, d, s, o);
-            if nearest2(&self.route, p) > cfg.spawn_radius_m.powi(2) {
-                continue;
-            }
-            let rect = Rect {
+            let Some(rect) = self.free_near_route(Rect {
                 c: p,
                 yaw: d.yaw(),
                 hl: l / 2.0 + 0.8,
                 hw: w / 2.0 + 0.05,
-            };
-            if !self.free(&rect) {
+            }) else {
                 continue;
-            }
+            };
             if crosser && g.neighbour(n, d).and_then(|m| g.neighbour(m, d)).is_none() {
                 continue;
             }
