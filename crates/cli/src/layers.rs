@@ -15,6 +15,7 @@ const LAYERS: &[(&str, u8)] = &[
     ("stalefusion-kernels", 0),
     ("stalefusion-logs", 1),
     ("stalefusion-sim", 2),
+    ("stalefusion-import", 2),
     ("stalefusion-data", 2),
     ("stalefusion-pillars", 3),
     ("stalefusion-yolox", 3),

@@ -20,6 +20,8 @@ struct Cli {
 enum Command {
     /// Simulate a dataset of sensor logs (one .mcap per segment) from a simulator config.
     Simulate(cmd::simulate::Args),
+    /// Convert a public dataset (nuScenes) into logs, one .mcap per scene.
+    Import(cmd::import::Args),
     /// Draw the histograms of T_C - T_L and T_R - T_L of a log as seen on the vehicle.
     Profile(cmd::profile::Args),
     /// Draw one camera image with LiDAR points and ground-truth boxes projected into it.
@@ -48,6 +50,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Simulate(args) => cmd::simulate::run(args),
+        Command::Import(args) => cmd::import::run(args),
         Command::Profile(args) => cmd::profile::run(args),
         Command::Show(args) => cmd::show::run(args),
         Command::Dataset(args) => cmd::dataset::run(args),
