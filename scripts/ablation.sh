@@ -43,7 +43,7 @@ rows=(
     "no-dense-heads|model.override.loss.dense_fused_weight=0 model.override.loss.dense_camera_weight=0"
     "dn-box-noise-0.4|model.override.head.box_noise_scale=0.4"
     "seed2|train.seed=2"
-    "depth-per-layer|model.override.head.depth_per_layer=true"
+    "depth-once|model.override.head.depth_per_layer=false"
 )
 selected() {
     [[ -z "$wanted" ]] && return 0
