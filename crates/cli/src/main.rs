@@ -22,6 +22,8 @@ enum Command {
     Simulate(cmd::simulate::Args),
     /// Convert a public dataset (nuScenes) into logs, one .mcap per scene.
     Import(cmd::import::Args),
+    /// Write logs out in a public dataset's layout (nuScenes), e.g. for its tools.
+    Export(cmd::export::Args),
     /// Draw the histograms of T_C - T_L and T_R - T_L of a log as seen on the vehicle.
     Profile(cmd::profile::Args),
     /// Draw one camera image with LiDAR points and ground-truth boxes projected into it.
@@ -51,6 +53,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Simulate(args) => cmd::simulate::run(args),
         Command::Import(args) => cmd::import::run(args),
+        Command::Export(args) => cmd::export::run(args),
         Command::Profile(args) => cmd::profile::run(args),
         Command::Show(args) => cmd::show::run(args),
         Command::Dataset(args) => cmd::dataset::run(args),

@@ -249,6 +249,35 @@ impl Reference {
     }
 }
 
+/// Which sweeps of a labelled log make samples, and where their labels come from. Logs
+/// labelled at every sweep (the simulator's) give the same samples either way; logs labelled
+/// at sparse keyframes (nuScenes: 2 Hz against a 20 Hz LiDAR) differ. docs/data.md, "Label
+/// timing".
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LabelTiming {
+    /// Only sweeps with a label set within half a LiDAR period of their `T_L`.
+    #[default]
+    Keyframes,
+    /// Also the sweeps between two label sets at most [`MAX_LABEL_GAP_S`] apart, with boxes
+    /// interpolated by track between them.
+    Interpolated,
+}
+
+/// The longest gap between two label sets that [`LabelTiming::Interpolated`] fills, seconds
+/// (the nuScenes devkit's limit for velocities from neighbouring annotations).
+pub const MAX_LABEL_GAP_S: f64 = 1.5;
+
+impl LabelTiming {
+    /// The name in configs: `keyframes` or `interpolated`.
+    pub fn name(self) -> &'static str {
+        match self {
+            LabelTiming::Keyframes => "keyframes",
+            LabelTiming::Interpolated => "interpolated",
+        }
+    }
+}
+
 /// How samples are assembled from logs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -257,6 +286,8 @@ pub struct SampleConfig {
     pub mode: Mode,
     /// Where points and labels are placed when the camera frame used is not the on-time one.
     pub reference: Reference,
+    /// Which sweeps of a labelled log make samples (keyframes, or interpolated between them).
+    pub labels: LabelTiming,
     /// Whether LiDAR and radar points carry the time offset feature `dt = T_C - T_i` (the
     /// paper's first contribution; `false` for the ablation without it).
     pub dt_feature: bool,
@@ -281,6 +312,7 @@ impl Default for SampleConfig {
         Self {
             mode: Mode::default(),
             reference: Reference::default(),
+            labels: LabelTiming::default(),
             dt_feature: true,
             radar_buffer_s: 1.0,
             cameras: Vec::new(),
@@ -515,6 +547,15 @@ mod tests {
         assert!(e.contains("stride"), "{e}");
         let e = parse("[mode]\nkind = \"sometimes\"\n").unwrap_err();
         assert!(e.contains("sometimes"), "{e}");
+    }
+
+    #[test]
+    fn label_timing_defaults_to_keyframes() {
+        assert_eq!(SampleConfig::default().labels, LabelTiming::Keyframes);
+        let c = parse("labels = \"interpolated\"\n").unwrap();
+        assert_eq!(c.labels, LabelTiming::Interpolated);
+        let e = parse("labels = \"nearest\"\n").unwrap_err();
+        assert!(e.contains("nearest") && e.contains("labels"), "{e}");
     }
 
     #[test]

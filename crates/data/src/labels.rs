@@ -3,8 +3,8 @@
 //! documented rule ([`crate::IgnoreRule`], crate docs "Ignore rule").
 
 use nalgebra::{Matrix3, Vector3};
-use stalefusion_geom::{Box2, Box3, CameraModel, Class, secs_between};
-use stalefusion_logs::types::LabelSet;
+use stalefusion_geom::{Box2, Box3, CameraModel, Class, Nanos, secs_between};
+use stalefusion_logs::types::{Label, LabelSet};
 
 use crate::config::IgnoreRule;
 use crate::points::{CameraAtTc, PointSet};
@@ -182,10 +182,107 @@ pub fn targets_at(
     out
 }
 
+/// The label set at `t` between the sets `a` (before `t`) and `b` (after): an object in both
+/// (by track id) is interpolated linearly in position, size and velocity and by slerp in
+/// orientation, and takes the nearer set's class; an object in one set only is kept, moved by
+/// its velocity, where `t` is nearer to that set than to the other (it appears or disappears
+/// halfway).
+pub fn interpolate_labels(a: &LabelSet, b: &LabelSet, t: Nanos) -> LabelSet {
+    let span = secs_between(b.t, a.t);
+    let w = if span > 0.0 {
+        (secs_between(t, a.t) / span).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let moved = |l: &Label, from: Nanos| Label {
+        box3: l.box3.advanced(secs_between(t, from)),
+        ..l.clone()
+    };
+    let mut objects = Vec::new();
+    for la in &a.objects {
+        match b.objects.iter().find(|lb| lb.track_id == la.track_id) {
+            Some(lb) => {
+                let (p, q) = (&la.box3, &lb.box3);
+                let nearer = if w < 0.5 { p.rotation } else { q.rotation };
+                let rotation = if w == 0.0 || w == 1.0 {
+                    nearer
+                } else {
+                    p.rotation.try_slerp(&q.rotation, w, 1e-9).unwrap_or(nearer)
+                };
+                objects.push(Label {
+                    track_id: la.track_id,
+                    class: if w < 0.5 { la.class } else { lb.class },
+                    box3: Box3 {
+                        center: p.center + (q.center - p.center) * w,
+                        size: p.size.lerp(&q.size, w),
+                        rotation,
+                        velocity: p.velocity.lerp(&q.velocity, w),
+                    },
+                });
+            }
+            None if w < 0.5 => objects.push(moved(la, a.t)),
+            None => {}
+        }
+    }
+    if w >= 0.5 {
+        for lb in &b.objects {
+            if !a.objects.iter().any(|la| la.track_id == lb.track_id) {
+                objects.push(moved(lb, b.t));
+            }
+        }
+    }
+    LabelSet { t, objects }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::{Point3, UnitQuaternion};
+
+    fn label(track_id: u64, x: f64, yaw: f64, vx: f64) -> Label {
+        Label {
+            track_id,
+            class: Class::Car,
+            box3: Box3::upright(
+                Point3::new(x, 0.0, 0.0),
+                Vector3::new(4.0, 2.0, 1.5),
+                yaw,
+                Vector3::new(vx, 0.0, 0.0),
+            ),
+        }
+    }
+
+    #[test]
+    fn interpolated_labels_lie_between_the_keyframes() {
+        let s = 1_000_000_000;
+        let a = LabelSet {
+            t: 10 * s,
+            objects: vec![label(1, 0.0, 0.0, 2.0), label(2, 5.0, 0.0, 1.0)],
+        };
+        let b = LabelSet {
+            t: 10 * s + s / 2,
+            objects: vec![label(1, 1.0, 0.4, 2.0), label(3, -5.0, 0.0, -1.0)],
+        };
+        // A fifth of the way: track 1 interpolated, track 2 (only in a, the nearer) moved by
+        // its velocity, track 3 (only in b) not yet there.
+        let at = interpolate_labels(&a, &b, 10 * s + s / 10);
+        assert_eq!(at.t, 10 * s + s / 10);
+        let ids: Vec<u64> = at.objects.iter().map(|l| l.track_id).collect();
+        assert_eq!(ids, [1, 2]);
+        let one = &at.objects[0].box3;
+        assert!((one.center.x - 0.2).abs() < 1e-12, "{}", one.center.x);
+        assert!((one.rotation.euler_angles().2 - 0.08).abs() < 1e-9);
+        assert!((one.velocity.x - 2.0).abs() < 1e-12);
+        assert!((at.objects[1].box3.center.x - 5.1).abs() < 1e-12);
+        // At the keyframes themselves the sets come back unchanged (track 2 or 3 aside).
+        let at_a = interpolate_labels(&a, &b, a.t);
+        assert_eq!(at_a.objects, a.objects);
+        let at_b = interpolate_labels(&a, &b, b.t);
+        let ids: Vec<u64> = at_b.objects.iter().map(|l| l.track_id).collect();
+        assert_eq!(ids, [1, 3]);
+        assert!((at_b.objects[0].box3.center.x - 1.0).abs() < 1e-12);
+        assert!((at_b.objects[0].box3.rotation.euler_angles().2 - 0.4).abs() < 1e-9);
+    }
 
     /// One 2 m car 10 m ahead of an identity camera, with `n_lidar` LiDAR and `n_radar` radar
     /// returns inside its box (and one far outside, which must not count).

@@ -90,13 +90,13 @@ pub mod stats;
 
 pub use batcher::{BOX3_VALUES, SampleBatch, SampleBatcher, to_tensors};
 pub use config::{
-    IgnoreRule, LIDAR_FEATURES, Mode, Normalization, PILLAR_EXTRA_FEATURES, RADAR_FEATURES,
-    Reference, SampleConfig, point_feature_scale,
+    IgnoreRule, LIDAR_FEATURES, LabelTiming, MAX_LABEL_GAP_S, Mode, Normalization,
+    PILLAR_EXTRA_FEATURES, RADAR_FEATURES, Reference, SampleConfig, point_feature_scale,
 };
 pub use dataset::{DEFAULT_OPEN_READERS, Dataset};
 pub use error::{DataError, Result};
 pub use image::{ImageArray, decode_jpeg};
-pub use labels::{Evidence, Target, targets_at};
+pub use labels::{Evidence, Target, interpolate_labels, targets_at};
 pub use loader::{Batch, Loader, LoaderConfig, epoch_order, epoch_order_windowed, sample_seed};
 pub use pillars::{Pillars, bin_points, grid_size};
 pub use points::{CameraAtTc, PointSet, PointStats, project_sweep};

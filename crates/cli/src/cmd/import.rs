@@ -48,6 +48,13 @@ struct NuscenesArgs {
     /// positive): the per-point capture times are reconstructed from it.
     #[arg(long, default_value_t = 180.0)]
     lidar_cut_deg: f64,
+    /// The LiDAR turns counter-clockwise seen from above (nuScenes' turns clockwise; the
+    /// simulator's, in a dataroot written by `stalefusion export nuscenes`, counter-clockwise).
+    #[arg(long)]
+    lidar_counter_clockwise: bool,
+    /// One LiDAR rotation, seconds (0.05 for nuScenes' 20 Hz; 0.1 for the simulator's).
+    #[arg(long, default_value_t = stalefusion_import::nuscenes::LIDAR_PERIOD_S)]
+    lidar_period_s: f64,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -59,10 +66,16 @@ pub fn run(args: Args) -> Result<()> {
 fn nuscenes(args: NuscenesArgs) -> Result<()> {
     let start = Instant::now();
     let tables = Tables::load(&args.dataroot, &args.version)?;
+    anyhow::ensure!(
+        args.lidar_period_s.is_finite() && args.lidar_period_s > 0.0,
+        "--lidar-period-s must be > 0, got {}",
+        args.lidar_period_s
+    );
     let opts = ImportOptions {
         lidar_cut_azimuth_deg: args.lidar_cut_deg,
+        lidar_clockwise: !args.lidar_counter_clockwise,
+        lidar_period_s: args.lidar_period_s,
         force: args.force,
-        ..ImportOptions::default()
     };
     let bar = ProgressBar::new(1);
     bar.set_style(

@@ -5,6 +5,7 @@ pub mod bench_layers;
 pub mod calibrate;
 pub mod dataset;
 pub mod eval;
+pub mod export;
 pub mod import;
 pub mod infer;
 pub mod plot;

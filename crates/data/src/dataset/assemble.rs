@@ -7,16 +7,16 @@ use rand::{Rng, RngExt};
 use stalefusion_geom::{Nanos, PoseTrack, secs_between};
 use stalefusion_logs::IndexEntry;
 use stalefusion_logs::LogReader;
-use stalefusion_logs::types::names;
+use stalefusion_logs::types::{LabelSet, names};
 use std::sync::Arc;
 
 use super::Dataset;
 use super::open_log::OpenLog;
 use super::scan::{LogMeta, closest_within, shift, sync_frame};
-use crate::config::{Mode, Reference};
+use crate::config::{LabelTiming, Mode, Reference};
 use crate::error::{DataError, Result};
 use crate::image::{ImageArray, decode_jpeg};
-use crate::labels::{Evidence, Target, targets_at};
+use crate::labels::{Evidence, Target, interpolate_labels, targets_at};
 use crate::pillars::bin_points;
 use crate::points::{
     CameraAtTc, CameraPoint, Layout, PointSet, PointStats, lidar_input, point_time, project_into,
@@ -114,8 +114,9 @@ impl Dataset {
             .lidar_sweeps(&meta.lidars[meta.primary].name)
             .get(key.sweep as usize)
             .copied();
+        let sync_entry = sync_frame(reader, cam, t_l, meta.period_ns);
         let sync = || {
-            sync_frame(frames, t_l, meta.period_ns).ok_or_else(|| {
+            sync_entry.ok_or_else(|| {
                 missing(
                     meta,
                     format!(
@@ -126,8 +127,7 @@ impl Dataset {
             })
         };
         let radar_sync = Self::newest_radar(reader, meta, t_l, None);
-        let on_time = sync_frame(frames, t_l, meta.period_ns)
-            .map_or(t_l.saturating_sub(cam.phase_ns), |e| e.publish_time);
+        let on_time = sync_entry.map_or(t_l.saturating_sub(cam.phase_ns), |e| e.publish_time);
         let mut choice = Choice {
             on_time,
             frame: match frames.first() {
@@ -281,7 +281,14 @@ impl Dataset {
         times.pillars += t.elapsed();
 
         let lidar_t_l = choice.lidar.first().map(|(_, e)| e.publish_time);
-        let (staleness, t_c_on_time) = staleness(reader, meta, key, t_c, lidar_t_l, buffer.t_r);
+        let (staleness, t_c_on_time) = staleness(
+            reader,
+            meta,
+            key,
+            [t_c, choice.on_time],
+            lidar_t_l,
+            buffer.t_r,
+        );
         times.total = start.elapsed();
         Ok(Sample {
             key,
@@ -494,9 +501,12 @@ impl Dataset {
         }
         let reader = &at.open.reader;
         let t = Instant::now();
-        let labels = reader
-            .labels_closest(t_l_of(at.meta, key))
-            .map_err(|e| self.log_err(reader, e))?;
+        let t_l = t_l_of(at.meta, key);
+        let labels = match self.cfg.labels {
+            LabelTiming::Keyframes => reader.labels_closest(t_l),
+            LabelTiming::Interpolated => labels_between(reader, t_l, at.meta.period_ns),
+        }
+        .map_err(|e| self.log_err(reader, e))?;
         times.read_labels += t.elapsed();
         let Some(labels) = labels else {
             return Ok((Vec::new(), None));
@@ -538,20 +548,28 @@ fn dropped_point_warnings(name: &str, s: &PointStats, warnings: &mut Vec<String>
 }
 
 /// Staleness against the newest synchronized pairing the sample uses (paper eq. 1), and that
-/// pairing's on-time camera time.
+/// pairing's on-time camera time: the key's phase-locked frame (`on_time`) when the key's sweep
+/// is the newest, else the newest `T_L` less the camera's phase.
 fn staleness(
     reader: &LogReader,
     meta: &LogMeta,
     key: SampleKey,
-    t_c: Nanos,
+    [t_c, on_time]: [Nanos; 2],
     lidar_t_l: Option<Nanos>,
     t_r: Option<Nanos>,
 ) -> (Staleness, Nanos) {
     let cam = &meta.cameras[key.camera as usize];
-    let t_newest = t_l_of(meta, key)
+    let t_key = t_l_of(meta, key);
+    let t_newest = t_key
         .max(lidar_t_l.unwrap_or(0))
         .max(t_c.saturating_add(cam.phase_ns));
-    let t_c_on_time = t_newest.saturating_sub(cam.phase_ns);
+    // A camera that runs free between triggers (nuScenes' 12 Hz) is off its phase by up to half
+    // a LiDAR period; its nearest frame is still the on-time one.
+    let t_c_on_time = if t_newest == t_key {
+        on_time
+    } else {
+        t_newest.saturating_sub(cam.phase_ns)
+    };
     let radar_on_time = Dataset::newest_radar(reader, meta, t_newest, None);
     let staleness = Staleness {
         camera_s: secs_between(t_c_on_time, t_c),
@@ -564,6 +582,28 @@ fn staleness(
     (staleness, t_c_on_time)
 }
 
+/// The label set at `t_l` for interpolated label timing: the label set within half a LiDAR
+/// period if there is one (a keyframe), else the two around `t_l` interpolated to it.
+fn labels_between(
+    reader: &LogReader,
+    t_l: Nanos,
+    period: Nanos,
+) -> stalefusion_logs::Result<Option<LabelSet>> {
+    let sets = reader.labels();
+    let i = sets.partition_point(|e| e.publish_time < t_l);
+    let (before, after) = (i.checked_sub(1).map(|j| sets[j]), sets.get(i).copied());
+    match (before, after) {
+        (Some(b), Some(a))
+            if b.publish_time.abs_diff(t_l) >= period / 2
+                && a.publish_time.abs_diff(t_l) >= period / 2 =>
+        {
+            let (b, a) = (reader.label_set(&b)?, reader.label_set(&a)?);
+            Ok(Some(interpolate_labels(&b, &a, t_l)))
+        }
+        _ => reader.labels_closest(t_l),
+    }
+}
+
 /// The error for a message the mode needs and the log lacks.
 fn missing(meta: &LogMeta, what: String) -> DataError {
     DataError::Missing {
@@ -573,8 +613,8 @@ fn missing(meta: &LogMeta, what: String) -> DataError {
 }
 
 /// A stale mode's camera frame and primary sweep: the ones closest to the synchronized pair
-/// moved back by the mode's staleness (within half a period), or the synchronized ones where a
-/// modality is not stale.
+/// moved back by the mode's staleness (within half that sensor's own period), or the
+/// synchronized ones where a modality is not stale.
 fn stale_pair(
     reader: &LogReader,
     meta: &LogMeta,
@@ -586,11 +626,10 @@ fn stale_pair(
 ) -> Result<(IndexEntry, Option<IndexEntry>)> {
     let cam = &meta.cameras[key.camera as usize];
     let primary = &meta.lidars[meta.primary];
-    let tol = meta.period_ns / 2;
     let frame = if camera_s != 0.0 {
         let want = shift(sync.publish_time, -camera_s);
         let topic = names::camera_image_topic(&cam.name);
-        closest_within(reader, &topic, want, tol).ok_or_else(|| {
+        closest_within(reader, &topic, want, cam.period_ns / 2).ok_or_else(|| {
             missing(
                 meta,
                 format!("camera {}: no frame near {want} ns", cam.name),
@@ -602,7 +641,7 @@ fn stale_pair(
     let sweep = if lidar_s != 0.0 {
         let want = shift(t_l_of(meta, key), -lidar_s);
         let topic = names::lidar_topic(&primary.name);
-        let e = closest_within(reader, &topic, want, tol).ok_or_else(|| {
+        let e = closest_within(reader, &topic, want, meta.period_ns / 2).ok_or_else(|| {
             missing(
                 meta,
                 format!("LiDAR {}: no sweep near {want} ns", primary.name),

@@ -11,7 +11,7 @@ use stalefusion_geom::{CameraModel, Nanos, Pose, PoseTrack};
 use stalefusion_logs::types::names;
 use stalefusion_logs::{IndexEntry, LogReader};
 
-use crate::config::{Mode, SampleConfig};
+use crate::config::{LabelTiming, MAX_LABEL_GAP_S, Mode, SampleConfig};
 
 /// Assumed LiDAR period when a log has a single sweep, ns (10 Hz).
 pub(super) const DEFAULT_PERIOD_NS: Nanos = 100_000_000;
@@ -31,6 +31,8 @@ pub(super) struct Camera {
     pub(super) ego_from_camera: Pose,
     /// Phase lock `T_L - T_C` of this camera's synchronized frames, ns (median over the log).
     pub(super) phase_ns: Nanos,
+    /// Median frame period, ns (the LiDAR's where the log has a single frame).
+    pub(super) period_ns: Nanos,
 }
 
 /// What the dataset keeps of a log between samples.
@@ -74,10 +76,49 @@ pub(super) fn newest_at_or_before(entries: &[IndexEntry], t: Nanos) -> Option<In
         .copied()
 }
 
-/// The camera frame phase-locked to the sweep ending at `t_l`: the newest frame captured at or
-/// before `t_l`, if it is less than one LiDAR period older (else the frame was lost).
-pub(super) fn sync_frame(frames: &[IndexEntry], t_l: Nanos, period: Nanos) -> Option<IndexEntry> {
+/// The newest frame captured at or before `t_l`, if it is less than one LiDAR period older:
+/// the frame of the sweep's own cycle when the camera is triggered by the LiDAR (its phase is
+/// measured on these).
+fn cycle_frame(frames: &[IndexEntry], t_l: Nanos, period: Nanos) -> Option<IndexEntry> {
     newest_at_or_before(frames, t_l).filter(|e| t_l - e.publish_time < period)
+}
+
+/// The camera frame phase-locked to the sweep ending at `t_l`: the frame captured closest to
+/// `t_l` less the camera's phase, if it is within half the shorter of the LiDAR and camera
+/// periods (else it was lost, or a camera slower than the LiDAR skipped this sweep).
+pub(super) fn sync_frame(
+    reader: &LogReader,
+    cam: &Camera,
+    t_l: Nanos,
+    lidar_period: Nanos,
+) -> Option<IndexEntry> {
+    let want = t_l.saturating_sub(cam.phase_ns);
+    let tol = lidar_period.min(cam.period_ns) / 2;
+    reader
+        .closest(&names::camera_image_topic(&cam.name), want)
+        .filter(|e| e.publish_time.abs_diff(want) < tol)
+}
+
+/// Whether a sweep ending at `t_l` has labels under `timing`: a label set within half a LiDAR
+/// period (a keyframe), or, interpolated, label sets on both sides at most
+/// [`MAX_LABEL_GAP_S`] apart. `label_times` are sorted.
+pub(super) fn labelled_sweep(
+    label_times: &[Nanos],
+    t_l: Nanos,
+    period: Nanos,
+    timing: LabelTiming,
+) -> bool {
+    let i = label_times.partition_point(|&t| t < t_l);
+    let before = i.checked_sub(1).map(|j| label_times[j]);
+    let after = label_times.get(i).copied();
+    let near = |t: Option<Nanos>| t.is_some_and(|t| t.abs_diff(t_l) < period / 2);
+    if near(before) || near(after) {
+        return true;
+    }
+    match (timing, before, after) {
+        (LabelTiming::Interpolated, Some(b), Some(a)) => (a - b) as f64 <= MAX_LABEL_GAP_S * 1e9,
+        _ => false,
+    }
 }
 
 /// `t + s` seconds, saturating at the ends of the time range.
@@ -120,6 +161,15 @@ pub(super) fn static_extrinsics(reader: &LogReader, first_pose: Nanos) -> BTreeM
     out
 }
 
+/// Whether the log's `log_time`s are arrival times (not a copy of the capture times, which a
+/// converted dataset declares with the segment metadata `arrival_times = none`).
+fn has_arrival_times(reader: &LogReader) -> bool {
+    reader
+        .metadata_named("stalefusion.segment")
+        .and_then(|m| m.get("arrival_times"))
+        .is_none_or(|v| v != "none")
+}
+
 /// What a log contributes: its metadata and sample keys `(sweep, camera)`, plus notes.
 pub(super) type Scanned = (LogMeta, Vec<(u32, u16)>, Vec<String>);
 
@@ -143,6 +193,14 @@ pub(super) fn scan_log_into(
 ) -> std::result::Result<(LogMeta, Vec<(u32, u16)>), String> {
     let reader = LogReader::open(path).map_err(|e| e.to_string())?;
     notes.extend(reader.damage().iter().map(|d| d.to_string()));
+    if matches!(cfg.mode, Mode::OnVehicle { .. }) && !has_arrival_times(&reader) {
+        return Err(
+            "the log has capture times only (segment metadata arrival_times = none, \
+                    as an imported dataset has): the on-vehicle mode replays arrival times; \
+                    use the synchronized, stale or augmented modes"
+                .into(),
+        );
+    }
     // Opening must not decode the whole of /tf (its messages are spread over every chunk):
     // the pose span comes from the index, the static extrinsics from the start of /tf, and
     // the ego track is decoded when the log is first sampled.
@@ -289,7 +347,7 @@ fn usable_cameras(
         let frames = reader.camera_frames(&name);
         let mut phases: Vec<Nanos> = sweeps
             .iter()
-            .filter_map(|&t_l| sync_frame(frames, t_l, period_ns).map(|e| t_l - e.publish_time))
+            .filter_map(|&t_l| cycle_frame(frames, t_l, period_ns).map(|e| t_l - e.publish_time))
             .collect();
         if phases.is_empty() {
             notes.push(format!(
@@ -298,11 +356,13 @@ fn usable_cameras(
             continue;
         }
         phases.sort_unstable();
+        let times: Vec<Nanos> = frames.iter().map(|e| e.publish_time).collect();
         cameras.push(Camera {
             name,
             model: info.model,
             ego_from_camera,
             phase_ns: phases[phases.len() / 2],
+            period_ns: median_gap(&times).unwrap_or(period_ns),
         });
     }
     cameras
@@ -328,23 +388,31 @@ fn sample_keys(
     let period_ns = tl.period_ns;
     let mut keys = Vec::new();
     let mut lost = 0usize;
+    let label_times: Vec<Nanos> = reader.labels().iter().map(|e| e.publish_time).collect();
+    let mut unlabelled = 0usize;
     for (k, &t_l) in tl.sweeps.iter().enumerate() {
         if !covered(t_l) || !covered(t_l.saturating_sub(period_ns)) {
             lost += tl.cameras.len();
             continue;
         }
+        if !label_times.is_empty() && !labelled_sweep(&label_times, t_l, period_ns, cfg.labels) {
+            unlabelled += 1;
+            continue;
+        }
         for (c, cam) in tl.cameras.iter().enumerate() {
-            let frames = reader.camera_frames(&cam.name);
             let topic = names::camera_image_topic(&cam.name);
-            let sync = sync_frame(frames, t_l, period_ns);
-            let near = |topic: &str, t: Nanos| closest_within(reader, topic, t, period_ns / 2);
+            let sync = sync_frame(reader, cam, t_l, period_ns);
+            let near =
+                |topic: &str, t: Nanos, period: Nanos| closest_within(reader, topic, t, period / 2);
             let ok = match cfg.mode {
                 Mode::Synchronized | Mode::Augmented { .. } => sync.is_some(),
                 Mode::Stale {
                     camera_s, lidar_s, ..
                 } => sync.is_some_and(|s| {
-                    (camera_s == 0.0 || near(&topic, shift(s.publish_time, -camera_s)).is_some())
-                        && (lidar_s == 0.0 || near(&tl.lidar_topic, shift(t_l, -lidar_s)).is_some())
+                    (camera_s == 0.0
+                        || near(&topic, shift(s.publish_time, -camera_s), cam.period_ns).is_some())
+                        && (lidar_s == 0.0
+                            || near(&tl.lidar_topic, shift(t_l, -lidar_s), period_ns).is_some())
                 }),
                 Mode::OnVehicle { budget_s } => reader
                     .latest_arrived(&topic, shift(t_l, budget_s))
@@ -363,6 +431,15 @@ fn sample_keys(
              log edges or missing poses)",
             tl.sweeps.len() * tl.cameras.len(),
             cfg.mode.name()
+        ));
+    }
+    if unlabelled > 0 {
+        notes.push(format!(
+            "{unlabelled} of {} sweeps have no labels with labels = \"{}\" ({} label sets); \
+             left out",
+            tl.sweeps.len(),
+            cfg.labels.name(),
+            label_times.len()
         ));
     }
     keys

@@ -22,9 +22,11 @@
 //!   rest is left out and counted. Velocities from the neighbouring annotations (the
 //!   devkit's rule: centre difference over at most 1.5 s), zero where there is none.
 
+pub mod export;
 mod pcd;
 mod tables;
 
+pub use export::{ExportOptions, ExportSummary, export_logs};
 pub use pcd::{
     RawLidarPoint, RawRadarPoint, parse_lidar_bin, parse_radar_pcd, read_lidar_bin, read_radar_pcd,
     write_lidar_bin, write_radar_pcd,
@@ -96,6 +98,9 @@ pub enum ImportError {
         /// Some of the names there are.
         known: String,
     },
+    /// An option or a log that cannot be exported (named in the message).
+    #[error("{0}")]
+    Invalid(String),
     /// The log could not be written.
     #[error(transparent)]
     Log(#[from] LogError),
@@ -110,6 +115,8 @@ pub struct ImportOptions {
     pub lidar_cut_azimuth_deg: f64,
     /// The LiDAR turns clockwise seen from above (the Velodyne HDL-32E does).
     pub lidar_clockwise: bool,
+    /// One rotation, seconds ([`LIDAR_PERIOD_S`] for nuScenes' 20 Hz).
+    pub lidar_period_s: f64,
     /// Rewrite logs that exist.
     pub force: bool,
 }
@@ -119,6 +126,7 @@ impl Default for ImportOptions {
         Self {
             lidar_cut_azimuth_deg: 180.0,
             lidar_clockwise: true,
+            lidar_period_s: LIDAR_PERIOD_S,
             force: false,
         }
     }
@@ -195,7 +203,7 @@ pub fn lidar_point_time(xyz: [f32; 3], opts: &ImportOptions) -> f32 {
         cut - az
     };
     let frac = ahead.rem_euclid(std::f64::consts::TAU) / std::f64::consts::TAU;
-    (-frac * LIDAR_PERIOD_S) as f32
+    (-frac * opts.lidar_period_s) as f32
 }
 
 /// The scene names of the tables, in file order.

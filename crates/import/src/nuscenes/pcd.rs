@@ -195,12 +195,25 @@ pub fn parse_radar_pcd(bytes: &[u8]) -> Result<Vec<RawRadarPoint>, (u64, String)
                 vxy: [f(vx), f(vy)],
             }
         })
+        // nuScenes writes an empty scan as one NaN point.
+        .filter(|p| p.xyz.iter().all(|v| v.is_finite()))
         .collect())
 }
 
-/// A binary radar PCD of `points` with nuScenes' 18 fields (the others written as 0), for
-/// fixtures and tests.
+/// A binary radar PCD of `points` with nuScenes' 18 fields (the others written as 0), as the
+/// devkit reads them: an empty scan as one NaN point, and a byte after the data (its reader
+/// wants one).
 pub fn write_radar_pcd(points: &[RawRadarPoint]) -> Vec<u8> {
+    let empty = [RawRadarPoint {
+        xyz: [f32::NAN; 3],
+        rcs: f32::NAN,
+        vxy: [f32::NAN; 2],
+    }];
+    let points = if points.is_empty() {
+        &empty[..]
+    } else {
+        points
+    };
     let mut out = format!(
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n\
          FIELDS x y z dyn_prop id rcs vx vy vx_comp vy_comp is_quality_valid ambig_state x_rms y_rms invalid_state pdh0 vx_rms vy_rms\n\
@@ -222,6 +235,7 @@ pub fn write_radar_pcd(points: &[RawRadarPoint]) -> Vec<u8> {
         out.extend_from_slice(&[0u8; 8]); // vx_comp, vy_comp
         out.extend_from_slice(&[0u8; 8]); // the 1-byte fields
     }
+    out.push(b'\n');
     out
 }
 
