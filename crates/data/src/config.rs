@@ -295,6 +295,9 @@ pub struct SampleConfig {
     pub radar_buffer_s: f64,
     /// Cameras to make samples from (empty = every camera of each log).
     pub cameras: Vec<String>,
+    /// Every camera image resampled on load to `[width, height]` pixels, intrinsics scaled to
+    /// match (both multiples of 32 for the detector); unset keeps the logs' size.
+    pub image_size: Option<[u32; 2]>,
     /// Most LiDAR points per pillar `N`; more are subsampled reproducibly.
     pub lidar_points_per_pillar: usize,
     /// Most radar points per pillar.
@@ -316,6 +319,7 @@ impl Default for SampleConfig {
             dt_feature: true,
             radar_buffer_s: 1.0,
             cameras: Vec::new(),
+            image_size: None,
             lidar_points_per_pillar: 32,
             radar_points_per_pillar: 8,
             stride: 8,
@@ -383,6 +387,15 @@ impl SampleConfig {
         }
         if self.stride == 0 {
             return Err("stride must be >= 1".into());
+        }
+        if self
+            .image_size
+            .is_some_and(|[w, h]| w == 0 || h == 0 || w > 8192 || h > 8192)
+        {
+            return Err(format!(
+                "image_size must be [width, height] in 1..=8192 pixels, got {:?}",
+                self.image_size
+            ));
         }
         let ig = &self.ignore;
         finite_nonneg("ignore.min_box_px", ig.min_box_px)?;

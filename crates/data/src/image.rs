@@ -24,9 +24,24 @@ impl ImageArray {
 /// Decodes JPEG bytes and normalizes them. Fails with the decoder's message when the bytes are
 /// not a JPEG.
 pub fn decode_jpeg(jpeg: &[u8], norm: &Normalization) -> Result<ImageArray, String> {
-    let img = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
+    decode_jpeg_resized(jpeg, norm, None)
+}
+
+/// [`decode_jpeg`], resampled (bilinear) to `size = (width, height)` where given and
+/// different from the JPEG's own size.
+pub fn decode_jpeg_resized(
+    jpeg: &[u8],
+    norm: &Normalization,
+    size: Option<(u32, u32)>,
+) -> Result<ImageArray, String> {
+    let mut img = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
         .map_err(|e| format!("JPEG decode failed: {e}"))?
         .into_rgb8();
+    if let Some((w, h)) = size
+        && img.dimensions() != (w, h)
+    {
+        img = image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle);
+    }
     let (width, height) = img.dimensions();
     let plane = width as usize * height as usize;
     let mut data = vec![0.0f32; 3 * plane];

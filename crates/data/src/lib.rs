@@ -95,7 +95,7 @@ pub use config::{
 };
 pub use dataset::{DEFAULT_OPEN_READERS, Dataset};
 pub use error::{DataError, Result};
-pub use image::{ImageArray, decode_jpeg};
+pub use image::{ImageArray, decode_jpeg, decode_jpeg_resized};
 pub use labels::{Evidence, Target, interpolate_labels, targets_at};
 pub use loader::{Batch, Loader, LoaderConfig, epoch_order, epoch_order_windowed, sample_seed};
 pub use pillars::{Pillars, bin_points, grid_size};

@@ -172,7 +172,11 @@ fn a_20_hz_lidar_pairs_with_a_12_hz_camera_by_capture_time() {
     let s = ds.sample(key, &mut rng).expect("sample");
     let on_time = t_l20(10) - PHASE;
     let older = frames[frames.iter().position(|&f| f == on_time).unwrap() - 1];
-    assert!(on_time.abs_diff(older + CAMERA_PERIOD) <= 2, "{}", on_time - older);
+    assert!(
+        on_time.abs_diff(older + CAMERA_PERIOD) <= 2,
+        "{}",
+        on_time - older
+    );
     assert_eq!(s.meta.t_c, older);
     assert!((s.meta.staleness.camera_s - (on_time - older) as f64 * 1e-9).abs() < 1e-9);
 }

@@ -62,6 +62,24 @@ impl CameraModel {
         }
     }
 
+    /// The same camera with its image resampled to `width x height` pixels: focal lengths and
+    /// principal point scaled per axis (pixel edges at integer coordinates, so `[0, W]` maps
+    /// onto `[0, width]`), the row readout time scaled to the new row count.
+    pub fn resized(&self, width: u32, height: u32) -> Self {
+        let sx = f64::from(width) / f64::from(self.width.max(1));
+        let sy = f64::from(height) / f64::from(self.height.max(1));
+        Self {
+            width,
+            height,
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: self.cx * sx,
+            cy: self.cy * sy,
+            row_time_s: self.row_time_s / sy,
+            exposure_s: self.exposure_s,
+        }
+    }
+
     /// Horizontal field of view, radians.
     pub fn hfov(&self) -> f64 {
         2.0 * (self.width as f64 / 2.0 / self.fx).atan()
@@ -119,6 +137,28 @@ impl CameraModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resized_camera_projects_to_the_scaled_pixel() {
+        let c = CameraModel {
+            width: 1600,
+            height: 900,
+            fx: 1266.4,
+            fy: 1266.4,
+            cx: 816.3,
+            cy: 491.5,
+            row_time_s: 30e-6,
+            exposure_s: 0.002,
+        };
+        let r = c.resized(384, 224);
+        let p = Point3::new(1.5, -0.7, 12.0);
+        let (u, v) = c.project_unbounded(&p).unwrap();
+        let (ru, rv) = r.project_unbounded(&p).unwrap();
+        assert!((ru - u * 384.0 / 1600.0).abs() < 1e-9 && (rv - v * 224.0 / 900.0).abs() < 1e-9);
+        // The last row still ends reading out at the same instant.
+        let last = |m: &CameraModel| m.row_end_offset_s(m.height);
+        assert!((last(&r) - last(&c)).abs() < 1e-12);
+    }
 
     fn cam() -> CameraModel {
         CameraModel::from_fov(384, 192, 70f64.to_radians(), 25e-6, 0.01)

@@ -215,7 +215,9 @@ fn an_exported_segment_imports_back_to_the_simulators_log() {
         mode: Mode::OnVehicle { budget_s: 0.05 },
         ..SampleConfig::default()
     };
-    let e = Dataset::open(&[&imp_path], cfg).err().expect("no on-vehicle samples");
+    let Err(e) = Dataset::open(&[&imp_path], cfg) else {
+        panic!("an on-vehicle dataset over a log without arrival times")
+    };
     assert!(e.to_string().contains("arrival times"), "{e}");
 }
 

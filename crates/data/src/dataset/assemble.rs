@@ -15,7 +15,7 @@ use super::open_log::OpenLog;
 use super::scan::{LogMeta, closest_within, shift, sync_frame};
 use crate::config::{LabelTiming, Mode, Reference};
 use crate::error::{DataError, Result};
-use crate::image::{ImageArray, decode_jpeg};
+use crate::image::{ImageArray, decode_jpeg_resized};
 use crate::labels::{Evidence, Target, interpolate_labels, targets_at};
 use crate::pillars::bin_points;
 use crate::points::{
@@ -348,7 +348,12 @@ impl Dataset {
             t_c: frame.t_c,
             reason,
         };
-        let image = decode_jpeg(&frame.jpeg, &self.cfg.normalize).map_err(image_err)?;
+        let size = self
+            .cfg
+            .image_size
+            .map(|_| (cam.model.width, cam.model.height));
+        let image =
+            decode_jpeg_resized(&frame.jpeg, &self.cfg.normalize, size).map_err(image_err)?;
         if (image.width, image.height) != (cam.model.width, cam.model.height) {
             return Err(image_err(format!(
                 "decoded {}x{}, the calibration says {}x{}",

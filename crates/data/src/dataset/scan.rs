@@ -359,7 +359,10 @@ fn usable_cameras(
         let times: Vec<Nanos> = frames.iter().map(|e| e.publish_time).collect();
         cameras.push(Camera {
             name,
-            model: info.model,
+            model: match cfg.image_size {
+                Some([w, h]) => info.model.resized(w, h),
+                None => info.model,
+            },
             ego_from_camera,
             phase_ns: phases[phases.len() / 2],
             period_ns: median_gap(&times).unwrap_or(period_ns),
