@@ -285,18 +285,28 @@ pub fn import_scene(
     // The keyframes, in order.
     let mut samples = Vec::new();
     let mut token = scene.first_sample_token.clone();
+    let mut seen = HashSet::new();
     while !token.is_empty() {
+        if !seen.insert(token.clone()) {
+            return Err(ImportError::File {
+                path: tables.sample.path.clone(),
+                offset: 0,
+                reason: format!("scene {name}: the keyframes' `next` links loop at {token}"),
+            });
+        }
         let s = tables.sample.get(&token)?;
         samples.push(s);
         token = s.next.clone();
     }
-    let in_scene: HashSet<&str> = samples.iter().map(|s| s.token.as_str()).collect();
-    let mut data: Vec<&tables::SampleData> = tables
-        .sample_data
-        .rows
+    // File order, then by time (a stable sort keeps the file order of equal times).
+    let mut rows: Vec<usize> = samples
         .iter()
-        .filter(|d| in_scene.contains(d.sample_token.as_str()))
+        .flat_map(|s| tables.data_of_sample.get(&s.token).into_iter().flatten())
+        .copied()
         .collect();
+    rows.sort_unstable();
+    let mut data: Vec<&tables::SampleData> =
+        rows.iter().map(|&i| &tables.sample_data.rows[i]).collect();
     data.sort_by_key(|d| d.timestamp);
 
     let mut messages: Vec<(Nanos, Message)> = Vec::new();
@@ -471,18 +481,16 @@ fn labels(
     samples: &[&tables::Sample],
     summary: &mut SceneSummary,
 ) -> Result<Vec<LabelSet>, ImportError> {
-    let mut by_sample: HashMap<&str, Vec<&tables::SampleAnnotation>> = HashMap::new();
-    for a in &tables.sample_annotation.rows {
-        by_sample
-            .entry(a.sample_token.as_str())
-            .or_default()
-            .push(a);
-    }
     let mut track_ids: HashMap<&str, u64> = HashMap::new();
     let mut sets = Vec::with_capacity(samples.len());
     for s in samples {
         let mut objects = Vec::new();
-        for a in by_sample.get(s.token.as_str()).into_iter().flatten() {
+        let rows = tables.annotations_of_sample.get(&s.token);
+        for a in rows
+            .into_iter()
+            .flatten()
+            .map(|&i| &tables.sample_annotation.rows[i])
+        {
             let instance = tables.instance.get(&a.instance_token)?;
             let category = tables.category.get(&instance.category_token)?;
             let attributes = a

@@ -243,6 +243,11 @@ pub struct Tables {
     pub category: Table<Named>,
     /// `attribute.json`.
     pub attribute: Table<Named>,
+    /// Rows of `sample_data` per sample token, in file order (built once: a scene's import
+    /// looks up its keyframes' readings instead of scanning the whole table).
+    pub data_of_sample: HashMap<String, Vec<usize>>,
+    /// Rows of `sample_annotation` per sample token, in file order.
+    pub annotations_of_sample: HashMap<String, Vec<usize>>,
 }
 
 impl Tables {
@@ -253,18 +258,36 @@ impl Tables {
             return Err(ImportError::Version(version.to_string()));
         }
         let dir = dataroot.join(version);
+        let sample_data: Table<SampleData> = Table::load(&dir, "sample_data")?;
+        let sample_annotation: Table<SampleAnnotation> = Table::load(&dir, "sample_annotation")?;
+        let mut data_of_sample: HashMap<String, Vec<usize>> = HashMap::new();
+        for (i, d) in sample_data.rows.iter().enumerate() {
+            data_of_sample
+                .entry(d.sample_token.clone())
+                .or_default()
+                .push(i);
+        }
+        let mut annotations_of_sample: HashMap<String, Vec<usize>> = HashMap::new();
+        for (i, a) in sample_annotation.rows.iter().enumerate() {
+            annotations_of_sample
+                .entry(a.sample_token.clone())
+                .or_default()
+                .push(i);
+        }
         Ok(Self {
             dataroot: dataroot.to_path_buf(),
             scene: Table::load(&dir, "scene")?,
             sample: Table::load(&dir, "sample")?,
-            sample_data: Table::load(&dir, "sample_data")?,
+            sample_data,
             ego_pose: Table::load(&dir, "ego_pose")?,
             calibrated_sensor: Table::load(&dir, "calibrated_sensor")?,
             sensor: Table::load(&dir, "sensor")?,
-            sample_annotation: Table::load(&dir, "sample_annotation")?,
+            sample_annotation,
             instance: Table::load(&dir, "instance")?,
             category: Table::load(&dir, "category")?,
             attribute: Table::load(&dir, "attribute")?,
+            data_of_sample,
+            annotations_of_sample,
         })
     }
 }
