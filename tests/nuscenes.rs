@@ -2,7 +2,7 @@
 //! written out as a nuScenes dataroot (`stalefusion export nuscenes`), imported back
 //! (`stalefusion import nuscenes`, as a user with the real dataset runs it), then the shipped
 //! configs/train/nuscenes-small.toml (with the `tiny` model, a few steps and smaller images)
-//! trains and evaluates into the table. Shapes, files and ranges, not accuracy.
+//! trains, evaluates into the table and runs on a log. Shapes, files and ranges, not accuracy.
 
 use serde_json::Value;
 use std::path::Path;
@@ -129,4 +129,18 @@ fn import_train_and_evaluate_a_nuscenes_dataroot() {
         let f1 = r["f1"].as_f64().expect("f1");
         assert!((0.0..=1.0).contains(&f1), "{r}");
     }
+
+    // Inference on an imported log: no arrival times, so the synchronized pairs, at the
+    // trained image size.
+    let dets = dir.path().join("dets.mcap");
+    let out = Command::new(BIN)
+        .args(["infer", "--checkpoint", p(&run), "--log"])
+        .arg(imported.join("segment_0002.mcap"))
+        .args(["--out", p(&dets), "--max-frames", "3"])
+        .output()
+        .expect("infer runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("capture times only"), "{err}");
+    assert!(dets.is_file());
 }

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
-use stalefusion_data::Reference;
+use stalefusion_data::{Reference, SampleConfig};
 use stalefusion_detector::{Detector, DetectorConfig, io};
 
 use crate::error::RunError;
@@ -44,18 +44,50 @@ impl ModelSource {
 }
 
 impl ModelSource {
+    /// The sample assembly the model was trained with: `data.sample` of the `run.toml` of its
+    /// run (or beside a model directory of its own), so that inference feeds it the same
+    /// features, image size and pillars; `None` when there is no such file. Keys the file
+    /// predates take their defaults.
+    pub fn trained_sample_config(&self) -> Result<Option<SampleConfig>, RunError> {
+        let Some(path) = self.run_file() else {
+            return Ok(None);
+        };
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            return Ok(None);
+        };
+        let value: toml::Value = toml::from_str(&text).map_err(|source| RunError::RunFile {
+            path: path.clone(),
+            source,
+        })?;
+        let Some(sample) = value.get("data").and_then(|d| d.get("sample")) else {
+            return Ok(Some(SampleConfig::default()));
+        };
+        sample
+            .clone()
+            .try_into()
+            .map(Some)
+            .map_err(|e: toml::de::Error| RunError::Invalid {
+                path,
+                reason: format!("data.sample: {e}"),
+            })
+    }
+
+    /// The `run.toml` that describes this model, where there can be one.
+    fn run_file(&self) -> Option<PathBuf> {
+        let dir = match self {
+            ModelSource::Model(dir) => self.run_dir().unwrap_or_else(|| dir.clone()),
+            ModelSource::Checkpoint { .. } => self.run_dir()?,
+        };
+        Some(dir.join("run.toml"))
+    }
+
     /// The reference convention the model was trained with: `data.sample.reference` of the
     /// `run.toml` of its run (or beside a model directory of its own); `None` when there is
     /// no such file, and the default (`on-time`) when the file predates the key.
     pub fn trained_reference(&self) -> Result<Option<Reference>, RunError> {
-        let dir = match self {
-            ModelSource::Model(dir) => self.run_dir().unwrap_or_else(|| dir.clone()),
-            ModelSource::Checkpoint { .. } => match self.run_dir() {
-                Some(d) => d,
-                None => return Ok(None),
-            },
+        let Some(path) = self.run_file() else {
+            return Ok(None);
         };
-        let path = dir.join("run.toml");
         let Ok(text) = std::fs::read_to_string(&path) else {
             return Ok(None);
         };

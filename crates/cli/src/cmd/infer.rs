@@ -162,19 +162,36 @@ pub fn run(args: Args) -> Result<()> {
 /// The log as an on-vehicle dataset: samples at each decision time, under the reference
 /// convention of `--reference` or of the model's run.
 fn open_log(args: &Args) -> Result<Dataset> {
+    let source = locate(&args.checkpoint)?;
     let reference = match &args.reference {
         Some(name) => Reference::from_name(name).map_err(anyhow::Error::msg)?,
-        None => locate(&args.checkpoint)?
-            .trained_reference()?
-            .unwrap_or_default(),
+        None => source.trained_reference()?.unwrap_or_default(),
     };
     println!("reference convention: {}", reference.name());
-    let mut sample_cfg = SampleConfig {
-        mode: Mode::OnVehicle {
+    // The trained assembly (features, image size, pillars), on the vehicle's clock where the
+    // log has arrival times; an imported dataset has capture times only, so every
+    // synchronized pair is run instead.
+    let has_arrivals = stalefusion_logs::LogReader::open(&args.log)
+        .with_context(|| format!("opening {}", args.log.display()))?
+        .metadata_named("stalefusion.segment")
+        .and_then(|m| m.get("arrival_times"))
+        .is_none_or(|v| v != "none");
+    let mode = if has_arrivals {
+        Mode::OnVehicle {
             budget_s: args.budget_ms / 1000.0,
-        },
+        }
+    } else {
+        eprintln!(
+            "note: {} has capture times only (no arrival times): running every synchronized \
+             (sweep, camera) pair instead of replaying the vehicle's clock",
+            args.log.display()
+        );
+        Mode::Synchronized
+    };
+    let mut sample_cfg = SampleConfig {
+        mode,
         reference,
-        ..SampleConfig::default()
+        ..source.trained_sample_config()?.unwrap_or_default()
     };
     if let Some(cams) = &args.cameras {
         sample_cfg.cameras = cams.clone();

@@ -293,7 +293,10 @@ mod tests {
         ];
         let bytes = write_radar_pcd(&pts);
         assert_eq!(parse_radar_pcd(&bytes).unwrap(), pts);
-        let header = bytes.len() - 2 * 43;
+        // An empty scan is written as one NaN point (as nuScenes does) and reads back empty.
+        assert!(parse_radar_pcd(&write_radar_pcd(&[])).unwrap().is_empty());
+        // The records, then the one byte the devkit's reader wants after them.
+        let header = bytes.len() - 2 * 43 - 1;
         let (offset, reason) = parse_radar_pcd(&bytes[..bytes.len() - 10]).unwrap_err();
         assert_eq!(offset as usize, header + 43);
         assert!(reason.contains("truncated"), "{reason}");
