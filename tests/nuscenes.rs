@@ -4,30 +4,12 @@
 //! configs/train/nuscenes-small.toml (with the `tiny` model, a few steps and smaller images)
 //! trains, evaluates into the table and runs on a log. Shapes, files and ranges, not accuracy.
 
+mod common;
+
+use common::{BIN, ok, p};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
-
-const BIN: &str = env!("CARGO_BIN_EXE_stalefusion");
-
-fn ok(args: &[&str]) -> String {
-    let out = Command::new(BIN)
-        .args(args)
-        .env("CI", "true")
-        .output()
-        .expect("the stalefusion binary runs");
-    assert!(
-        out.status.success(),
-        "stalefusion {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("utf-8 path")
-}
 
 #[test]
 fn import_train_and_evaluate_a_nuscenes_dataroot() {

@@ -1,36 +1,20 @@
 //! End-to-end checks of the `stalefusion` binary on a short simulated segment: determinism,
 //! the log's content read back, an independent Python reader, config errors, and the pictures.
 
+mod common;
+
+use common::{ok, run};
 use serde_json::{Map, Value, json};
 use stalefusion_logs::LogReader;
 use stalefusion_logs::types::names;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::sync::OnceLock;
 
-const BIN: &str = env!("CARGO_BIN_EXE_stalefusion");
 const DURATION_S: f64 = 1.5;
 
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .output()
-        .expect("the stalefusion binary runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(
-        out.status.success(),
-        "stalefusion {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 struct Sim {

@@ -3,13 +3,14 @@
 //! an uninterrupted run's), evaluates into the table with every set and class, and runs on a
 //! log as on the vehicle. Shapes, files and ranges, not accuracy.
 
+mod common;
+
+use common::{ok, p, run};
 use serde_json::Value;
 use stalefusion_logs::LogReader;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-const BIN: &str = env!("CARGO_BIN_EXE_stalefusion");
 const SETS: [&str; 9] = [
     "synchronized",
     "camera-stale-100ms",
@@ -21,14 +22,6 @@ const SETS: [&str; 9] = [
     "on-vehicle+threshold-150ms",
     "synchronized+drop",
 ];
-
-fn run(args: &[&str]) -> Output {
-    Command::new(BIN)
-        .args(args)
-        .env("CI", "true")
-        .output()
-        .expect("the stalefusion binary runs")
-}
 
 /// A JSON result file, parsed.
 fn json_file(path: &Path) -> Value {
@@ -49,21 +42,6 @@ fn eval(cfg: &str, run: &Path, out: &Path, more: &[&str]) -> String {
     ];
     args.extend_from_slice(more);
     ok(&args)
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(
-        out.status.success(),
-        "stalefusion {args:?} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("utf-8 path")
 }
 
 struct Setup {

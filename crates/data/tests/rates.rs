@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use stalefusion_data::{Dataset, LabelTiming, Mode, SampleConfig};
 use stalefusion_geom::Nanos;
 use stalefusion_logs::LogWriter;
-use stalefusion_logs::types::{CameraFrame, Label, LabelSet, Message, Transform, names};
+use stalefusion_logs::types::{CameraFrame, Message, Transform, names};
 
 const LIDAR_PERIOD: Nanos = 50 * MS;
 /// 1/12 s.
@@ -83,16 +83,7 @@ fn write_log(path: &std::path::Path) {
             Message::Lidar(sweep(&spec, "top", &lidar_extrinsic(), k, tl)),
         ));
         if k % KEY_EVERY == 0 {
-            let objects = spec
-                .agents
-                .iter()
-                .map(|a| Label {
-                    track_id: a.track_id,
-                    class: a.class,
-                    box3: a.box_at(tl),
-                })
-                .collect();
-            msgs.push((tl, Message::Labels(LabelSet { t: tl, objects })));
+            msgs.push((tl, Message::Labels(labels_at(&spec, tl))));
         }
     }
     let bytes = jpeg(&model);

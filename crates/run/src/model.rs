@@ -81,39 +81,11 @@ impl ModelSource {
         Some(dir.join("run.toml"))
     }
 
-    /// The reference convention the model was trained with: `data.sample.reference` of the
-    /// `run.toml` of its run (or beside a model directory of its own); `None` when there is
-    /// no such file, and the default (`on-time`) when the file predates the key.
+    /// The reference convention the model was trained with (that of
+    /// [`ModelSource::trained_sample_config`]): `None` when there is no run file, the default
+    /// (`on-time`) when the file predates the key.
     pub fn trained_reference(&self) -> Result<Option<Reference>, RunError> {
-        let Some(path) = self.run_file() else {
-            return Ok(None);
-        };
-        let Ok(text) = std::fs::read_to_string(&path) else {
-            return Ok(None);
-        };
-        let value: toml::Value = toml::from_str(&text).map_err(|source| RunError::RunFile {
-            path: path.clone(),
-            source,
-        })?;
-        match value
-            .get("data")
-            .and_then(|d| d.get("sample"))
-            .and_then(|s| s.get("reference"))
-        {
-            None => Ok(Some(Reference::default())),
-            Some(toml::Value::String(name)) => {
-                Reference::from_name(name)
-                    .map(Some)
-                    .map_err(|m| RunError::Invalid {
-                        path: path.clone(),
-                        reason: format!("data.sample.reference: {m}"),
-                    })
-            }
-            Some(other) => Err(RunError::Invalid {
-                path,
-                reason: format!("data.sample.reference must be a string, got {other}"),
-            }),
-        }
+        Ok(self.trained_sample_config()?.map(|c| c.reference))
     }
 }
 

@@ -56,7 +56,8 @@ pub fn parse_mode(name: &str, base: &SampleConfig) -> Result<Mode> {
     Mode::from_name(name, &base.mode).map_err(anyhow::Error::msg)
 }
 
-fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+/// The logs of `paths`: files as given, directories as their `.mcap` files (sorted).
+pub fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut logs = Vec::new();
     for p in paths {
         if p.is_dir() {

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use stalefusion_import::nuscenes::{ExportOptions, export_logs};
 
 /// Write logs (e.g. simulated ones) out in a public dataset's layout, so that the dataset's
@@ -45,21 +45,7 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 fn nuscenes(args: NuscenesArgs) -> Result<()> {
-    let mut logs = Vec::new();
-    for p in &args.logs {
-        if p.is_dir() {
-            let mut found: Vec<PathBuf> = std::fs::read_dir(p)
-                .with_context(|| format!("listing {}", p.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.extension().is_some_and(|x| x == "mcap"))
-                .collect();
-            found.sort();
-            anyhow::ensure!(!found.is_empty(), "{}: no .mcap files", p.display());
-            logs.extend(found);
-        } else {
-            logs.push(p.clone());
-        }
-    }
+    let logs = crate::cmd::dataset::expand(&args.logs)?;
     let opts = ExportOptions {
         version: args.version,
         keyframe_every: args.keyframe_every,

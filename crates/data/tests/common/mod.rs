@@ -379,6 +379,20 @@ pub fn jpeg(model: &CameraModel) -> Vec<u8> {
     out
 }
 
+/// The agents' boxes at `t`.
+pub fn labels_at(spec: &Spec, t: Nanos) -> LabelSet {
+    let objects = spec
+        .agents
+        .iter()
+        .map(|a| Label {
+            track_id: a.track_id,
+            class: a.class,
+            box3: a.box_at(t),
+        })
+        .collect();
+    LabelSet { t, objects }
+}
+
 /// Writes the log of `spec` to `path`.
 pub fn write(spec: &Spec, path: &Path) {
     // Small chunks, so that a sweep has a chunk of its own as in full-size logs.
@@ -457,19 +471,7 @@ pub fn write(spec: &Spec, path: &Path) {
             msgs.push((tc + spec.camera_delay + extra, tc, Message::Camera(frame)));
         }
         if spec.labels {
-            let labels = LabelSet {
-                t: tl,
-                objects: spec
-                    .agents
-                    .iter()
-                    .map(|a| Label {
-                        track_id: a.track_id,
-                        class: a.class,
-                        box3: a.box_at(tl),
-                    })
-                    .collect(),
-            };
-            msgs.push((tl, tl, Message::Labels(labels)));
+            msgs.push((tl, tl, Message::Labels(labels_at(spec, tl))));
         }
     }
     if spec.radar {
