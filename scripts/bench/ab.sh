@@ -4,16 +4,17 @@
 #   scripts/bench/ab.sh <rev-a> <rev-b> [rounds] [bench model options...]
 #   scripts/bench/ab.sh HEAD~3 HEAD 5 --presets small --batch 4 --iters 3
 #
-# Builds `stalefusion` at each revision in a git worktree (target/ab/src-<sha>), with the
+# Builds `stalefusion` at each revision in a temporary git worktree (target/ab/src-<sha>; the
+# binary is kept as target/ab/bin-<sha> for the next comparison), with the
 # workspace's own target directory (AB_TARGET_DIR to change it) so that Burn and the other
-# dependencies are not compiled again, then runs `bench model --json` alternately A, B, A, B, ...
+# dependencies are not compiled again, then runs `bench model --json` as A B, B A, A B, ...
 # for `rounds` rounds, so that both see the same machine state, and prints for each preset
 # the median of the per-round ratios B/A of the training step and of inference at batch 1,
 # with their min and max (below 1: B is faster). Raw figures: target/ab/results.jsonl.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 if [[ $# -lt 2 ]]; then
-    sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'
     exit 2
 fi
 rev_a=$1
@@ -38,6 +39,7 @@ build() { # rev -> path of its binary
         [[ -d $dir ]] || git worktree add --detach --force "$dir" "$sha" >/dev/null
         (cd "$dir" && cargo build --release -p stalefusion-cli >&2)
         cp "$CARGO_TARGET_DIR/release/stalefusion" "$root/bin-$sha"
+        git worktree remove --force "$dir"
     fi
     echo "$root/bin-$sha"
 }
@@ -48,7 +50,11 @@ echo "A = $rev_a ($bin_a), B = $rev_b ($bin_b), $rounds rounds of: bench model $
 results=$root/results.jsonl
 : >"$results"
 for ((r = 1; r <= rounds; r++)); do
-    for side in a b; do
+    # A B, then B A: the order of a pair biases it (a run right after another measured the same
+    # binary 6-15 % slower), so alternating cancels that over rounds.
+    order=(a b)
+    ((r % 2 == 0)) && order=(b a)
+    for side in "${order[@]}"; do
         bin=$bin_a
         [[ $side == b ]] && bin=$bin_b
         "$bin" bench model "${bench_args[@]}" --json "$root/round.json" >/dev/null
