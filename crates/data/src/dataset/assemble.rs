@@ -7,13 +7,13 @@ use rand::{Rng, RngExt};
 use stalefusion_geom::{Nanos, PoseTrack, secs_between};
 use stalefusion_logs::IndexEntry;
 use stalefusion_logs::LogReader;
-use stalefusion_logs::types::{LabelSet, names};
+use stalefusion_logs::types::names;
 use std::sync::Arc;
 
 use super::Dataset;
 use super::open_log::OpenLog;
-use super::scan::{LogMeta, closest_within, shift, sync_frame};
-use crate::config::{LabelTiming, Mode, Reference};
+use super::scan::{LabelSource, LogMeta, closest_within, label_source, shift, sync_frame};
+use crate::config::{Mode, Reference};
 use crate::error::{DataError, Result};
 use crate::image::{ImageArray, decode_jpeg_resized};
 use crate::labels::{Evidence, Target, interpolate_labels, targets_at};
@@ -507,9 +507,14 @@ impl Dataset {
         let reader = &at.open.reader;
         let t = Instant::now();
         let t_l = t_l_of(at.meta, key);
-        let labels = match self.cfg.labels {
-            LabelTiming::Keyframes => reader.labels_closest(t_l),
-            LabelTiming::Interpolated => labels_between(reader, t_l, at.meta.period_ns),
+        let sets = reader.labels();
+        let read = |i: usize| reader.label_set(&sets[i]);
+        let labels = match label_source(sets, t_l, at.meta.period_ns, self.cfg.labels) {
+            Some(LabelSource::Keyframe(i)) => read(i).map(Some),
+            Some(LabelSource::Between(b, a)) => {
+                read(b).and_then(|b| read(a).map(|a| Some(interpolate_labels(&b, &a, t_l))))
+            }
+            None => Ok(None),
         }
         .map_err(|e| self.log_err(reader, e))?;
         times.read_labels += t.elapsed();
@@ -585,28 +590,6 @@ fn staleness(
         },
     };
     (staleness, t_c_on_time)
-}
-
-/// The label set at `t_l` for interpolated label timing: the label set within half a LiDAR
-/// period if there is one (a keyframe), else the two around `t_l` interpolated to it.
-fn labels_between(
-    reader: &LogReader,
-    t_l: Nanos,
-    period: Nanos,
-) -> stalefusion_logs::Result<Option<LabelSet>> {
-    let sets = reader.labels();
-    let i = sets.partition_point(|e| e.publish_time < t_l);
-    let (before, after) = (i.checked_sub(1).map(|j| sets[j]), sets.get(i).copied());
-    match (before, after) {
-        (Some(b), Some(a))
-            if b.publish_time.abs_diff(t_l) >= period / 2
-                && a.publish_time.abs_diff(t_l) >= period / 2 =>
-        {
-            let (b, a) = (reader.label_set(&b)?, reader.label_set(&a)?);
-            Ok(Some(interpolate_labels(&b, &a, t_l)))
-        }
-        _ => reader.labels_closest(t_l),
-    }
 }
 
 /// The error for a message the mode needs and the log lacks.

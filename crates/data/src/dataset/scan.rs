@@ -93,32 +93,41 @@ pub(super) fn sync_frame(
     lidar_period: Nanos,
 ) -> Option<IndexEntry> {
     let want = t_l.saturating_sub(cam.phase_ns);
-    let tol = lidar_period.min(cam.period_ns) / 2;
-    reader
-        .closest(&names::camera_image_topic(&cam.name), want)
-        .filter(|e| e.publish_time.abs_diff(want) < tol)
+    let topic = names::camera_image_topic(&cam.name);
+    closest_within(reader, &topic, want, lidar_period.min(cam.period_ns) / 2)
 }
 
-/// Whether a sweep ending at `t_l` has labels under `timing`: a label set within half a LiDAR
-/// period (a keyframe), or, interpolated, label sets on both sides at most
-/// [`MAX_LABEL_GAP_S`] apart. `label_times` are sorted.
-pub(super) fn labelled_sweep(
-    label_times: &[Nanos],
+/// Where the labels of a sweep come from, as indices into the log's label sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum LabelSource {
+    /// The label set within half a LiDAR period of `T_L` (a keyframe).
+    Keyframe(usize),
+    /// The label sets just before and just after `T_L`, interpolated to it.
+    Between(usize, usize),
+}
+
+/// The labels of the sweep ending at `t_l` under `timing`: the closest label set if it lies
+/// within half a LiDAR period; with interpolated timing, else the two sets around `t_l` if
+/// they are at most [`MAX_LABEL_GAP_S`] apart; `None` otherwise. `sets` are sorted by time.
+pub(super) fn label_source(
+    sets: &[IndexEntry],
     t_l: Nanos,
     period: Nanos,
     timing: LabelTiming,
-) -> bool {
-    let i = label_times.partition_point(|&t| t < t_l);
-    let before = i.checked_sub(1).map(|j| label_times[j]);
-    let after = label_times.get(i).copied();
-    let near = |t: Option<Nanos>| t.is_some_and(|t| t.abs_diff(t_l) < period / 2);
-    if near(before) || near(after) {
-        return true;
+) -> Option<LabelSource> {
+    let i = sets.partition_point(|e| e.publish_time < t_l);
+    let gap = |j: usize| sets[j].publish_time.abs_diff(t_l);
+    let closest = match (i.checked_sub(1), (i < sets.len()).then_some(i)) {
+        (Some(b), Some(a)) => Some(if gap(a) < gap(b) { a } else { b }),
+        (b, a) => b.or(a),
+    };
+    if let Some(k) = closest.filter(|&k| gap(k) < period / 2) {
+        return Some(LabelSource::Keyframe(k));
     }
-    match (timing, before, after) {
-        (LabelTiming::Interpolated, Some(b), Some(a)) => (a - b) as f64 <= MAX_LABEL_GAP_S * 1e9,
-        _ => false,
-    }
+    let (b, a) = (i.checked_sub(1)?, i);
+    let span = sets.get(a)?.publish_time - sets[b].publish_time;
+    (timing == LabelTiming::Interpolated && span as f64 <= MAX_LABEL_GAP_S * 1e9)
+        .then_some(LabelSource::Between(b, a))
 }
 
 /// `t + s` seconds, saturating at the ends of the time range.
@@ -391,14 +400,15 @@ fn sample_keys(
     let period_ns = tl.period_ns;
     let mut keys = Vec::new();
     let mut lost = 0usize;
-    let label_times: Vec<Nanos> = reader.labels().iter().map(|e| e.publish_time).collect();
+    let label_sets = reader.labels();
     let mut unlabelled = 0usize;
     for (k, &t_l) in tl.sweeps.iter().enumerate() {
         if !covered(t_l) || !covered(t_l.saturating_sub(period_ns)) {
             lost += tl.cameras.len();
             continue;
         }
-        if !label_times.is_empty() && !labelled_sweep(&label_times, t_l, period_ns, cfg.labels) {
+        if !label_sets.is_empty() && label_source(label_sets, t_l, period_ns, cfg.labels).is_none()
+        {
             unlabelled += 1;
             continue;
         }
@@ -442,7 +452,7 @@ fn sample_keys(
              left out",
             tl.sweeps.len(),
             cfg.labels.name(),
-            label_times.len()
+            label_sets.len()
         ));
     }
     keys
