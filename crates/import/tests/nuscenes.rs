@@ -298,6 +298,8 @@ fn a_scene_becomes_a_log_with_every_sensor_pose_and_label() {
         r.metadata_named("stalefusion.segment").unwrap()["arrival_times"],
         "none"
     );
+    assert!(!r.has_arrival_times());
+    assert_eq!(r.primary_lidar(), Some("top"));
 
     // LiDAR: the extrinsic turned into the log's x-forward frame, the points with it.
     let e = r.extrinsic("lidar_top").unwrap();

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
-use stalefusion_data::{Reference, SampleConfig};
+use stalefusion_data::SampleConfig;
 use stalefusion_detector::{Detector, DetectorConfig, io};
 
 use crate::error::RunError;
@@ -49,9 +49,14 @@ impl ModelSource {
     /// features, image size and pillars; `None` when there is no such file. Keys the file
     /// predates take their defaults.
     pub fn trained_sample_config(&self) -> Result<Option<SampleConfig>, RunError> {
-        let Some(path) = self.run_file() else {
-            return Ok(None);
-        };
+        let path = match self {
+            ModelSource::Model(dir) => self.run_dir().unwrap_or_else(|| dir.clone()),
+            ModelSource::Checkpoint { .. } => match self.run_dir() {
+                Some(dir) => dir,
+                None => return Ok(None),
+            },
+        }
+        .join("run.toml");
         let Ok(text) = std::fs::read_to_string(&path) else {
             return Ok(None);
         };
@@ -70,22 +75,6 @@ impl ModelSource {
                 path,
                 reason: format!("data.sample: {e}"),
             })
-    }
-
-    /// The `run.toml` that describes this model, where there can be one.
-    fn run_file(&self) -> Option<PathBuf> {
-        let dir = match self {
-            ModelSource::Model(dir) => self.run_dir().unwrap_or_else(|| dir.clone()),
-            ModelSource::Checkpoint { .. } => self.run_dir()?,
-        };
-        Some(dir.join("run.toml"))
-    }
-
-    /// The reference convention the model was trained with (that of
-    /// [`ModelSource::trained_sample_config`]): `None` when there is no run file, the default
-    /// (`on-time`) when the file predates the key.
-    pub fn trained_reference(&self) -> Result<Option<Reference>, RunError> {
-        Ok(self.trained_sample_config()?.map(|c| c.reference))
     }
 }
 

@@ -162,10 +162,12 @@ pub fn run(args: Args) -> Result<()> {
 /// The log as an on-vehicle dataset: samples at each decision time, under the reference
 /// convention of `--reference` or of the model's run.
 fn open_log(args: &Args) -> Result<Dataset> {
-    let source = locate(&args.checkpoint)?;
+    let trained = locate(&args.checkpoint)?
+        .trained_sample_config()?
+        .unwrap_or_default();
     let reference = match &args.reference {
         Some(name) => Reference::from_name(name).map_err(anyhow::Error::msg)?,
-        None => source.trained_reference()?.unwrap_or_default(),
+        None => trained.reference,
     };
     println!("reference convention: {}", reference.name());
     // The trained assembly (features, image size, pillars), on the vehicle's clock where the
@@ -173,9 +175,7 @@ fn open_log(args: &Args) -> Result<Dataset> {
     // synchronized pair is run instead.
     let has_arrivals = stalefusion_logs::LogReader::open(&args.log)
         .with_context(|| format!("opening {}", args.log.display()))?
-        .metadata_named("stalefusion.segment")
-        .and_then(|m| m.get("arrival_times"))
-        .is_none_or(|v| v != "none");
+        .has_arrival_times();
     let mode = if has_arrivals {
         Mode::OnVehicle {
             budget_s: args.budget_ms / 1000.0,
@@ -191,7 +191,7 @@ fn open_log(args: &Args) -> Result<Dataset> {
     let mut sample_cfg = SampleConfig {
         mode,
         reference,
-        ..source.trained_sample_config()?.unwrap_or_default()
+        ..trained
     };
     if let Some(cams) = &args.cameras {
         sample_cfg.cameras = cams.clone();

@@ -170,15 +170,6 @@ pub(super) fn static_extrinsics(reader: &LogReader, first_pose: Nanos) -> BTreeM
     out
 }
 
-/// Whether the log's `log_time`s are arrival times (not a copy of the capture times, which a
-/// converted dataset declares with the segment metadata `arrival_times = none`).
-fn has_arrival_times(reader: &LogReader) -> bool {
-    reader
-        .metadata_named("stalefusion.segment")
-        .and_then(|m| m.get("arrival_times"))
-        .is_none_or(|v| v != "none")
-}
-
 /// What a log contributes: its metadata and sample keys `(sweep, camera)`, plus notes.
 pub(super) type Scanned = (LogMeta, Vec<(u32, u16)>, Vec<String>);
 
@@ -202,7 +193,7 @@ pub(super) fn scan_log_into(
 ) -> std::result::Result<(LogMeta, Vec<(u32, u16)>), String> {
     let reader = LogReader::open(path).map_err(|e| e.to_string())?;
     notes.extend(reader.damage().iter().map(|d| d.to_string()));
-    if matches!(cfg.mode, Mode::OnVehicle { .. }) && !has_arrival_times(&reader) {
+    if matches!(cfg.mode, Mode::OnVehicle { .. }) && !reader.has_arrival_times() {
         return Err(
             "the log has capture times only (segment metadata arrival_times = none, \
                     as an imported dataset has): the on-vehicle mode replays arrival times; \
@@ -250,9 +241,8 @@ pub(super) fn scan_log_into(
         notes.push("no radar topic: samples have no radar points".into());
     }
     let primary = reader
-        .metadata_named("stalefusion.segment")
-        .and_then(|m| m.get("primary_lidar"))
-        .and_then(|n| lidars.iter().position(|l| &l.name == n))
+        .primary_lidar()
+        .and_then(|n| lidars.iter().position(|l| l.name == n))
         .unwrap_or(0);
     let sweeps: Vec<Nanos> = reader
         .lidar_sweeps(&lidars[primary].name)

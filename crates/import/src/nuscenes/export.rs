@@ -201,8 +201,8 @@ fn export_scene(
     let bad = |what: String| ImportError::Invalid(format!("{}: {what}", reader.path().display()));
     let lidars = reader.lidars();
     let primary = reader
-        .metadata_named("stalefusion.segment")
-        .and_then(|m| m.get("primary_lidar").cloned())
+        .primary_lidar()
+        .map(str::to_string)
         .filter(|n| lidars.contains(n))
         .or_else(|| lidars.first().cloned())
         .ok_or_else(|| bad("no LiDAR".into()))?;

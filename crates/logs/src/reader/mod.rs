@@ -340,6 +340,22 @@ impl LogReader {
         &self.metadata
     }
 
+    /// The primary LiDAR the segment metadata names (`primary_lidar`), if it names one.
+    pub fn primary_lidar(&self) -> Option<&str> {
+        self.metadata_named("stalefusion.segment")
+            .and_then(|m| m.get("primary_lidar"))
+            .map(String::as_str)
+    }
+
+    /// Whether the messages' `log_time`s are arrival times, as a vehicle saw them. A log
+    /// converted from a dataset that has capture times only says it has none with the
+    /// segment metadata `arrival_times = none` (its `log_time` then copies `publish_time`).
+    pub fn has_arrival_times(&self) -> bool {
+        self.metadata_named("stalefusion.segment")
+            .and_then(|m| m.get("arrival_times"))
+            .is_none_or(|v| v != "none")
+    }
+
     /// The last metadata record called `name`.
     pub fn metadata_named(&self, name: &str) -> Option<&BTreeMap<String, String>> {
         self.metadata
