@@ -11,11 +11,11 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 use stalefusion_geom::{Class, Nanos, Pose};
-use stalefusion_logs::LogReader;
 use stalefusion_logs::types::{LabelSet, names};
+use stalefusion_logs::{IndexEntry, LogReader};
 
 use super::pcd::{RawLidarPoint, RawRadarPoint, write_lidar_bin, write_radar_pcd};
-use super::{ImportError, nuscenes_from_log_lidar};
+use super::{ImportError, nuscenes_from_log_lidar, turned};
 
 /// How logs are exported.
 #[derive(Debug, Clone)]
@@ -77,6 +77,8 @@ fn trans(p: &Pose) -> [f64; 3] {
 #[derive(Default)]
 struct Writer {
     tables: BTreeMap<&'static str, Vec<Value>>,
+    /// The `sensor` token of each channel (shared by the scenes).
+    sensors: BTreeMap<String, String>,
     next: u64,
     summary: ExportSummary,
 }
@@ -90,14 +92,6 @@ impl Writer {
     fn push(&mut self, table: &'static str, row: Value) {
         self.tables.entry(table).or_default().push(row);
     }
-}
-
-/// One reading of a channel before its row is written.
-struct Reading {
-    t: Nanos,
-    file: Vec<u8>,
-    ext: &'static str,
-    size: (u32, u32),
 }
 
 /// Exports each log as one scene (named by its file stem) of a dataroot at `root`; the tables
@@ -260,76 +254,66 @@ fn export_scene(
     let turn = nuscenes_from_log_lidar();
     let mut ego_from_lidar = extrinsic(names::lidar_frame(&primary))?;
     ego_from_lidar.rotation *= turn.inverse();
-    let mut readings = Vec::new();
-    for e in sweeps {
-        let sweep = reader.lidar_sweep(e)?;
-        let points: Vec<RawLidarPoint> = sweep
-            .points
-            .iter()
-            .map(|p| {
-                let q = turn
-                    * nalgebra::Vector3::new(
-                        f64::from(p.xyz[0]),
-                        f64::from(p.xyz[1]),
-                        f64::from(p.xyz[2]),
-                    );
-                RawLidarPoint {
-                    xyz: [q.x as f32, q.y as f32, q.z as f32],
-                    intensity: p.intensity * 255.0,
-                    ring: f32::from(p.ring),
-                }
-            })
-            .collect();
-        readings.push(Reading {
-            t: sweep.t_l,
-            file: write_lidar_bin(&points),
-            ext: "pcd.bin",
-            size: (0, 0),
-        });
-    }
     let ch = Channel {
         scene,
         name: "LIDAR_TOP".into(),
         modality: "lidar",
         ego_from_sensor: ego_from_lidar,
         intrinsic: Vec::new(),
+        ext: "pcd.bin",
+        size: (0, 0),
     };
-    write_channel(&ch, readings, &key_times, &sample_tokens, root, &pose_at, w)?;
+    let keys = Keys {
+        times: &key_times,
+        tokens: &sample_tokens,
+    };
+    let lidar_file = |e: &IndexEntry| -> Result<Vec<u8>, ImportError> {
+        let points: Vec<RawLidarPoint> = reader
+            .lidar_sweep(e)?
+            .points
+            .iter()
+            .map(|p| RawLidarPoint {
+                xyz: turned(turn, p.xyz),
+                intensity: p.intensity * 255.0,
+                ring: f32::from(p.ring),
+            })
+            .collect();
+        Ok(write_lidar_bin(&points))
+    };
+    write_channel(&ch, sweeps, &keys, root, &pose_at, &lidar_file, w)?;
 
     for name in reader.cameras() {
         let Some(info) = reader.camera_info(&name)? else {
             return Err(bad(format!("camera {name}: no calibration")));
         };
         let m = info.model;
-        let mut readings = Vec::new();
-        for e in reader.camera_frames(&name) {
-            let frame = reader.camera_frame(e)?;
-            readings.push(Reading {
-                t: frame.t_c,
-                file: frame.jpeg,
-                ext: "jpg",
-                size: (m.width, m.height),
-            });
-        }
         let ch = Channel {
             scene,
             name: format!("CAM_{}", name.to_ascii_uppercase()),
             modality: "camera",
             ego_from_sensor: extrinsic(names::camera_frame(&name))?,
-            intrinsic: vec![
-                vec![m.fx, 0.0, m.cx],
-                vec![0.0, m.fy, m.cy],
-                vec![0.0, 0.0, 1.0],
-            ],
+            intrinsic: m.k().chunks(3).map(<[f64]>::to_vec).collect(),
+            ext: "jpg",
+            size: (m.width, m.height),
         };
-        write_channel(&ch, readings, &key_times, &sample_tokens, root, &pose_at, w)?;
+        let jpeg = |e: &IndexEntry| Ok(reader.camera_frame(e)?.jpeg);
+        let frames = reader.camera_frames(&name);
+        write_channel(&ch, frames, &keys, root, &pose_at, &jpeg, w)?;
     }
 
     for name in reader.radars() {
-        let mut readings = Vec::new();
-        for e in reader.radar_scans(&name) {
-            let scan = reader.radar_scan(e)?;
-            let points: Vec<RawRadarPoint> = scan
+        let ch = Channel {
+            scene,
+            name: format!("RADAR_{}", name.to_ascii_uppercase()),
+            modality: "radar",
+            ego_from_sensor: extrinsic(names::radar_frame(&name))?,
+            intrinsic: Vec::new(),
+            ext: "pcd",
+            size: (0, 0),
+        };
+        let radar_file = |e: &IndexEntry| -> Result<Vec<u8>, ImportError> {
+            let points: Vec<RawRadarPoint> = reader
+                .radar_scan(e)?
                 .points
                 .iter()
                 .map(|p| {
@@ -347,21 +331,10 @@ fn export_scene(
                     }
                 })
                 .collect();
-            readings.push(Reading {
-                t: scan.t_r,
-                file: write_radar_pcd(&points),
-                ext: "pcd",
-                size: (0, 0),
-            });
-        }
-        let ch = Channel {
-            scene,
-            name: format!("RADAR_{}", name.to_ascii_uppercase()),
-            modality: "radar",
-            ego_from_sensor: extrinsic(names::radar_frame(&name))?,
-            intrinsic: Vec::new(),
+            Ok(write_radar_pcd(&points))
         };
-        write_channel(&ch, readings, &key_times, &sample_tokens, root, &pose_at, w)?;
+        let scans = reader.radar_scans(&name);
+        write_channel(&ch, scans, &keys, root, &pose_at, &radar_file, w)?;
     }
 
     annotations(&keyframes, &sample_tokens, cats, w);
@@ -375,32 +348,38 @@ struct Channel<'a> {
     modality: &'static str,
     ego_from_sensor: Pose,
     intrinsic: Vec<Vec<f64>>,
+    /// File extension of its readings.
+    ext: &'static str,
+    /// Image size (cameras), pixels; 0 otherwise.
+    size: (u32, u32),
 }
 
-/// Writes a channel's sensor and calibration rows, its files and one `sample_data` and
-/// `ego_pose` row per reading. The reading closest to each keyframe is that keyframe's own
-/// (`is_key_frame`); every reading belongs to its closest keyframe.
+/// A scene's keyframes: their times and `sample` tokens.
+struct Keys<'a> {
+    times: &'a [Nanos],
+    tokens: &'a [String],
+}
+
+/// Writes a channel's sensor and calibration rows, then reading by reading (one message of
+/// the log each, converted by `file_of`) its file and its `sample_data` and `ego_pose` rows.
+/// The reading closest to each keyframe is that keyframe's own (`is_key_frame`); every
+/// reading belongs to its closest keyframe.
 fn write_channel(
     ch: &Channel<'_>,
-    readings: Vec<Reading>,
-    key_times: &[Nanos],
-    sample_tokens: &[String],
+    readings: &[IndexEntry],
+    keys: &Keys<'_>,
     root: &Path,
     pose_at: &dyn Fn(Nanos) -> Result<Pose, ImportError>,
+    file_of: &dyn Fn(&IndexEntry) -> Result<Vec<u8>, ImportError>,
     w: &mut Writer,
 ) -> Result<(), ImportError> {
-    let sensor_token = match w
-        .tables
-        .get("sensor")
-        .into_iter()
-        .flatten()
-        .find(|r| r["channel"] == ch.name.as_str())
-    {
-        Some(r) => r["token"].as_str().unwrap_or_default().to_string(),
+    let sensor_token = match w.sensors.get(&ch.name) {
+        Some(token) => token.clone(),
         None => {
             let token = w.token();
             let row = json!({"token": token, "channel": ch.name, "modality": ch.modality});
             w.push("sensor", row);
+            w.sensors.insert(ch.name.clone(), token.clone());
             token
         }
     };
@@ -411,6 +390,7 @@ fn write_channel(
         json!({"token": cal_token, "sensor_token": sensor_token, "translation": trans(e),
         "rotation": quat(e), "camera_intrinsic": ch.intrinsic}),
     );
+    let key_times = keys.times;
     let closest_key = |t: Nanos| {
         (0..key_times.len())
             .min_by_key(|&k| key_times[k].abs_diff(t))
@@ -419,29 +399,29 @@ fn write_channel(
     // The reading closest to each keyframe is its own.
     let mut own = vec![None; key_times.len()];
     for (i, r) in readings.iter().enumerate() {
-        let k = closest_key(r.t);
+        let (t, k) = (r.publish_time, closest_key(r.publish_time));
         if own[k].is_none_or(|j: usize| {
-            readings[j].t.abs_diff(key_times[k]) > r.t.abs_diff(key_times[k])
+            readings[j].publish_time.abs_diff(key_times[k]) > t.abs_diff(key_times[k])
         }) {
             own[k] = Some(i);
         }
     }
     let tokens: Vec<String> = readings.iter().map(|_| w.token()).collect();
-    for (i, r) in readings.into_iter().enumerate() {
-        let k = closest_key(r.t);
+    for (i, r) in readings.iter().enumerate() {
+        let k = closest_key(r.publish_time);
         let key = own[k] == Some(i);
-        let us = to_us(r.t);
+        let us = to_us(r.publish_time);
         let dir = if key { "samples" } else { "sweeps" };
         let rel = format!(
             "{dir}/{}/{}__{}__{us}.{}",
-            ch.name, ch.scene, ch.name, r.ext
+            ch.name, ch.scene, ch.name, ch.ext
         );
         let file = root.join(&rel);
         if let Some(parent) = file.parent() {
             create_dir(parent)?;
         }
-        write_atomic(&file, &r.file)?;
-        let pose = pose_at(r.t)?;
+        write_atomic(&file, &file_of(r)?)?;
+        let pose = pose_at(r.publish_time)?;
         let pose_token = w.token();
         w.push(
             "ego_pose",
@@ -451,10 +431,10 @@ fn write_channel(
         let at = |j: Option<usize>| j.and_then(|j| tokens.get(j)).cloned().unwrap_or_default();
         w.push(
             "sample_data",
-            json!({"token": tokens[i], "sample_token": sample_tokens[k],
+            json!({"token": tokens[i], "sample_token": keys.tokens[k],
             "ego_pose_token": pose_token, "calibrated_sensor_token": cal_token, "timestamp": us,
-            "fileformat": r.ext.split('.').next().unwrap_or(r.ext), "is_key_frame": key,
-            "height": r.size.1, "width": r.size.0, "filename": rel,
+            "fileformat": ch.ext.split('.').next().unwrap_or(ch.ext), "is_key_frame": key,
+            "height": ch.size.1, "width": ch.size.0, "filename": rel,
             "prev": at(i.checked_sub(1)), "next": at(Some(i + 1))}),
         );
         w.summary.sample_data += 1;

@@ -164,6 +164,12 @@ fn nuscenes_from_log_lidar() -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
 }
 
+/// A point turned by `q`.
+fn turned(q: UnitQuaternion<f64>, xyz: [f32; 3]) -> [f32; 3] {
+    let v = q * Vector3::new(f64::from(xyz[0]), f64::from(xyz[1]), f64::from(xyz[2]));
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
 fn us(t: u64) -> Nanos {
     t.saturating_mul(1000)
 }
@@ -339,13 +345,7 @@ pub fn import_scene(
                 let points = read_lidar_bin(&file)?
                     .into_iter()
                     .map(|p| {
-                        let q = turn
-                            * Vector3::new(
-                                f64::from(p.xyz[0]),
-                                f64::from(p.xyz[1]),
-                                f64::from(p.xyz[2]),
-                            );
-                        let xyz = [q.x as f32, q.y as f32, q.z as f32];
+                        let xyz = turned(turn, p.xyz);
                         LidarPoint {
                             xyz,
                             intensity: p.intensity / 255.0,

@@ -260,20 +260,8 @@ impl Tables {
         let dir = dataroot.join(version);
         let sample_data: Table<SampleData> = Table::load(&dir, "sample_data")?;
         let sample_annotation: Table<SampleAnnotation> = Table::load(&dir, "sample_annotation")?;
-        let mut data_of_sample: HashMap<String, Vec<usize>> = HashMap::new();
-        for (i, d) in sample_data.rows.iter().enumerate() {
-            data_of_sample
-                .entry(d.sample_token.clone())
-                .or_default()
-                .push(i);
-        }
-        let mut annotations_of_sample: HashMap<String, Vec<usize>> = HashMap::new();
-        for (i, a) in sample_annotation.rows.iter().enumerate() {
-            annotations_of_sample
-                .entry(a.sample_token.clone())
-                .or_default()
-                .push(i);
-        }
+        let data_of_sample = rows_by(&sample_data.rows, |d| &d.sample_token);
+        let annotations_of_sample = rows_by(&sample_annotation.rows, |a| &a.sample_token);
         Ok(Self {
             dataroot: dataroot.to_path_buf(),
             scene: Table::load(&dir, "scene")?,
@@ -290,4 +278,13 @@ impl Tables {
             annotations_of_sample,
         })
     }
+}
+
+/// The row indices of `rows` per value of `key`, in file order.
+fn rows_by<T>(rows: &[T], key: impl Fn(&T) -> &String) -> HashMap<String, Vec<usize>> {
+    let mut out: HashMap<String, Vec<usize>> = HashMap::new();
+    for (i, r) in rows.iter().enumerate() {
+        out.entry(key(r).clone()).or_default().push(i);
+    }
+    out
 }
