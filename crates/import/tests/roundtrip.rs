@@ -238,6 +238,10 @@ fn devkit_python() -> Option<PathBuf> {
     })
 }
 
+fn f64_point(xyz: [f32; 3]) -> Point3<f64> {
+    Point3::from(xyz.map(f64::from))
+}
+
 fn point(v: &Value) -> Point3<f64> {
     let f = |i: usize| v[i].as_f64().unwrap();
     Point3::new(f(0), f(1), f(2))
@@ -288,12 +292,7 @@ fn the_devkit_reads_the_exported_dataroot_as_the_import_does() {
         let theirs = s["lidar"].as_array().unwrap();
         assert_eq!(theirs.len(), sweep.points.len());
         for (p, q) in sweep.points.iter().zip(theirs) {
-            let ours = world
-                * Point3::new(
-                    f64::from(p.xyz[0]),
-                    f64::from(p.xyz[1]),
-                    f64::from(p.xyz[2]),
-                );
+            let ours = world * f64_point(p.xyz);
             assert!((ours - point(q)).norm() < 1e-3, "{ours:?} {q}");
             points += 1;
         }
@@ -312,12 +311,7 @@ fn the_devkit_reads_the_exported_dataroot_as_the_import_does() {
             let theirs = theirs.as_array().unwrap();
             assert_eq!(theirs.len(), scan.points.len(), "{channel}");
             for (p, q) in scan.points.iter().zip(theirs) {
-                let ours = world
-                    * Point3::new(
-                        f64::from(p.xyz[0]),
-                        f64::from(p.xyz[1]),
-                        f64::from(p.xyz[2]),
-                    );
+                let ours = world * f64_point(p.xyz);
                 assert!((ours - point(q)).norm() < 1e-3, "{channel}: {ours:?} {q}");
             }
         }
