@@ -44,7 +44,37 @@ pub enum BenchError {
         /// Why.
         source: serde_json::Error,
     },
+    /// A file could not be written.
+    #[error("writing {}: {source}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A tensor's data could not be read back as the element type asked for.
+    #[error("reading tensor data: {0:?}")]
+    TensorData(burn::tensor::DataError),
+    /// A report could not be serialized.
+    #[error("serializing a report: {0}")]
+    Json(#[from] serde_json::Error),
     /// The device could not be synchronized (a backend error).
     #[error("device sync failed: {0}")]
     Sync(String),
+}
+
+impl From<burn::tensor::DataError> for BenchError {
+    fn from(e: burn::tensor::DataError) -> Self {
+        BenchError::TensorData(e)
+    }
+}
+
+impl BenchError {
+    /// A failed write of `path`.
+    pub fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        BenchError::Write {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
 }

@@ -7,7 +7,9 @@ use std::time::Instant;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use stalefusion_data::{Dataset, Sample, SampleBatch, SampleConfig, to_tensors};
-use stalefusion_detector::{Detector, DetectorConfig, InputLayout, ModelConfig, flops};
+use stalefusion_detector::{
+    Detector, DetectorConfig, ForwardOptions, InputLayout, ModelConfig, flops, image_targets,
+};
 use stalefusion_sim::config::SimConfig;
 use stalefusion_sim::segment::simulate_segment;
 
@@ -24,6 +26,9 @@ pub struct ModelFigures {
     pub dt_feature: bool,
     /// Trainable parameters.
     pub params: usize,
+    /// Trainable parameters per part: LiDAR encoder, radar encoder, image backbone, fusion
+    /// neck, DINO head, dense auxiliary heads (training only).
+    pub params_parts: [usize; 6],
     /// GFLOPs of one frame's forward pass (dense pillars included).
     pub gflops: f64,
     /// GFLOPs per part: LiDAR encoder, radar encoder, image backbone, fusion neck, head.
@@ -40,6 +45,12 @@ pub struct ModelFigures {
     /// Median training step per phase, seconds: forward + losses (matching included),
     /// backward, optimizer.
     pub train_parts_s: [f64; 3],
+    /// Median forward + backward of each part alone at `train_batch`, seconds: LiDAR
+    /// encoder, radar encoder, image backbone, fusion neck (on the encoders' detached
+    /// outputs, the sum of its outputs as the loss), DINO head with its real losses (on the
+    /// neck's detached outputs). The parts' sum is less than the step: the step also builds
+    /// targets, runs the dense heads and frees the graph.
+    pub train_by_part_s: [f64; 5],
     /// Peak resident memory of the process while running inference, bytes (Linux only):
     /// the high-water mark is reset before the inference runs, so it holds what the process
     /// held then (the model, the samples) plus the peak of inference.
@@ -203,6 +214,7 @@ pub fn measure(
     device.seed(1);
     let model = model_cfg.init(device);
     let params = stalefusion_yolox::trainable_params(&model);
+    let params_parts = params_by_part(&model);
 
     let one = to_tensors(&samples[..1], device)?;
     reset_peak_rss();
@@ -222,11 +234,13 @@ pub fn measure(
     let batch = to_tensors(&samples[..train_batch], &device.clone().autodiff())?;
     let (train, train_parts_s) = train_steps(&model_cfg, &batch, iters, device)?;
     let train_peak_rss = peak_rss();
+    let train_by_part_s = train_by_part(&model_cfg, &batch, iters, device)?;
     Ok(ModelFigures {
         preset: preset.to_string(),
         image,
         dt_feature: sample_cfg.dt_feature,
         params,
+        params_parts,
         gflops: report.total().gflops(),
         gflops_parts: [
             report.lidar.gflops(),
@@ -240,6 +254,7 @@ pub fn measure(
         train_step_s: median(train),
         infer_parts_s,
         train_parts_s,
+        train_by_part_s,
         infer_peak_rss,
         train_peak_rss,
     })
@@ -282,9 +297,18 @@ fn infer_by_part(
             },
         });
         let d = lap();
-        let out = model
+        // As `Detector::detect`: the head reads the LiDAR depth where the preset uses it.
+        let depth = model
             .head
-            .forward(vec![f.s8, f.s16, f.s32], one.intrinsics.clone(), None, 0);
+            .uses_depth_map()
+            .then(|| model.lidar_depth_map(one, &ForwardOptions::default()));
+        let out = model.head.forward_with_depth(
+            vec![f.s8, f.s16, f.s32],
+            one.intrinsics.clone(),
+            depth.as_ref(),
+            None,
+            0,
+        );
         let e = lap();
         let dets = stalefusion_dino::postprocess(out.last(), &model_cfg.postprocess);
         std::hint::black_box(dets);
@@ -333,6 +357,187 @@ fn train_steps(
         train,
         std::array::from_fn(|k| median(phases.iter().map(|p| p[k]).collect())),
     ))
+}
+
+/// Trainable parameters per part, in [`ModelFigures::params_parts`]'s order.
+pub fn params_by_part(model: &Detector) -> [usize; 6] {
+    use stalefusion_yolox::trainable_params as n;
+    let dense = model.dense_fused.as_ref().map_or(0, n) + model.dense_camera.as_ref().map_or(0, n);
+    [
+        n(&model.lidar),
+        n(&model.radar),
+        n(&model.backbone),
+        n(&model.neck),
+        n(&model.head),
+        dense,
+    ]
+}
+
+/// Median forward + backward of each part alone, see [`ModelFigures::train_by_part_s`].
+fn train_by_part(
+    model_cfg: &DetectorConfig,
+    batch: &SampleBatch,
+    iters: usize,
+    device: &Device,
+) -> Result<[f64; 5], BenchError> {
+    let ad = device.clone().autodiff();
+    ad.seed(1);
+    let model = model_cfg.init(&ad);
+    let criterion = model_cfg.criterion();
+    let targets = image_targets(batch)?;
+    let sum = |t: Tensor<4>| t.sum();
+    let mut laps: Vec<[f64; 5]> = Vec::with_capacity(iters);
+    for i in 0..iters + 1 {
+        let time = |f: &mut dyn FnMut() -> Tensor<1>| {
+            let t = Instant::now();
+            let grads = f().backward();
+            std::hint::black_box(grads);
+            t.elapsed().as_secs_f64()
+        };
+        let lidar = time(&mut || {
+            sum(model
+                .lidar
+                .forward(batch.lidar_points.clone(), batch.lidar_mask.clone()))
+        });
+        let radar = time(&mut || {
+            sum(model
+                .radar
+                .forward(batch.radar_points.clone(), batch.radar_mask.clone()))
+        });
+        let backbone = time(&mut || {
+            let f = model.backbone.forward(batch.image.clone());
+            sum(f.s8) + sum(f.s16) + sum(f.s32)
+        });
+        // The neck and the head on detached inputs, so only their own graph runs backward.
+        let image = model.backbone.forward(batch.image.clone());
+        let inputs = || stalefusion_fusion::FusionInputs {
+            lidar: model
+                .lidar
+                .forward(batch.lidar_points.clone(), batch.lidar_mask.clone())
+                .detach(),
+            radar: model
+                .radar
+                .forward(batch.radar_points.clone(), batch.radar_mask.clone())
+                .detach(),
+            camera: stalefusion_fusion::CameraFeatures {
+                s8: image.s8.clone().detach(),
+                s16: image.s16.clone().detach(),
+                s32: image.s32.clone().detach(),
+            },
+        };
+        let neck_inputs = inputs();
+        let neck = time(&mut || {
+            let f = model.neck.forward(neck_inputs.clone());
+            sum(f.s8) + sum(f.s16) + sum(f.s32)
+        });
+        let f = model.neck.forward(inputs());
+        let levels = vec![f.s8.detach(), f.s16.detach(), f.s32.detach()];
+        let depth = model
+            .head
+            .uses_depth_map()
+            .then(|| model.lidar_depth_map(batch, &ForwardOptions::default()));
+        let head = time(&mut || {
+            let out = model.head.forward_with_depth(
+                levels.clone(),
+                batch.intrinsics.clone(),
+                depth.as_ref(),
+                Some(&targets),
+                i as u64,
+            );
+            criterion.forward(&out, &targets).total
+        });
+        if i > 0 {
+            laps.push([lidar, radar, backbone, neck, head]);
+        }
+    }
+    Ok(std::array::from_fn(|k| {
+        median(laps.iter().map(|p| p[k]).collect())
+    }))
+}
+
+/// Writes `batch` for the PyTorch twin (`scripts/bench/torch_model_twin.py --inputs`) into
+/// `dir`: `meta.json` with every tensor's shape, the target counts, the pillar grid and the
+/// image size, and one raw little-endian C-order file per tensor (`NAME.f32`, `classes.i64`,
+/// `valid.u8`, `ignore.u8`).
+pub fn export_batch(dir: &std::path::Path, batch: &SampleBatch) -> Result<(), BenchError> {
+    std::fs::create_dir_all(dir).map_err(|e| BenchError::io(dir, e))?;
+    let mut shapes = serde_json::Map::new();
+    let mut write = |name: &str, ext: &str, shape: Vec<usize>, bytes: Vec<u8>| {
+        shapes.insert(name.to_string(), serde_json::json!(shape));
+        let path = dir.join(format!("{name}.{ext}"));
+        std::fs::write(&path, bytes).map_err(|e| BenchError::io(&path, e))
+    };
+    fn f32s<const D: usize>(t: &Tensor<D>) -> Result<Vec<u8>, BenchError> {
+        let v = t.clone().into_data().convert::<f32>().try_to_vec::<f32>()?;
+        Ok(v.iter().flat_map(|x| x.to_le_bytes()).collect())
+    }
+    fn flags(t: &Tensor<2, Bool>) -> Result<Vec<u8>, BenchError> {
+        let v = t.clone().int().into_data().convert::<i64>().try_to_vec::<i64>()?;
+        Ok(v.iter().map(|&x| u8::from(x != 0)).collect())
+    }
+    let dims = |d: &[usize]| d.to_vec();
+    write("image", "f32", dims(&batch.image.dims()), f32s(&batch.image)?)?;
+    write(
+        "lidar_points",
+        "f32",
+        dims(&batch.lidar_points.dims()),
+        f32s(&batch.lidar_points)?,
+    )?;
+    write(
+        "lidar_mask",
+        "f32",
+        dims(&batch.lidar_mask.dims()),
+        f32s(&batch.lidar_mask)?,
+    )?;
+    write(
+        "radar_points",
+        "f32",
+        dims(&batch.radar_points.dims()),
+        f32s(&batch.radar_points)?,
+    )?;
+    write(
+        "radar_mask",
+        "f32",
+        dims(&batch.radar_mask.dims()),
+        f32s(&batch.radar_mask)?,
+    )?;
+    let classes = batch
+        .classes
+        .clone()
+        .into_data()
+        .convert::<i64>()
+        .try_to_vec::<i64>()?;
+    write(
+        "classes",
+        "i64",
+        dims(&batch.classes.dims()),
+        classes.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    )?;
+    write("boxes2d", "f32", dims(&batch.boxes2d.dims()), f32s(&batch.boxes2d)?)?;
+    write("boxes3d", "f32", dims(&batch.boxes3d.dims()), f32s(&batch.boxes3d)?)?;
+    write(
+        "velocities",
+        "f32",
+        dims(&batch.velocities.dims()),
+        f32s(&batch.velocities)?,
+    )?;
+    write("valid", "u8", dims(&batch.valid.dims()), flags(&batch.valid)?)?;
+    write("ignore", "u8", dims(&batch.ignore.dims()), flags(&batch.ignore)?)?;
+    write(
+        "intrinsics",
+        "f32",
+        dims(&batch.intrinsics.dims()),
+        f32s(&batch.intrinsics)?,
+    )?;
+    let meta = serde_json::json!({
+        "shapes": shapes,
+        "num_targets": batch.num_targets,
+        "grid": [batch.grid.0, batch.grid.1],
+        "image_size": [batch.image_size.0, batch.image_size.1],
+    });
+    let path = dir.join("meta.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&meta)?)
+        .map_err(|e| BenchError::io(&path, e))
 }
 
 #[cfg(test)]

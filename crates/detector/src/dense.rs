@@ -22,6 +22,7 @@ use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{PaddingConfig2d, Relu};
 use burn::prelude::*;
+use stalefusion_kernels::conv::conv2d;
 use burn::tensor::activation::log_sigmoid;
 use stalefusion_dino::ImageTargets;
 
@@ -93,8 +94,8 @@ impl DenseAuxConfig {
 impl DenseAuxHead {
     /// Heatmap logits `[B, K, H, W]` and regression `[B, 5, H, W]` of a `[B, C, H, W]` map.
     pub fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        let h = self.activation.forward(self.conv.forward(x));
-        (self.heat.forward(h.clone()), self.reg.forward(h))
+        let h = self.activation.forward(conv2d(&self.conv, x));
+        (conv2d(&self.heat, h.clone()), conv2d(&self.reg, h))
     }
 
     /// The focal and regression losses of the map `x` against `targets` of images of

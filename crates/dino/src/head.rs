@@ -14,6 +14,7 @@ use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Initializer, PaddingConfig2d};
 use burn::prelude::*;
+use stalefusion_kernels::conv::conv2d;
 use thiserror::Error;
 
 use crate::decoder::{Center3d, Decoder, DecoderConfig, DecoderQueries};
@@ -359,7 +360,7 @@ impl DinoHead {
             } else {
                 maps[l - 1].clone()
             };
-            maps.push(proj.norm.forward(proj.conv.forward(x)));
+            maps.push(proj.norm.forward(conv2d(&proj.conv, x)));
         }
 
         // Flatten to tokens, add the positional and level embeddings.

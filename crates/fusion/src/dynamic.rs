@@ -3,6 +3,7 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d, Relu};
 use burn::prelude::*;
+use stalefusion_kernels::conv::conv2d;
 use burn::tensor::activation::sigmoid;
 use stalefusion_kernels::norm_act::{Activation, batch_norm_act};
 
@@ -77,9 +78,9 @@ impl DynamicFusion {
     /// Fuses the three stride-8 maps; see [`DynamicFusion`].
     pub fn forward(&self, lidar: Tensor<4>, radar: Tensor<4>, camera: Tensor<4>) -> Tensor<4> {
         let x = Tensor::cat(vec![lidar, radar, camera], 1);
-        let fused = batch_norm_act(&self.norm, self.reduce.forward(x), Activation::Relu);
+        let fused = batch_norm_act(&self.norm, conv2d(&self.reduce, x), Activation::Relu);
         let pooled = fused.clone().mean_dim(2).mean_dim(3);
-        let weights = sigmoid(self.attention.forward(pooled));
+        let weights = sigmoid(conv2d(&self.attention, pooled));
         fused * weights
     }
 }

@@ -3,6 +3,7 @@
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::prelude::*;
+use stalefusion_kernels::conv::conv2d;
 use stalefusion_kernels::resample::upsample_nearest_2x;
 
 use crate::error::{FusionConfigError, check_channels};
@@ -75,13 +76,13 @@ impl FusionFpn {
             (h, w) == (2 * h16, 2 * w16) && (h16, w16) == (2 * h32, 2 * w32),
             "fusion fpn: level sizes {h}x{w}, {h16}x{w16}, {h32}x{w32} are not strides 8/16/32"
         );
-        let t32 = self.lateral[2].forward(x32);
-        let t16 = self.lateral[1].forward(x16) + upsample_nearest_2x(t32.clone());
-        let t8 = self.lateral[0].forward(x8) + upsample_nearest_2x(t16.clone());
+        let t32 = conv2d(&self.lateral[2], x32);
+        let t16 = conv2d(&self.lateral[1], x16) + upsample_nearest_2x(t32.clone());
+        let t8 = conv2d(&self.lateral[0], x8) + upsample_nearest_2x(t16.clone());
         [
-            self.output[0].forward(t8),
-            self.output[1].forward(t16),
-            self.output[2].forward(t32),
+            conv2d(&self.output[0], t8),
+            conv2d(&self.output[1], t16),
+            conv2d(&self.output[2], t32),
         ]
     }
 }

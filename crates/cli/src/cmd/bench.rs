@@ -1,7 +1,9 @@
 //! `stalefusion bench`: whole-pipeline figures.
 
 use anyhow::{Context, Result};
-use stalefusion_bench::model::{ModelFigures, bench_samples, loader_samples_per_s, measure};
+use stalefusion_bench::model::{
+    ModelFigures, bench_samples, export_batch, loader_samples_per_s, measure,
+};
 use stalefusion_data::SampleConfig;
 use stalefusion_run::model::device;
 
@@ -45,6 +47,11 @@ pub struct ModelArgs {
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<std::path::PathBuf>,
+    /// Write the bench's input batches (batch 1 and the training batch) and the first
+    /// preset's parameter counts per part into this directory, for the PyTorch twin of the
+    /// whole detector (`scripts/bench/torch_model_twin.py --inputs DIR`).
+    #[arg(long, value_name = "DIR")]
+    export_inputs: Option<std::path::PathBuf>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -108,10 +115,41 @@ fn model(args: ModelArgs) -> Result<()> {
             loader / consumed
         );
     }
+    if let Some(out) = &args.export_inputs {
+        export_inputs(out, &figures, args.batch.max(1), dir.path())?;
+    }
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&figures)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
+    Ok(())
+}
+
+/// The bench's batches (batch 1 and `batch`, the samples `measure` ran on) and the first
+/// preset's parameter counts per part, under `out`.
+fn export_inputs(
+    out: &std::path::Path,
+    figures: &[ModelFigures],
+    batch: usize,
+    sim_dir: &std::path::Path,
+) -> Result<()> {
+    let samples = bench_samples(sim_dir, batch, SampleConfig::default())?;
+    let cpu = device("flex")?;
+    for n in [1, batch] {
+        let b = stalefusion_data::to_tensors(&samples[..n], &cpu)?;
+        export_batch(&out.join(format!("batch{n}")), &b)?;
+    }
+    if let Some(f) = figures.first() {
+        let [lidar, radar, backbone, neck, head, dense] = f.params_parts;
+        let params = serde_json::json!({
+            "preset": f.preset, "lidar": lidar, "radar": radar, "backbone": backbone,
+            "neck": neck, "head": head, "dense": dense, "total": f.params,
+        });
+        let path = out.join("params.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&params)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    eprintln!("wrote the bench inputs to {}", out.display());
     Ok(())
 }
 
@@ -154,6 +192,18 @@ fn print_parts(figures: &[ModelFigures]) {
         println!(
             "{}: training step by phase (s): forward + losses {fw:.3}, backward {bw:.3}, optimizer \
              {opt:.3}",
+            f.preset
+        );
+        let ms = f.train_by_part_s.map(|s| s * 1e3);
+        println!(
+            "{}: forward + backward by part alone, batch {} (ms): LiDAR {:.1}, radar {:.1}, image \
+             backbone {:.1}, fusion neck {:.1}, DINO head with losses {:.1}",
+            f.preset, f.train_batch, ms[0], ms[1], ms[2], ms[3], ms[4]
+        );
+        let [l, r, b, n, h, d] = f.params_parts;
+        println!(
+            "{}: parameters by part: LiDAR {l}, radar {r}, image backbone {b}, fusion neck {n}, \
+             DINO head {h}, dense heads {d}",
             f.preset
         );
         if let (Some(i), Some(t)) = (f.infer_peak_rss, f.train_peak_rss) {
