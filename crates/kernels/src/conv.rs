@@ -19,8 +19,9 @@
 //!   summed over tiles of output rows, `cols` the im2col of the tile (a view of the input for
 //!   a 1x1, stride-1, unpadded convolution), on Flex's matmul; the input gradient of such a
 //!   1x1 convolution is Flex's forward 1x1 convolution of `g` with `Wᵀ` (about twice as fast
-//!   as its transposed convolution), of the others Burn's (Flex's transposed convolution,
-//!   already faster than the forward there);
+//!   as its transposed convolution), of the others `Wᵀ[K, C_out] × g[C_out, n]` per tile
+//!   added back onto the input (col2im, the adjoint of the im2col), one image per rayon
+//!   task (Flex's transposed convolution runs its scatter on one thread);
 //! - other group counts: Burn's backward;
 //! - the bias gradient (if any): a per-channel sum.
 //!
@@ -425,6 +426,9 @@ fn register_grads(
             let weight_t = s.weight.transpose(0, 1).to_contiguous();
             let options = ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
             Flex::conv2d(grad_out.clone(), weight_t, None, options)
+        } else if s.options.groups == 1 {
+            let gx = dense_input_grad(&grad_out, &s.weight, &geo);
+            FlexTensor::from_data(TensorData::new(gx, x_shape))
         } else {
             Flex::conv2d_x_backward(
                 s.x.clone(),
@@ -640,6 +644,44 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
     sum
 }
 
+/// `∂L/∂x` of a dense (`groups == 1`), not pointwise, convolution: per tile of output rows
+/// of one image (sized as the forward's), `dcols[K, n] = Wᵀ[K, C_out] × g[C_out, n]` on
+/// Flex's matmul, added back onto the input by [`kernel::col2im`], the adjoint of the
+/// forward's im2col. Images run in parallel and an image's tiles in order, so the sums do not
+/// depend on the thread schedule.
+fn dense_input_grad(grad_out: &FlexTensor, weight: &FlexTensor, geo: &Geometry) -> Vec<f32> {
+    let k = geo.c_in * geo.taps();
+    let wo = geo.w.output;
+    let rows = (geo.forward_tile_pixels() / wo).clamp(1, geo.h.output);
+    let weight = weight.to_contiguous();
+    // `Wᵀ` as a `[K, C_out]` view of the row-major `[C_out, K]` weight.
+    let w_t = weight.clone().with_layout(Layout::new(
+        Shape::new([k, geo.c_out]),
+        vec![1, k as isize],
+        weight.layout().start_offset(),
+    ));
+    let image_len = geo.c_in * geo.in_plane();
+    let mut dx = vec![0.0f32; geo.batch * image_len];
+    dx.par_chunks_exact_mut(image_len)
+        .enumerate()
+        .for_each(|(b, dx_image)| {
+            for oh0 in (0..geo.h.output).step_by(rows) {
+                let rows = rows.min(geo.h.output - oh0);
+                // `g[b, :, oh0.., :]` as a `[C_out, n]` view.
+                let g = grad_out.clone().with_layout(Layout::new(
+                    Shape::new([geo.c_out, rows * wo]),
+                    vec![geo.out_plane() as isize, 1],
+                    grad_out.layout().start_offset()
+                        + b * geo.c_out * geo.out_plane()
+                        + oh0 * wo,
+                ));
+                let dcols = Flex::float_matmul(w_t.clone(), g).to_contiguous();
+                kernel::col2im(slice(&dcols), geo, oh0, rows, dx_image);
+            }
+        });
+    dx
+}
+
 /// The loops on plain row-major `f32` slices (`x: [B, C_in, H, W]`, `g: [B, C_out, H_o, W_o]`).
 mod kernel {
     use super::*;
@@ -817,6 +859,37 @@ mod kernel {
         out
     }
 
+    /// The adjoint of the unphased [`im2col`]: adds `cols` (`[C_in·k_h·k_w, rows·W_o]`, output
+    /// rows `oh0..oh0 + rows`) onto the gradient of one image, `dx: [C_in, H, W]`.
+    pub(super) fn col2im(cols: &[f32], geo: &Geometry, oh0: usize, rows: usize, dx: &mut [f32]) {
+        let (h, w) = (&geo.h, &geo.w);
+        let (wi, wo) = (w.input, w.output);
+        for (i, src) in cols.chunks_exact(rows * wo).enumerate() {
+            let (ci, kh, kw) = (i / geo.taps(), (i / w.kernel) % h.kernel, i % w.kernel);
+            let tap = geo.taps_w[kw];
+            if tap.lo == tap.hi {
+                continue;
+            }
+            let plane = &mut dx[ci * geo.in_plane()..][..geo.in_plane()];
+            for (t, seg) in src.chunks_exact(wo).enumerate() {
+                let ih = ((oh0 + t) * h.stride) as isize + h.offset(kh);
+                if ih < 0 || ih as usize >= h.input {
+                    continue;
+                }
+                let row = &mut plane[ih as usize * wi..][..wi];
+                let seg = &seg[tap.lo..tap.hi];
+                if w.stride == 1 {
+                    let dst = &mut row[tap.first..][..seg.len()];
+                    dst.iter_mut().zip(seg).for_each(|(d, s)| *d += s);
+                } else {
+                    for (d, s) in row[tap.first..].iter_mut().step_by(w.stride).zip(seg) {
+                        *d += s;
+                    }
+                }
+            }
+        }
+    }
+
     /// The im2col of output rows `oh0..oh0 + rows` of one image `[C_in, H, W]`, as
     /// `[C_in·k_h·k_w, rows·W_o]` (row `(ci·k_h + kh)·k_w + kw`, zero where it reads padding);
     /// `phased`: each row of `image` is split into its width-stride phases ([`split_rows`]).
@@ -948,6 +1021,11 @@ mod tests {
         let mut same = Case::depthwise([2, 3, 10, 11], 3, 2);
         same.padding = PaddingConfig2d::Same;
         same.stride = [2, 1];
+        let mut dense_dilated = Case::new([2, 3, 13, 12], 4, 3, 1, 1);
+        dense_dilated.dilation = [2, 3];
+        dense_dilated.padding = PaddingConfig2d::Explicit(2, 3, 1, 2);
+        let mut dense_strided = Case::new([3, 4, 15, 17], 6, 3, 2, 1);
+        dense_strided.stride = [2, 3];
         let mut dense_same = Case::new([2, 3, 10, 11], 5, 4, 2, 1);
         dense_same.padding = PaddingConfig2d::Same;
         let mut valid = Case::new([2, 3, 8, 9], 2, 3, 1, 1);
@@ -961,6 +1039,8 @@ mod tests {
         let mut pointwise_padded = Case::new([2, 5, 6, 7], 3, 1, 1, 1);
         pointwise_padded.padding = PaddingConfig2d::Explicit(1, 0, 1, 2);
         cases.extend([
+            dense_dilated,
+            dense_strided,
             dilated,
             same,
             dense_same,
