@@ -460,75 +460,50 @@ fn train_by_part(
 /// image size, and one raw little-endian C-order file per tensor (`NAME.f32`, `classes.i64`,
 /// `valid.u8`, `ignore.u8`).
 pub fn export_batch(dir: &std::path::Path, batch: &SampleBatch) -> Result<(), BenchError> {
+    /// One tensor file: name, extension, shape, bytes.
+    type File = (&'static str, &'static str, Vec<usize>, Vec<u8>);
+    fn floats<const D: usize>(name: &'static str, t: &Tensor<D>) -> Result<File, BenchError> {
+        let v = t.clone().into_data().convert::<f32>().try_to_vec::<f32>()?;
+        let bytes = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        Ok((name, "f32", t.dims().to_vec(), bytes))
+    }
+    fn flags(name: &'static str, t: &Tensor<2, Bool>) -> Result<File, BenchError> {
+        let v = t.clone().int().into_data().convert::<i64>();
+        let bytes = v
+            .try_to_vec::<i64>()?
+            .iter()
+            .map(|&x| u8::from(x != 0))
+            .collect();
+        Ok((name, "u8", t.dims().to_vec(), bytes))
+    }
+    let classes = batch.classes.clone().into_data().convert::<i64>();
+    let classes = classes.try_to_vec::<i64>()?;
+    let files = [
+        floats("image", &batch.image)?,
+        floats("lidar_points", &batch.lidar_points)?,
+        floats("lidar_mask", &batch.lidar_mask)?,
+        floats("radar_points", &batch.radar_points)?,
+        floats("radar_mask", &batch.radar_mask)?,
+        (
+            "classes",
+            "i64",
+            batch.classes.dims().to_vec(),
+            classes.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ),
+        floats("boxes2d", &batch.boxes2d)?,
+        floats("boxes3d", &batch.boxes3d)?,
+        floats("velocities", &batch.velocities)?,
+        flags("valid", &batch.valid)?,
+        flags("ignore", &batch.ignore)?,
+        floats("intrinsics", &batch.intrinsics)?,
+    ];
     std::fs::create_dir_all(dir).map_err(|e| BenchError::io(dir, e))?;
     let mut shapes = serde_json::Map::new();
-    let mut write = |name: &str, ext: &str, shape: Vec<usize>, bytes: Vec<u8>| {
+    for (name, ext, shape, bytes) in files {
         shapes.insert(name.to_string(), serde_json::json!(shape));
         let path = dir.join(format!("{name}.{ext}"));
-        std::fs::write(&path, bytes).map_err(|e| BenchError::io(&path, e))
-    };
-    fn f32s<const D: usize>(t: &Tensor<D>) -> Result<Vec<u8>, BenchError> {
-        let v = t.clone().into_data().convert::<f32>().try_to_vec::<f32>()?;
-        Ok(v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        std::fs::write(&path, bytes).map_err(|e| BenchError::io(&path, e))?;
     }
-    fn flags(t: &Tensor<2, Bool>) -> Result<Vec<u8>, BenchError> {
-        let v = t.clone().int().into_data().convert::<i64>().try_to_vec::<i64>()?;
-        Ok(v.iter().map(|&x| u8::from(x != 0)).collect())
-    }
-    let dims = |d: &[usize]| d.to_vec();
-    write("image", "f32", dims(&batch.image.dims()), f32s(&batch.image)?)?;
-    write(
-        "lidar_points",
-        "f32",
-        dims(&batch.lidar_points.dims()),
-        f32s(&batch.lidar_points)?,
-    )?;
-    write(
-        "lidar_mask",
-        "f32",
-        dims(&batch.lidar_mask.dims()),
-        f32s(&batch.lidar_mask)?,
-    )?;
-    write(
-        "radar_points",
-        "f32",
-        dims(&batch.radar_points.dims()),
-        f32s(&batch.radar_points)?,
-    )?;
-    write(
-        "radar_mask",
-        "f32",
-        dims(&batch.radar_mask.dims()),
-        f32s(&batch.radar_mask)?,
-    )?;
-    let classes = batch
-        .classes
-        .clone()
-        .into_data()
-        .convert::<i64>()
-        .try_to_vec::<i64>()?;
-    write(
-        "classes",
-        "i64",
-        dims(&batch.classes.dims()),
-        classes.iter().flat_map(|x| x.to_le_bytes()).collect(),
-    )?;
-    write("boxes2d", "f32", dims(&batch.boxes2d.dims()), f32s(&batch.boxes2d)?)?;
-    write("boxes3d", "f32", dims(&batch.boxes3d.dims()), f32s(&batch.boxes3d)?)?;
-    write(
-        "velocities",
-        "f32",
-        dims(&batch.velocities.dims()),
-        f32s(&batch.velocities)?,
-    )?;
-    write("valid", "u8", dims(&batch.valid.dims()), flags(&batch.valid)?)?;
-    write("ignore", "u8", dims(&batch.ignore.dims()), flags(&batch.ignore)?)?;
-    write(
-        "intrinsics",
-        "f32",
-        dims(&batch.intrinsics.dims()),
-        f32s(&batch.intrinsics)?,
-    )?;
     let meta = serde_json::json!({
         "shapes": shapes,
         "num_targets": batch.num_targets,

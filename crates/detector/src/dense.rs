@@ -22,9 +22,9 @@ use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{PaddingConfig2d, Relu};
 use burn::prelude::*;
-use stalefusion_kernels::conv::conv2d;
 use burn::tensor::activation::log_sigmoid;
 use stalefusion_dino::ImageTargets;
+use stalefusion_kernels::conv::conv2d;
 
 /// Values regressed per centre cell: offset x, offset y, ln w, ln h, ln depth.
 pub const DENSE_REG: usize = 5;

@@ -3,8 +3,8 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d, Relu};
 use burn::prelude::*;
-use stalefusion_kernels::conv::conv2d;
 use burn::tensor::activation::sigmoid;
+use stalefusion_kernels::conv::conv2d;
 use stalefusion_kernels::norm_act::{Activation, batch_norm_act};
 
 use crate::error::{FusionConfigError, check_channels};

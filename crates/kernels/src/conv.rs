@@ -671,9 +671,7 @@ fn dense_input_grad(grad_out: &FlexTensor, weight: &FlexTensor, geo: &Geometry) 
                 let g = grad_out.clone().with_layout(Layout::new(
                     Shape::new([geo.c_out, rows * wo]),
                     vec![geo.out_plane() as isize, 1],
-                    grad_out.layout().start_offset()
-                        + b * geo.c_out * geo.out_plane()
-                        + oh0 * wo,
+                    grad_out.layout().start_offset() + b * geo.c_out * geo.out_plane() + oh0 * wo,
                 ));
                 let dcols = Flex::float_matmul(w_t.clone(), g).to_contiguous();
                 kernel::col2im(slice(&dcols), geo, oh0, rows, dx_image);
