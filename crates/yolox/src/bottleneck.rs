@@ -164,6 +164,13 @@ impl SppBottleneckConfig {
 /// Spatial pyramid pooling bottleneck (YOLOv3-SPP, YOLOX `SPPBottleneck`):
 /// `h = conv1(x)`, `y = conv2([h, maxpool_5(h), maxpool_9(h), maxpool_13(h)])`.
 ///
+/// A stride-1 "same" max pool pads with −∞, so a pool of size `k + (k₀ − 1)` equals the
+/// pool of size `k₀` applied to the pool of size `k` (the window of the cascade is the union
+/// of the windows it covers, clipped to the image the same way): `maxpool_9 =
+/// maxpool_5 ∘ maxpool_5`, `maxpool_13 = maxpool_5 ∘ maxpool_9` (YOLOv5's SPPF). The forward
+/// takes that cascade wherever the sizes allow it, the same values at 75 instead of 275
+/// comparisons per output for 5, 9, 13.
+///
 /// Shapes: `[B, C_in, H, W] → [B, C_out, H, W]`.
 #[derive(Module, Debug)]
 pub struct SppBottleneck {
@@ -178,7 +185,69 @@ impl SppBottleneck {
         let h = self.conv1.forward(x);
         let mut branches = Vec::with_capacity(self.pools.len() + 1);
         branches.push(h.clone());
+        let first = self.pools.first().map(|p| p.kernel_size[0]);
+        for (i, pool) in self.pools.iter().enumerate() {
+            let previous = (i > 0).then(|| self.pools[i - 1].kernel_size[0]);
+            let cascade = match (first, previous) {
+                (Some(k0), Some(k)) => {
+                    pool.kernel_size == [k + k0 - 1; 2] && self.pools[0].kernel_size == [k0; 2]
+                }
+                _ => false,
+            };
+            let branch = if cascade {
+                self.pools[0].forward(branches[i].clone())
+            } else {
+                pool.forward(h.clone())
+            };
+            branches.push(branch);
+        }
+        self.conv2.forward(Tensor::cat(branches, 1))
+    }
+
+    /// The block without the cascade: every pool applied to `conv1(x)` (the reference of
+    /// the tests).
+    #[cfg(test)]
+    fn forward_direct(&self, x: Tensor<4>) -> Tensor<4> {
+        let h = self.conv1.forward(x);
+        let mut branches = vec![h.clone()];
         branches.extend(self.pools.iter().map(|pool| pool.forward(h.clone())));
         self.conv2.forward(Tensor::cat(branches, 1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stalefusion_testkit::{assert_close, uniform};
+
+    /// The cascade gives the values and gradients of the direct pools, on a map small
+    /// enough that the large windows reach past every border, and with a kernel list that
+    /// is not a cascade.
+    #[test]
+    fn the_pool_cascade_equals_the_direct_pools() {
+        let device = Device::flex().autodiff();
+        for kernels in [vec![5, 9, 13], vec![3, 5, 7], vec![5, 7, 13]] {
+            device.seed(3);
+            let block = SppBottleneckConfig::new(6, 5)
+                .with_kernel_sizes(kernels.clone())
+                .init(&device);
+            for shape in [[2, 6, 6, 11], [1, 6, 3, 4]] {
+                let x = uniform(shape, -2.0, 2.0, 11, &device).require_grad();
+                let w = uniform([shape[0], 5, shape[2], shape[3]], -1.0, 1.0, 12, &device);
+                let run = |cascade: bool| {
+                    let y = if cascade {
+                        block.forward(x.clone())
+                    } else {
+                        block.forward_direct(x.clone())
+                    };
+                    let grads = (y.clone() * w.clone()).sum().backward();
+                    (y.into_data(), x.grad(&grads).expect("input grad").into_data())
+                };
+                let (a, b) = (run(true), run(false));
+                let what = format!("{kernels:?} {shape:?}");
+                assert_close(&format!("forward {what}"), a.0, b.0, 1e-6);
+                assert_close(&format!("input grad {what}"), a.1, b.1, 1e-5);
+            }
+        }
     }
 }
