@@ -241,7 +241,10 @@ mod tests {
                         block.forward_direct(x.clone())
                     };
                     let grads = (y.clone() * w.clone()).sum().backward();
-                    (y.into_data(), x.grad(&grads).expect("input grad").into_data())
+                    (
+                        y.into_data(),
+                        x.grad(&grads).expect("input grad").into_data(),
+                    )
                 };
                 let (a, b) = (run(true), run(false));
                 let what = format!("{kernels:?} {shape:?}");
