@@ -410,7 +410,7 @@ fn train_by_part(
         });
         // The neck and the head on detached inputs, so only their own graph runs backward.
         let image = model.backbone.forward(batch.image.clone());
-        let inputs = || stalefusion_fusion::FusionInputs {
+        let neck_inputs = stalefusion_fusion::FusionInputs {
             lidar: model
                 .lidar
                 .forward(batch.lidar_points.clone(), batch.lidar_mask.clone())
@@ -425,12 +425,11 @@ fn train_by_part(
                 s32: image.s32.clone().detach(),
             },
         };
-        let neck_inputs = inputs();
         let neck = time(&mut || {
             let f = model.neck.forward(neck_inputs.clone());
             sum(f.s8) + sum(f.s16) + sum(f.s32)
         });
-        let f = model.neck.forward(inputs());
+        let f = model.neck.forward(neck_inputs);
         let levels = vec![f.s8.detach(), f.s16.detach(), f.s32.detach()];
         let depth = model
             .head

@@ -615,12 +615,7 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
         .map(|(b, oh0)| {
             let rows = rows.min(h.output - oh0);
             let n = rows * wo;
-            // `g[b, :, oh0.., :]` as a `[C_out, n]` view.
-            let g = grad_out.clone().with_layout(Layout::new(
-                Shape::new([geo.c_out, n]),
-                vec![geo.out_plane() as isize, 1],
-                grad_out.layout().start_offset() + b * geo.c_out * geo.out_plane() + oh0 * wo,
-            ));
+            let g = grad_rows(grad_out, geo, b, oh0, rows);
             // `cols` as `[K, n]`, read transposed.
             let cols = if pointwise {
                 x.clone().with_layout(Layout::new(
@@ -642,6 +637,23 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
         sum.iter_mut().zip(slice(part)).for_each(|(a, b)| *a += b);
     }
     sum
+}
+
+/// Output rows `oh0..oh0 + rows` of image `b` of the contiguous output gradient,
+/// `g[b, :, oh0.., :]`, as a `[C_out, rows·W_o]` view.
+fn grad_rows(
+    grad_out: &FlexTensor,
+    geo: &Geometry,
+    b: usize,
+    oh0: usize,
+    rows: usize,
+) -> FlexTensor {
+    let wo = geo.w.output;
+    grad_out.clone().with_layout(Layout::new(
+        Shape::new([geo.c_out, rows * wo]),
+        vec![geo.out_plane() as isize, 1],
+        grad_out.layout().start_offset() + b * geo.c_out * geo.out_plane() + oh0 * wo,
+    ))
 }
 
 /// `∂L/∂x` of a dense (`groups == 1`), not pointwise, convolution: per tile of output rows
@@ -667,12 +679,7 @@ fn dense_input_grad(grad_out: &FlexTensor, weight: &FlexTensor, geo: &Geometry) 
         .for_each(|(b, dx_image)| {
             for oh0 in (0..geo.h.output).step_by(rows) {
                 let rows = rows.min(geo.h.output - oh0);
-                // `g[b, :, oh0.., :]` as a `[C_out, n]` view.
-                let g = grad_out.clone().with_layout(Layout::new(
-                    Shape::new([geo.c_out, rows * wo]),
-                    vec![geo.out_plane() as isize, 1],
-                    grad_out.layout().start_offset() + b * geo.c_out * geo.out_plane() + oh0 * wo,
-                ));
+                let g = grad_rows(grad_out, geo, b, oh0, rows);
                 let dcols = Flex::float_matmul(w_t.clone(), g).to_contiguous();
                 kernel::col2im(slice(&dcols), geo, oh0, rows, dx_image);
             }

@@ -185,16 +185,8 @@ impl SppBottleneck {
         let h = self.conv1.forward(x);
         let mut branches = Vec::with_capacity(self.pools.len() + 1);
         branches.push(h.clone());
-        let first = self.pools.first().map(|p| p.kernel_size[0]);
         for (i, pool) in self.pools.iter().enumerate() {
-            let previous = (i > 0).then(|| self.pools[i - 1].kernel_size[0]);
-            let cascade = match (first, previous) {
-                (Some(k0), Some(k)) => {
-                    pool.kernel_size == [k + k0 - 1; 2] && self.pools[0].kernel_size == [k0; 2]
-                }
-                _ => false,
-            };
-            let branch = if cascade {
+            let branch = if self.cascades(i) {
                 self.pools[0].forward(branches[i].clone())
             } else {
                 pool.forward(h.clone())
@@ -202,6 +194,16 @@ impl SppBottleneck {
             branches.push(branch);
         }
         self.conv2.forward(Tensor::cat(branches, 1))
+    }
+
+    /// Whether pool `i` equals the first pool applied to pool `i − 1`'s output: square
+    /// kernels with `k_i = k_{i−1} + k_0 − 1`.
+    fn cascades(&self, i: usize) -> bool {
+        let [k0, k0w] = self.pools[0].kernel_size;
+        i > 0 && k0 == k0w && {
+            let k = self.pools[i - 1].kernel_size[0];
+            self.pools[i].kernel_size == [k + k0 - 1; 2]
+        }
     }
 
     /// The block without the cascade: every pool applied to `conv1(x)` (the reference of

@@ -72,6 +72,8 @@ fn model(args: ModelArgs) -> Result<()> {
             ..SampleConfig::default()
         });
     }
+    // The default config's samples, for --export-inputs.
+    let mut default_samples = None;
     for cfg in &configs {
         let samples = bench_samples(dir.path(), args.batch.max(1), cfg.clone())?;
         for preset in &args.presets {
@@ -85,6 +87,7 @@ fn model(args: ModelArgs) -> Result<()> {
                 &device,
             )?);
         }
+        default_samples.get_or_insert(samples);
     }
     println!(
         "{} on {}\n",
@@ -115,8 +118,8 @@ fn model(args: ModelArgs) -> Result<()> {
             loader / consumed
         );
     }
-    if let Some(out) = &args.export_inputs {
-        export_inputs(out, &figures, args.batch.max(1), dir.path())?;
+    if let (Some(out), Some(samples)) = (&args.export_inputs, &default_samples) {
+        export_inputs(out, &figures, samples)?;
     }
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&figures)?)
@@ -125,17 +128,15 @@ fn model(args: ModelArgs) -> Result<()> {
     Ok(())
 }
 
-/// The bench's batches (batch 1 and `batch`, the samples `measure` ran on) and the first
-/// preset's parameter counts per part, under `out`.
+/// The bench's batches (batch 1 and the training batch: the `samples` `measure` ran on) and
+/// the first preset's parameter counts per part, under `out`.
 fn export_inputs(
     out: &std::path::Path,
     figures: &[ModelFigures],
-    batch: usize,
-    sim_dir: &std::path::Path,
+    samples: &[stalefusion_data::Sample],
 ) -> Result<()> {
-    let samples = bench_samples(sim_dir, batch, SampleConfig::default())?;
     let cpu = device("flex")?;
-    for n in [1, batch] {
+    for n in [1, samples.len()] {
         let b = stalefusion_data::to_tensors(&samples[..n], &cpu)?;
         export_batch(&out.join(format!("batch{n}")), &b)?;
     }
