@@ -5,6 +5,14 @@
 //! lower quartile of the cells' nearest points under a 3 x 3 pattern of the box's inner half
 //! (centre, `±w/4`, `±h/4`). Signed errors: negative is in front of the centre.
 //!
+//! A second table reads finer grids, built from the kept pillar points' pixels (the cell
+//! centre plus `du, dv`), per class and range bucket: the nearest point of the stride-4 or
+//! stride-2 cell under the centre (the next coarser grid where that cell is empty), the
+//! nearest point inside the box's inner half, and the stride chosen by the box's size (its
+//! shorter side, the detector's `depth_fine_cells`, or its height alone). Its columns: `|error|` median and p90, and the
+//! share within the class's BEV radius (Car 2 m, Cyc and Ped 1 m) once the class's median
+//! signed error (the per-class offset a head learns) is removed.
+//!
 //! `cargo build --release --workspace --example depth_prior`, then
 //! `target/release/examples/depth_prior <log.mcap>... [--every N]`
 
@@ -35,6 +43,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut box_median: [Vec<f64>; 3] = Default::default();
     let mut box_q25: [Vec<f64>; 3] = Default::default();
     let mut box_empty = [0usize; 3];
+    // Per class, range bucket and fine read: the signed errors.
+    let mut fine: Vec<[[Vec<f64>; FINE_READS.len()]; 3]> = vec![Default::default(); 3];
     for i in (0..ds.len()).step_by(every.max(1)) {
         let s = ds.sample_at(i, 1, 0)?;
         let p = &s.lidar_pillars;
@@ -61,6 +71,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             let k = t.class_index();
             let z = t.box3.center.z;
+            let bucket = RANGES.iter().position(|&r| z < r).unwrap_or(RANGES.len());
+            let reads = fine_reads(
+                p,
+                &nearest,
+                [cx, cy],
+                t.box2.x2 - t.box2.x1,
+                t.box2.y2 - t.box2.y1,
+            );
+            for (j, d) in reads.iter().enumerate() {
+                if let Some(d) = d {
+                    fine[k][bucket][j].push(d - z);
+                }
+            }
             let (w, h) = (t.box2.x2 - t.box2.x1, t.box2.y2 - t.box2.y1);
             let mut hits = Vec::new();
             for dy in [-0.25, 0.0, 0.25] {
@@ -155,5 +178,111 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             q(&mut mabs, 0.9),
         );
     }
+    println!(
+        "\nfine reads: |error| median / p90 (m), share within the BEV radius after the class offset"
+    );
+    println!("class range | {}", FINE_READS.join(" | "));
+    for (k, name) in ["Car", "Cyc", "Ped"].iter().enumerate() {
+        let radius = if k == 0 { 2.0 } else { 1.0 };
+        for (bucket, label) in ["0-20 m", "20-40 m", "> 40 m"].iter().enumerate() {
+            let cols: Vec<String> = fine[k][bucket]
+                .iter()
+                .map(|v| {
+                    let mut signed = v.clone();
+                    let offset = q(&mut signed, 0.5);
+                    let mut abs: Vec<f64> = v.iter().map(|e| e.abs()).collect();
+                    let within = v.iter().filter(|e| (*e - offset).abs() <= radius).count();
+                    format!(
+                        "{:.2} / {:.1} {:.0}% (n {})",
+                        q(&mut abs, 0.5),
+                        q(&mut abs, 0.9),
+                        100.0 * within as f64 / v.len().max(1) as f64,
+                        v.len()
+                    )
+                })
+                .collect();
+            println!("{name} {label} | {}", cols.join(" | "));
+        }
+    }
     Ok(())
+}
+
+/// Upper ends of the range buckets (the box centre's `z`, m); the last bucket is open.
+const RANGES: [f64; 2] = [20.0, 40.0];
+
+const FINE_READS: [&str; 6] = [
+    "stride-8 cell",
+    "stride-4 cell, else 8",
+    "stride-2, else 4, else 8",
+    "nearest in the inner half, else the stride-8 cell",
+    "by box size: the coarsest stride <= half the shorter side, else coarser",
+    "by box height: the coarsest stride <= half the height, else coarser",
+];
+
+/// The depth reads of [`FINE_READS`] for a box of centre `c` and size `w x h` (px); `None`
+/// where none of a read's cells holds a point.
+fn fine_reads(
+    p: &stalefusion_data::Pillars,
+    nearest8: &[f64],
+    c: [f64; 2],
+    w: f64,
+    h: f64,
+) -> [Option<f64>; 6] {
+    let (gh, gw) = (p.grid_h, p.grid_w);
+    let d = p.num_features;
+    let cell8 = |x: f64, y: f64| {
+        let r = ((y / 8.0).max(0.0) as usize).min(gh - 1);
+        let cc = ((x / 8.0).max(0.0) as usize).min(gw - 1);
+        nearest8[r * gw + cc]
+    };
+    // Every kept point's pixel and depth.
+    let mut near = [f64::INFINITY; 3];
+    let in_cell = |u: f64, v: f64, s: f64| {
+        (u / s).floor() == (c[0] / s).floor() && (v / s).floor() == (c[1] / s).floor()
+    };
+    for (pi, &cell) in p.cells.iter().enumerate() {
+        let (row, col) = ((cell as usize) / gw, (cell as usize) % gw);
+        for slot in 0..p.max_points {
+            if p.mask[pi * p.max_points + slot] == 0 {
+                continue;
+            }
+            let f = p.slot(pi, slot);
+            let z = f64::from(f[2]);
+            if z <= 0.0 {
+                continue;
+            }
+            let u = (col as f64 + 0.5) * 8.0 + f64::from(f[d - 2]);
+            let v = (row as f64 + 0.5) * 8.0 + f64::from(f[d - 1]);
+            if in_cell(u, v, 4.0) {
+                near[0] = near[0].min(z);
+            }
+            if in_cell(u, v, 2.0) {
+                near[1] = near[1].min(z);
+            }
+            if (u - c[0]).abs() <= w / 4.0 && (v - c[1]).abs() <= h / 4.0 {
+                near[2] = near[2].min(z);
+            }
+        }
+    }
+    let finite = |x: f64| x.is_finite().then_some(x);
+    let s8 = cell8(c[0], c[1]);
+    let s4 = finite(near[0]).or(finite(s8));
+    let s2 = finite(near[1]).or(s4);
+    let by_side = |side: f64| {
+        if side >= 16.0 {
+            finite(s8)
+        } else if side >= 8.0 {
+            s4
+        } else {
+            s2
+        }
+    };
+    [
+        finite(s8),
+        s4,
+        s2,
+        finite(near[2]).or(finite(s8)),
+        by_side(w.min(h)),
+        by_side(h),
+    ]
 }

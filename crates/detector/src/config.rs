@@ -163,6 +163,12 @@ pub struct HeadSection {
     /// the initial reference box and refining layer to layer.
     #[serde(default = "default_depth_per_layer")]
     pub depth_per_layer: bool,
+    /// With `depth_from_points`: a box reads the nearest point of the coarsest of the
+    /// stride-8 cell, its half or its quarter that is no larger than half the box's shorter
+    /// side (the next coarser where that one is empty), so a far object's depth is not the
+    /// ground beside it.
+    #[serde(default = "default_depth_fine_cells")]
+    pub depth_fine_cells: bool,
 }
 
 fn default_center3d() -> Center3d {
@@ -176,6 +182,9 @@ fn default_depth_from_points() -> bool {
 }
 fn default_depth_per_layer() -> bool {
     DinoHeadConfig::new(0).depth_per_layer
+}
+fn default_depth_fine_cells() -> bool {
+    DinoHeadConfig::new(0).depth_fine_cells
 }
 
 fn default_dn_number() -> usize {
@@ -465,6 +474,7 @@ impl ModelConfig {
             depth_prior_m: h.depth_prior_m as f32,
             depth_from_points: h.depth_from_points,
             depth_per_layer: h.depth_per_layer,
+            depth_fine_cells: h.depth_fine_cells,
         };
         let l = &self.loss;
         let matcher = MatcherConfig::new()

@@ -80,6 +80,8 @@ const LEGACY_FIELDS: &[(&str, &str, &str)] = &[
     ("head", "depth_from_points", "false"),
     // The depth map was read once, under the initial reference box.
     ("head", "depth_per_layer", "false"),
+    // The depth map held the stride-8 cells only.
+    ("head", "depth_fine_cells", "false"),
     // Raw point features, batch-norm statistics over every pillar row.
     ("lidar", "input_scale", "[]"),
     ("lidar", "real_point_norm", "false"),

@@ -167,36 +167,82 @@ impl Detector {
 
     /// The LiDAR's [`DepthMap`]: per pillar the nearest real point's depth (`z`, camera frame),
     /// none for samples whose LiDAR is dropped (`opts`), so a dropped LiDAR tells the head
-    /// nothing through the depth either.
+    /// nothing through the depth either. With the head's [`depth_fine_cells`] also at 2x and
+    /// 4x the grid's resolution, from each point's pixel in its cell (`du, dv`).
+    ///
+    /// [`depth_fine_cells`]: stalefusion_dino::DinoHead::depth_fine_cells
     pub fn lidar_depth_map(&self, batch: &SampleBatch, opts: &ForwardOptions) -> DepthMap {
-        let [b, p, n, _] = batch.lidar_points.dims();
+        let [b, p, n, d] = batch.lidar_points.dims();
         let device = batch.lidar_points.device();
-        let z = batch
-            .lidar_points
-            .clone()
-            .narrow(3, LIDAR_DEPTH_FEATURE, 1)
-            .reshape([b, p, n]);
-        // Padding and non-positive depths never win the minimum.
+        let feature = |i: usize| {
+            batch
+                .lidar_points
+                .clone()
+                .narrow(3, i, 1)
+                .reshape([b, p, n])
+        };
+        let z = feature(LIDAR_DEPTH_FEATURE);
+        // Padding, non-positive depths and every point of a dropped LiDAR never win the
+        // minimum; a cell left at the sentinel has no point (0).
+        let dropped = TensorData::new(opts.dropped(Modality::Lidar, b), [b]);
+        let dropped = Tensor::<1, Bool>::from_data(dropped, &device)
+            .reshape([b, 1, 1])
+            .expand([b, p, n]);
         let unusable = batch
             .lidar_mask
             .clone()
             .lower_equal_elem(0.5)
-            .bool_or(z.clone().lower_equal_elem(0.0));
-        let nearest = z.mask_fill(unusable, f32::MAX).min_dim(2).reshape([b, p]);
-        // Empty (0): a pillar without a real point, and every pillar of a dropped LiDAR.
-        let dropped = TensorData::new(opts.dropped(Modality::Lidar, b), [b]);
-        let dropped = Tensor::<1, Bool>::from_data(dropped, &device)
-            .reshape([b, 1])
-            .expand([b, p]);
-        let empty = nearest
-            .clone()
-            .greater_equal_elem(f32::MAX)
+            .bool_or(z.clone().lower_equal_elem(0.0))
             .bool_or(dropped);
-        DepthMap::from_nearest(
-            nearest.mask_fill(empty, 0.0),
-            batch.grid,
-            self.head.ln_depth_prior(),
-        )
+        let z = z.mask_fill(unusable, f32::MAX);
+        let nearest_of = |z: Tensor<3>| {
+            let empty = z.clone().greater_equal_elem(f32::MAX);
+            z.mask_fill(empty, 0.0)
+        };
+        let coarse = nearest_of(z.clone().min_dim(2)).reshape([b, p]);
+        let map = DepthMap::from_nearest(coarse, batch.grid, self.head.ln_depth_prior());
+        if !self.head.depth_fine_cells() {
+            return map;
+        }
+        // The quarter of the cell each point's pixel falls in, per axis (0..4): the pillar
+        // features end with the pixel's offsets to the cell centre.
+        let (gh, gw) = batch.grid;
+        let stride = batch.image_size.0.div_ceil(gw.max(1)) as f32;
+        let quarter = |i: usize| {
+            feature(i)
+                .add_scalar(stride / 2.0)
+                .div_scalar(stride / 4.0)
+                .floor()
+                .clamp(0.0, 3.0)
+        };
+        let sub = quarter(d - 1).mul_scalar(4.0) + quarter(d - 2);
+        // [B, P, N, 16]: each point's depth in the column of its sub-cell, the sentinel
+        // elsewhere; the minimum over the points is the sub-cell's nearest.
+        let ids = Tensor::<1, Int>::arange(0..16, &device)
+            .float()
+            .reshape([1, 1, 1, 16]);
+        let other = sub
+            .unsqueeze_dim::<4>(3)
+            .expand([b, p, n, 16])
+            .not_equal(ids.expand([b, p, n, 16]));
+        let z16 = z
+            .unsqueeze_dim::<4>(3)
+            .expand([b, p, n, 16])
+            .mask_fill(other, f32::MAX)
+            .min_dim(2)
+            .reshape([b, gh, gw, 4, 4]);
+        // Quarter cells, then half cells (the minimum over 2 x 2 quarters), row-major.
+        let half = z16
+            .clone()
+            .reshape([b, gh, gw, 2, 2, 2, 2])
+            .min_dim(6)
+            .min_dim(4)
+            .reshape([b, gh, gw, 2, 2]);
+        let grid_of = |t: Tensor<5>, f: usize| {
+            nearest_of(t.permute([0, 1, 3, 2, 4]).reshape([b, gh * f, gw * f]))
+                .reshape([b, gh * f * gw * f])
+        };
+        map.with_fine_levels(vec![grid_of(half, 2), grid_of(z16, 4)])
     }
 
     /// The full forward pass.

@@ -188,7 +188,7 @@ fn the_lidar_depth_map_holds_each_cells_nearest_point() {
     );
     let depths = |opts: &ForwardOptions| -> Vec<f32> {
         let map = model.lidar_depth_map(&batch, opts);
-        map.ln_depth
+        map.ln_depth()
             .exp()
             .into_data()
             .try_to_vec::<f32>()
@@ -211,6 +211,72 @@ fn the_lidar_depth_map_holds_each_cells_nearest_point() {
     });
     assert!(one[..p].iter().all(|&z| (z - prior).abs() < 1e-3));
     assert_eq!(one[p..], got[p..]);
+}
+
+/// With `depth_fine_cells` the map also holds every half and quarter cell's nearest point,
+/// against a host reference that places each point by its pixel offset in its cell.
+#[test]
+fn the_fine_depth_levels_hold_each_sub_cells_nearest_point() {
+    let device = Device::flex();
+    let batch = simulated_batch(&device);
+    let mut cfg = resolved("tiny");
+    cfg.head.depth_fine_cells = true;
+    let model = cfg.init(&device);
+    let [b, p, n, d] = batch.lidar_points.dims();
+    let (gh, gw) = batch.grid;
+    let stride = (batch.image_size.0 / gw) as f32;
+    let vec = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().expect("f32");
+    let points = vec(batch.lidar_points.clone());
+    let mask: Vec<f32> = batch
+        .lidar_mask
+        .clone()
+        .into_data()
+        .try_to_vec()
+        .expect("f32");
+    let map = model.lidar_depth_map(&batch, &ForwardOptions::default());
+    for (level, f) in [(1usize, 2usize), (2, 4)] {
+        let mut want = vec![f32::INFINITY; b * gh * f * gw * f];
+        for i in 0..b * p {
+            let (s, cell) = (i / p, i % p);
+            let (row, col) = (cell / gw, cell % gw);
+            for k in 0..n {
+                let pt = &points[(i * n + k) * d..(i * n + k + 1) * d];
+                if mask[i * n + k] <= 0.5 || pt[2] <= 0.0 {
+                    continue;
+                }
+                let part = |offset: f32| {
+                    (((offset + stride / 2.0) / (stride / f as f32)).floor() as usize).min(f - 1)
+                };
+                let (r, c) = (row * f + part(pt[d - 1]), col * f + part(pt[d - 2]));
+                let slot = &mut want[s * gh * f * gw * f + r * gw * f + c];
+                *slot = slot.min(pt[2]);
+            }
+        }
+        let got: Vec<f32> = map
+            .level(level)
+            .expect("fine level")
+            .clone()
+            .into_data()
+            .try_to_vec()
+            .expect("f32");
+        let filled = want.iter().filter(|z| z.is_finite()).count();
+        assert!(filled > 10, "level {level}: the sample has points");
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            let w = if w.is_finite() { *w } else { 0.0 };
+            assert!(
+                (g - w).abs() <= 1e-4 * w.max(1.0),
+                "level {level} cell {i}: {g} vs {w}"
+            );
+        }
+    }
+    // The level-0 map is the one without the fine levels.
+    let coarse = resolved("tiny")
+        .init(&device)
+        .lidar_depth_map(&batch, &ForwardOptions::default());
+    assert!(coarse.level(1).is_none());
+    let plain: Vec<f32> = coarse.ln_depth().into_data().try_to_vec().expect("f32");
+    let with_fine: Vec<f32> = map.ln_depth().into_data().try_to_vec().expect("f32");
+    assert_eq!(plain, with_fine);
 }
 
 #[test]

@@ -139,6 +139,11 @@ pub struct DinoHeadConfig {
     /// predicted 2D box (see [`crate::decoder::DecoderConfig::depth_per_layer`]).
     #[config(default = false)]
     pub depth_per_layer: bool,
+    /// With `depth_from_points`: the depth map also holds the nearest point of every half
+    /// and quarter cell, and a box reads the coarsest cell no larger than half its shorter
+    /// side ([`DepthMap`]; built by the caller, who asks [`DinoHead::depth_fine_cells`]).
+    #[config(default = false)]
+    pub depth_fine_cells: bool,
 }
 
 impl DinoHeadConfig {
@@ -269,6 +274,7 @@ impl DinoHeadConfig {
             num_input_levels: self.num_input_levels,
             d_model: d,
             depth_from_points: self.depth_from_points && self.center3d == Center3d::Reference,
+            depth_fine_cells: self.depth_fine_cells,
         }
     }
 }
@@ -293,6 +299,7 @@ pub struct DinoHead {
     num_input_levels: usize,
     d_model: usize,
     depth_from_points: bool,
+    depth_fine_cells: bool,
 }
 
 impl DinoHead {
@@ -317,6 +324,12 @@ impl DinoHead {
     /// [`Center3d::Reference`]); [`Self::forward_with_depth`] ignores one otherwise.
     pub fn uses_depth_map(&self) -> bool {
         self.depth_from_points
+    }
+
+    /// Whether the [`DepthMap`] given to [`Self::forward_with_depth`] should hold the half
+    /// and quarter cells ([`DepthMap::with_fine_levels`]).
+    pub fn depth_fine_cells(&self) -> bool {
+        self.depth_fine_cells
     }
 
     /// `ln z_0` where a [`DepthMap`] has no point (`ln depth_prior_m`).
