@@ -7,10 +7,12 @@
 #
 #   stalefusion simulate --config configs/sim/benchmark.toml --out out/sim/benchmark
 #   scripts/ablation.sh [--bin <stalefusion>] [--runs out/ablation] [--rows all,seed2,...]
+#                       [--jobs 2]
 #
 # Resumable: a row resumes from its last checkpoint; trained models, calibrations and
-# evaluations already written are kept (delete a row's directory to redo it). About an hour
-# per row on 2 cores; rows are independent, so two can run at once (two --rows invocations).
+# evaluations already written are kept (delete a row's directory to redo it). About 30 min
+# per row on 2 cores; rows are independent, and `--jobs 2` runs two at once (about 1.6x the
+# rows per hour on 2 cores; each row's output then goes to <row>/run.log).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -18,13 +20,15 @@ config=configs/train/small-benchmark.toml
 runs=out/ablation
 bin=()
 wanted=""
+jobs_max=1
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --bin) bin=("$2"); shift 2 ;;
         --runs) runs="$2"; shift 2 ;;
         --rows) wanted="$2"; shift 2 ;;
         --config) config="$2"; shift 2 ;;
-        -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+        --jobs) jobs_max="$2"; shift 2 ;;
+        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -44,12 +48,33 @@ rows=(
     "dn-box-noise-0.4|model.override.head.box_noise_scale=0.4"
     "seed2|train.seed=2"
     "depth-once|model.override.head.depth_per_layer=false"
+    "stride8-depth-cells|model.override.head.depth_fine_cells=false"
 )
 selected() {
     [[ -z "$wanted" ]] && return 0
     [[ ",$wanted," == *",$1,"* ]]
 }
 
+# One row: train (resuming), calibrate, evaluate under both rules; what exists is kept.
+row_run() {
+    local name="$1" dir="$2"
+    shift 2
+    if [[ ! -f "$dir/model/model.json" ]]; then
+        local resume=()
+        [[ -d "$dir/checkpoints" ]] && resume=(--resume)
+        "${bin[@]}" train --config "$config" --out "$dir" "$@" "${resume[@]}"
+    fi
+    [[ -f "$dir/model/calibration.json" ]] ||
+        "${bin[@]}" calibrate --config "$config" --checkpoint "$dir" "$@"
+    [[ -f "$dir/eval-bev/metrics.json" ]] ||
+        "${bin[@]}" eval --config "$config" --checkpoint "$dir" --out "$dir/eval-bev" \
+            --sets synchronized,camera-only --by-range --model-name "$name" "$@"
+    [[ -f "$dir/eval-iou/metrics.json" ]] ||
+        "${bin[@]}" eval --config "$config" --checkpoint "$dir" --out "$dir/eval-iou" \
+            --sets synchronized,camera-only --iou --model-name "$name" "$@"
+}
+
+source scripts/lib/jobs.sh
 metrics=()
 for row in "${rows[@]}"; do
     name="${row%%|*}"
@@ -59,21 +84,10 @@ for row in "${rows[@]}"; do
     dir="$runs/$name"
     mkdir -p "$dir"
     echo "row $name: ${row#*|}" > "$dir/ROW"
-    if [[ ! -f "$dir/model/model.json" ]]; then
-        resume=()
-        [[ -d "$dir/checkpoints" ]] && resume=(--resume)
-        "${bin[@]}" train --config "$config" --out "$dir" "${sets[@]}" "${resume[@]}"
-    fi
-    [[ -f "$dir/model/calibration.json" ]] ||
-        "${bin[@]}" calibrate --config "$config" --checkpoint "$dir" "${sets[@]}"
-    [[ -f "$dir/eval-bev/metrics.json" ]] ||
-        "${bin[@]}" eval --config "$config" --checkpoint "$dir" --out "$dir/eval-bev" \
-            --sets synchronized,camera-only --by-range --model-name "$name" "${sets[@]}"
-    [[ -f "$dir/eval-iou/metrics.json" ]] ||
-        "${bin[@]}" eval --config "$config" --checkpoint "$dir" --out "$dir/eval-iou" \
-            --sets synchronized,camera-only --iou --model-name "$name" "${sets[@]}"
+    job "$dir/run.log" row_run "$name" "$dir" "${sets[@]}"
     metrics+=("$name")
 done
+jobs_wait
 
 for rule in bev iou; do
     files=()

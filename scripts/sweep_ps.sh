@@ -10,7 +10,9 @@
 #
 # Options: --config <run.toml> (default configs/train/small-augmented.toml),
 #          --values "0 0.0125 0.05 0.1 0.2 0.5", --out <dir> (default out/sweep),
-#          --bin <stalefusion binary> (default: cargo run --release).
+#          --bin <stalefusion binary> (default: cargo run --release),
+#          --jobs N (runs N at once; 2 trains about 1.6x the runs per hour of 1 on 2 cores,
+#          each run's output then goes to <out>/ps-<P_S>/run.log).
 # Resumable: finished runs (with eval/metrics.json) are skipped, interrupted ones resume from
 # their last checkpoint. Arguments after `--` are `--set` overrides passed to `train` and
 # `eval` (e.g. `-- --set train.steps=500`).
@@ -22,6 +24,7 @@ config=configs/train/small-augmented.toml
 values="0 0.0125 0.05 0.1 0.2 0.5"
 out=out/sweep
 mode=run
+jobs_max=1
 bin=()
 extra=()
 while [[ $# -gt 0 ]]; do
@@ -30,11 +33,12 @@ while [[ $# -gt 0 ]]; do
         --values) values="$2"; shift 2 ;;
         --out) out="$2"; shift 2 ;;
         --bin) bin=("$2"); shift 2 ;;
+        --jobs) jobs_max="$2"; shift 2 ;;
         --print-commands) mode=print; shift ;;
         --collect) mode=collect; shift ;;
         --no-collect) mode=nocollect; shift ;;
         --) shift; extra=("$@"); break ;;
-        -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -73,9 +77,11 @@ if [[ "$mode" == print ]]; then
 fi
 
 if [[ "$mode" != collect ]]; then
+    source scripts/lib/jobs.sh
     for ps in $values; do
-        one "$ps"
+        job "$out/ps-$ps/run.log" one "$ps"
     done
+    jobs_wait
 fi
 [[ "$mode" == nocollect ]] && exit 0
 runs=()

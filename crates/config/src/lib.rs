@@ -81,7 +81,8 @@ fn invalid(path: &Path, text: &str, key: String, e: &toml::de::Error) -> ConfigE
         })
         .unwrap_or_default();
     // serde_path_to_error reports "." for the root; an unknown key inside a table is named in
-    // the message, so append it to the path for a complete key.
+    // the message, so append it to the path for a complete key (unless the path already ends
+    // with it, as it does for some tables).
     let message = e.message().trim().to_string();
     let mut key = if key.is_empty() || key == "." {
         String::new()
@@ -94,6 +95,8 @@ fn invalid(path: &Path, text: &str, key: String, e: &toml::de::Error) -> ConfigE
     {
         key = if key.is_empty() {
             unknown.to_string()
+        } else if key == unknown || key.ends_with(&format!(".{unknown}")) {
+            key
         } else {
             format!("{key}.{unknown}")
         };
@@ -156,8 +159,32 @@ mod tests {
     fn unknown_key_names_key_and_file() {
         let e = err("seed = 3\n[[cameras]]\nname = \"front\"\nwidht = 10\n");
         assert!(e.contains("configs/sim/x.toml"), "{e}");
-        assert!(e.contains("cameras[0].widht"), "{e}");
+        assert!(e.contains("key `cameras[0].widht`:"), "{e}");
         assert!(e.contains("line 4"), "{e}");
+    }
+
+    /// A nested table names the unknown key once (`train.bogus`, not `train.bogus.bogus`).
+    #[test]
+    fn unknown_key_in_a_nested_table_is_named_once() {
+        #[derive(Debug, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        #[allow(dead_code)]
+        struct Train {
+            #[serde(default)]
+            steps: u64,
+        }
+        #[derive(Debug, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        #[allow(dead_code)]
+        struct Run {
+            train: Train,
+        }
+        for text in ["[train]\nsteps = 3\nbogus = 4\n", "train.bogus = 4\n"] {
+            let e = from_str::<Run>(text, Path::new("run.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("key `train.bogus`:"), "{text:?}: {e}");
+        }
     }
 
     #[test]
