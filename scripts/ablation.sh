@@ -7,7 +7,10 @@
 #
 #   stalefusion simulate --config configs/sim/benchmark.toml --out out/sim/benchmark
 #   scripts/ablation.sh [--bin <stalefusion>] [--runs out/ablation] [--rows all,seed2,...]
-#                       [--jobs 2]
+#                       [--jobs 2] [--steps N]
+#
+# --steps N trains every row N steps instead of the config's 2500 (the cosine schedule is
+# stretched or shrunk to it); use a fresh --runs directory per budget.
 #
 # Resumable: a row resumes from its last checkpoint; trained models, calibrations and
 # evaluations already written are kept (delete a row's directory to redo it). About 30 min
@@ -21,6 +24,7 @@ runs=out/ablation
 bin=()
 wanted=""
 jobs_max=1
+steps=""
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --bin) bin=("$2"); shift 2 ;;
@@ -28,7 +32,8 @@ while [[ $# -gt 0 ]]; do
         --rows) wanted="$2"; shift 2 ;;
         --config) config="$2"; shift 2 ;;
         --jobs) jobs_max="$2"; shift 2 ;;
-        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+        --steps) steps="$2"; shift 2 ;;
+        -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -81,9 +86,10 @@ for row in "${rows[@]}"; do
     selected "$name" || continue
     sets=()
     for s in ${row#*|}; do sets+=(--set "$s"); done
+    [[ -n "$steps" ]] && sets+=(--set "train.steps=$steps")
     dir="$runs/$name"
     mkdir -p "$dir"
-    echo "row $name: ${row#*|}" > "$dir/ROW"
+    echo "row $name: ${row#*|}${steps:+ (train.steps=$steps)}" > "$dir/ROW"
     job "$dir/run.log" row_run "$name" "$dir" "${sets[@]}"
     metrics+=("$name")
 done

@@ -1,6 +1,6 @@
-//! The tiny model overfits a fixed batch of two simulated samples: the loss falls by at least
-//! 80 % (mean of the last 50 steps) and the decoded detections find every object with the right
-//! class and 2D IoU > 0.7.
+//! The tiny model overfits a fixed batch of two simulated samples (the busiest frame of each of
+//! two segments): the loss falls by at least 80 % (mean of the last 50 steps) and the decoded
+//! detections find every object with the right class and 2D IoU > 0.7.
 //!
 //! The bar is read on a mean, not on the last step: the denoising queries draw fresh noise every
 //! step, so one step's loss jumps by ±10 %, and the kernels' instruction sets (AVX-512, AVX2,
@@ -28,8 +28,21 @@ fn tiny_model_overfits_two_simulated_samples() {
         },
         ..SampleConfig::default()
     };
-    let ds = common::dataset_with(dir.path(), 11, sample_cfg);
-    let samples = common::busiest_samples(&ds, 2);
+    // The busiest sample of each of two segments (two cities): consecutive frames of one
+    // segment hold the same objects a few pixels apart, and telling those near-duplicates
+    // apart is a test of the summation order of the matrix products, not of learning.
+    let segs: Vec<_> = (0..2)
+        .map(|i| {
+            let dir = dir.path().join(format!("segment_{i}"));
+            std::fs::create_dir_all(&dir).expect("dir");
+            common::dataset_with(&dir, 11 + i, sample_cfg.clone())
+        })
+        .collect();
+    let ds = &segs[0];
+    let samples: Vec<_> = segs
+        .iter()
+        .flat_map(|ds| common::busiest_samples(ds, 1))
+        .collect();
     for s in &samples {
         let boxes: Vec<String> = s
             .targets
@@ -66,8 +79,10 @@ fn tiny_model_overfits_two_simulated_samples() {
 
     const MAX_STEPS: u64 = 500;
     // The steps the loss bar averages over, and the share of the first loss it must fall below.
-    // Measured: 0.098-0.101 for initial seeds 7, 8, 9 (the AVX2 and baseline kernels give the
-    // same bits); 0.12 at a tenth of the learning rate, 0.74 at a hundredth, which fails.
+    // Measured on an AVX-512 CPU: 0.090 and 0.068 for initial seeds 7 and 8 (the AVX2 kernels
+    // give the same bits), every object then found at IoU >= 0.99; at a tenth of the learning
+    // rate 0.135, which passes the bar but boxes the pedestrian at IoU 0.61; at a hundredth
+    // 0.589, which fails it.
     const TAIL: usize = 50;
     const BAR: f32 = 0.2;
     let mut first = None;
@@ -124,6 +139,22 @@ fn tiny_model_overfits_two_simulated_samples() {
     let eval_batch = to_tensors(&samples, &Device::flex()).expect("batch");
     let detections = eval_model.detect(&eval_batch, &[], &cfg).expect("detect");
     for (sample, dets) in samples.iter().zip(&detections) {
+        let shown: Vec<String> = dets
+            .iter()
+            .map(|d| {
+                let iou = sample
+                    .targets
+                    .iter()
+                    .filter(|t| !t.ignore && t.class == d.class)
+                    .map(|t| d.box2.iou(&t.box2))
+                    .fold(0.0, f64::max);
+                format!("{:?} {:.2} IoU {iou:.2}", d.class, d.score)
+            })
+            .collect();
+        eprintln!(
+            "detections {} {}: {shown:?}",
+            sample.meta.camera, sample.meta.t_l
+        );
         for target in sample.targets.iter().filter(|t| !t.ignore) {
             let best = dets
                 .iter()
