@@ -5,6 +5,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use foxglove::Encode;
 use stalefusion_geom::{CameraModel, Nanos, Pose};
@@ -66,9 +67,9 @@ struct ChannelState {
 }
 
 /// Writes a log. Messages go to the file in the order they are given; channels and schemas
-/// are registered on first use. The file is written as `<path>.tmp` and renamed to `path` by
-/// [`LogWriter::finish`], so an interrupted writer never leaves a file that looks complete
-/// (dropping an unfinished writer deletes the `.tmp`).
+/// are registered on first use. The file is written as `<path>.<pid>-<n>.tmp` and renamed to
+/// `path` by [`LogWriter::finish`], so an interrupted writer never leaves a file that looks
+/// complete (dropping an unfinished writer deletes the `.tmp`).
 pub struct LogWriter {
     path: PathBuf,
     tmp: PathBuf,
@@ -90,9 +91,7 @@ impl LogWriter {
     /// Starts a log at `path`.
     pub fn create_with(path: impl AsRef<Path>, options: WriterOptions) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = PathBuf::from(tmp);
+        let tmp = tmp_path(&path);
         let file = File::create(&tmp).map_err(|source| LogError::Io {
             path: tmp.clone(),
             source,
@@ -357,7 +356,7 @@ impl LogWriter {
         w.write_metadata(&record).map_err(|e| self.mcap_err(e))
     }
 
-    /// Writes the index attachment and the summary, and renames `<path>.tmp` to `path`.
+    /// Writes the index attachment and the summary, and renames the `.tmp` file to `path`.
     pub fn finish(mut self) -> Result<()> {
         let Some(mut w) = self.mcap.take() else {
             return Err(self.mcap_err(mcap::McapError::AttemptedWriteAfterFailure));
@@ -399,6 +398,21 @@ impl LogWriter {
         std::fs::rename(&self.tmp, &self.path).map_err(io(&self.path))?;
         Ok(())
     }
+}
+
+/// `<path>.<pid>-<n>.tmp`: a name of its own per writer. Two runs started at once on a
+/// dataset that is not simulated yet write the same segments; with one shared `<path>.tmp`
+/// they would write into one file and the second rename would fail. Each now finishes its own
+/// copy and the last rename wins (the simulator's copies are byte-identical).
+fn tmp_path(path: &Path) -> PathBuf {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(
+        ".{}-{}.tmp",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    ));
+    PathBuf::from(tmp)
 }
 
 impl Drop for LogWriter {

@@ -181,11 +181,19 @@ fn writing_is_deterministic() {
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }
 
+/// The `.tmp` files in `dir`.
+fn tmp_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "tmp"))
+        .collect()
+}
+
 #[test]
 fn unfinished_writer_leaves_no_log() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("seg.mcap");
-    let tmp = dir.path().join("seg.mcap.tmp");
     let syn = synthetic();
     {
         let mut w = LogWriter::create(&path).unwrap();
@@ -193,11 +201,39 @@ fn unfinished_writer_leaves_no_log() {
             w.write(m, *log).unwrap();
         }
         // While writing, only the .tmp exists.
-        assert!(tmp.exists() && !path.exists());
+        assert!(tmp_files(dir.path()).len() == 1 && !path.exists());
     }
-    assert!(!tmp.exists() && !path.exists());
+    assert!(tmp_files(dir.path()).is_empty() && !path.exists());
     syn.write(&path, WriterOptions::default());
-    assert!(path.exists() && !tmp.exists());
+    assert!(path.exists() && tmp_files(dir.path()).is_empty());
+}
+
+/// Two writers of one path at once (two runs simulating the same missing segment) each write
+/// a file of their own: both finish, and the log is whole, not the two interleaved.
+#[test]
+fn two_writers_of_one_path_both_finish_a_whole_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seg.mcap");
+    let syn = synthetic();
+    let mut a = LogWriter::create(&path).unwrap();
+    let mut b = LogWriter::create(&path).unwrap();
+    for w in [&mut a, &mut b] {
+        w.write_metadata("stalefusion.segment", &syn.segment)
+            .unwrap();
+    }
+    for (log, m) in &syn.messages {
+        a.write(m, *log).unwrap();
+        b.write(m, *log).unwrap();
+    }
+    a.finish().unwrap();
+    b.finish().unwrap();
+    assert!(tmp_files(dir.path()).is_empty());
+    let alone = dir.path().join("alone.mcap");
+    syn.write(&alone, WriterOptions::default());
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        std::fs::read(&alone).unwrap()
+    );
 }
 
 #[test]

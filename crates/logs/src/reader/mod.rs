@@ -227,7 +227,7 @@ impl LogReader {
             });
         }
         // SAFETY: the map is read-only and the writer never modifies a finished log in place (it
-        // writes `<path>.tmp` and renames). A file truncated by another process while mapped
+        // writes a `.tmp` file beside it and renames). A file truncated by another process while mapped
         // would fault; that is the usual memory-map caveat, documented in docs/log-format.md.
         let map = unsafe { Mmap::map(&file) }.map_err(io)?;
         if !map.starts_with(MAGIC) {
