@@ -7,10 +7,12 @@
 #
 #   stalefusion simulate --config configs/sim/benchmark.toml --out out/sim/benchmark
 #   scripts/ablation.sh [--bin <stalefusion>] [--runs out/ablation] [--rows all,seed2,...]
-#                       [--jobs 2] [--steps N]
+#                       [--jobs 2] [--steps N] [--seed N]
 #
 # --steps N trains every row N steps instead of the config's 2500 (the cosine schedule is
-# stretched or shrunk to it); use a fresh --runs directory per budget.
+# stretched or shrunk to it), --seed N with seed N instead of 1; use a fresh --runs directory
+# per budget and seed. The camera-pretrain row first trains configs/train/camera-pretrain.toml
+# (the same --steps and --seed, into <runs>/camera-pretrain-stage) and starts from it.
 #
 # Resumable: a row resumes from its last checkpoint; trained models, calibrations and
 # evaluations already written are kept (delete a row's directory to redo it). About 30 min
@@ -25,6 +27,7 @@ bin=()
 wanted=""
 jobs_max=1
 steps=""
+seed=""
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --bin) bin=("$2"); shift 2 ;;
@@ -33,7 +36,8 @@ while [[ $# -gt 0 ]]; do
         --config) config="$2"; shift 2 ;;
         --jobs) jobs_max="$2"; shift 2 ;;
         --steps) steps="$2"; shift 2 ;;
-        -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+        --seed) seed="$2"; shift 2 ;;
+        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -54,7 +58,12 @@ rows=(
     "seed2|train.seed=2"
     "depth-once|model.override.head.depth_per_layer=false"
     "stride8-depth-cells|model.override.head.depth_fine_cells=false"
+    "camera-pretrain|model.init_from=\"$runs/camera-pretrain-stage\" model.init_only=[\"backbone\",\"dense_camera\"]"
 )
+# What every row and the pre-training stage add to their overrides.
+common=()
+[[ -n "$steps" ]] && common+=(--set "train.steps=$steps")
+[[ -n "$seed" ]] && common+=(--set "train.seed=$seed")
 selected() {
     [[ -z "$wanted" ]] && return 0
     [[ ",$wanted," == *",$1,"* ]]
@@ -64,6 +73,13 @@ selected() {
 row_run() {
     local name="$1" dir="$2"
     shift 2
+    local stage="$runs/camera-pretrain-stage"
+    if [[ "$name" == camera-pretrain && ! -f "$stage/model/model.json" ]]; then
+        local resume=()
+        [[ -d "$stage/checkpoints" ]] && resume=(--resume)
+        "${bin[@]}" train --config configs/train/camera-pretrain.toml --out "$stage" \
+            "${common[@]}" "${resume[@]}"
+    fi
     if [[ ! -f "$dir/model/model.json" ]]; then
         local resume=()
         [[ -d "$dir/checkpoints" ]] && resume=(--resume)
@@ -86,10 +102,10 @@ for row in "${rows[@]}"; do
     selected "$name" || continue
     sets=()
     for s in ${row#*|}; do sets+=(--set "$s"); done
-    [[ -n "$steps" ]] && sets+=(--set "train.steps=$steps")
+    sets+=("${common[@]}")
     dir="$runs/$name"
     mkdir -p "$dir"
-    echo "row $name: ${row#*|}${steps:+ (train.steps=$steps)}" > "$dir/ROW"
+    echo "row $name: ${row#*|} ${common[*]}" > "$dir/ROW"
     job "$dir/run.log" row_run "$name" "$dir" "${sets[@]}"
     metrics+=("$name")
 done
