@@ -16,8 +16,9 @@
 #
 # Resumable: a row resumes from its last checkpoint; trained models, calibrations and
 # evaluations already written are kept (delete a row's directory to redo it). About 30 min
-# per row on 2 cores; rows are independent, and `--jobs 2` runs two at once (about 1.6x the
-# rows per hour on 2 cores; each row's output then goes to <row>/run.log).
+# per row at 2500 steps on 2 cores; rows are independent, and `--jobs 2` runs two at once
+# (about 1.6x the rows per hour on 2 cores; each row's output then goes to <row>/run.log).
+# At --steps 1000 two rows side by side take about 18 min with their evaluations.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,7 +38,7 @@ while [[ $# -gt 0 ]]; do
         --jobs) jobs_max="$2"; shift 2 ;;
         --steps) steps="$2"; shift 2 ;;
         --seed) seed="$2"; shift 2 ;;
-        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,22p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
