@@ -38,7 +38,7 @@ while [[ $# -gt 0 ]]; do
         --jobs) jobs_max="$2"; shift 2 ;;
         --steps) steps="$2"; shift 2 ;;
         --seed) seed="$2"; shift 2 ;;
-        -h|--help) sed -n '2,22p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
         *) echo "unknown argument: $1 (see --help)" >&2; exit 2 ;;
     esac
 done
