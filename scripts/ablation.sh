@@ -70,22 +70,23 @@ selected() {
     [[ ",$wanted," == *",$1,"* ]]
 }
 
+# Trains run config $1 into $2 with the rest as arguments, resuming; a finished run is kept.
+train_once() {
+    local cfg="$1" dir="$2"
+    shift 2
+    [[ -f "$dir/model/model.json" ]] && return
+    local resume=()
+    [[ -d "$dir/checkpoints" ]] && resume=(--resume)
+    "${bin[@]}" train --config "$cfg" --out "$dir" "$@" "${resume[@]}"
+}
+
 # One row: train (resuming), calibrate, evaluate under both rules; what exists is kept.
 row_run() {
     local name="$1" dir="$2"
     shift 2
-    local stage="$runs/camera-pretrain-stage"
-    if [[ "$name" == camera-pretrain && ! -f "$stage/model/model.json" ]]; then
-        local resume=()
-        [[ -d "$stage/checkpoints" ]] && resume=(--resume)
-        "${bin[@]}" train --config configs/train/camera-pretrain.toml --out "$stage" \
-            "${common[@]}" "${resume[@]}"
-    fi
-    if [[ ! -f "$dir/model/model.json" ]]; then
-        local resume=()
-        [[ -d "$dir/checkpoints" ]] && resume=(--resume)
-        "${bin[@]}" train --config "$config" --out "$dir" "$@" "${resume[@]}"
-    fi
+    [[ "$name" == camera-pretrain ]] &&
+        train_once configs/train/camera-pretrain.toml "$runs/camera-pretrain-stage" "${common[@]}"
+    train_once "$config" "$dir" "$@"
     [[ -f "$dir/model/calibration.json" ]] ||
         "${bin[@]}" calibrate --config "$config" --checkpoint "$dir" "$@"
     [[ -f "$dir/eval-bev/metrics.json" ]] ||

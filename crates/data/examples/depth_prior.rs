@@ -9,9 +9,10 @@
 //! centre plus `du, dv`), per class and range bucket: the nearest point of the stride-4 or
 //! stride-2 cell under the centre (the next coarser grid where that cell is empty), the
 //! nearest point inside the box's inner half, and the stride chosen by the box's size (its
-//! shorter side, the detector's `depth_fine_cells`, or its height alone). Its columns: `|error|` median and p90, and the
-//! share within the class's BEV radius (Car 2 m, Cyc and Ped 1 m) once the class's median
-//! signed error (the per-class offset a head learns) is removed.
+//! shorter side, the detector's `depth_fine_cells`, or its height alone). Its columns:
+//! `|error|` median and p90, and the share within the class's BEV radius (Car 2 m, Cyc and
+//! Ped 1 m) once the class's median signed error (the per-class offset a head learns) is
+//! removed.
 //!
 //! `cargo build --release --workspace --example depth_prior`, then
 //! `target/release/examples/depth_prior <log.mcap>... [--every N]`
@@ -72,19 +73,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let k = t.class_index();
             let z = t.box3.center.z;
             let bucket = RANGES.iter().position(|&r| z < r).unwrap_or(RANGES.len());
-            let reads = fine_reads(
-                p,
-                &nearest,
-                [cx, cy],
-                t.box2.x2 - t.box2.x1,
-                t.box2.y2 - t.box2.y1,
-            );
-            for (j, d) in reads.iter().enumerate() {
+            let (w, h) = (t.box2.width(), t.box2.height());
+            for (j, d) in fine_reads(p, &nearest, [cx, cy], w, h).iter().enumerate() {
                 if let Some(d) = d {
                     fine[k][bucket][j].push(d - z);
                 }
             }
-            let (w, h) = (t.box2.x2 - t.box2.x1, t.box2.y2 - t.box2.y1);
             let mut hits = Vec::new();
             for dy in [-0.25, 0.0, 0.25] {
                 for dx in [-0.25, 0.0, 0.25] {
