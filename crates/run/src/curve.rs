@@ -33,21 +33,22 @@ pub fn curve_offsets(step_ms: u32) -> Vec<i64> {
     (-200 / step..=200 / step).map(|i| i * step).collect()
 }
 
-/// Evaluates `model` with each modality stale by each offset of [`curve_offsets`] (the
-/// `<modality>-stale-<ms>ms` sets, under `base`'s sample config and reference convention);
-/// `progress(set, done, total)` is called after every batch.
+/// Evaluates `model` with each of `modalities` (of [`CURVE_MODALITIES`]) stale by each offset
+/// of [`curve_offsets`] (the `<modality>-stale-<ms>ms` sets, under `base`'s sample config and
+/// reference convention); `progress(set, done, total)` is called after every batch.
 pub fn staleness_curve(
     model: &Detector,
     cfg: &DetectorConfig,
     val_logs: &[PathBuf],
     base: &EvalOptions,
     step_ms: u32,
+    modalities: &[&'static str],
     device: &Device,
     progress: &dyn Fn(&str, usize, usize),
 ) -> Result<Vec<CurvePoint>, RunError> {
     let offsets = curve_offsets(step_ms);
     let mut points = Vec::new();
-    for modality in CURVE_MODALITIES {
+    for &modality in modalities {
         let sets = offsets
             .iter()
             .map(|ms| {

@@ -4,6 +4,7 @@
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::PathBuf;
+use std::time::Instant;
 
 use burn::prelude::*;
 use rand::SeedableRng;
@@ -20,7 +21,7 @@ use stalefusion_geom::{Class, Detection};
 
 use crate::config::EvalSet;
 use crate::error::RunError;
-use crate::policy::{Branch, Policy};
+use crate::policy::{Branch, Policy, consumed_staleness};
 
 /// What to evaluate and how.
 #[derive(Debug, Clone)]
@@ -68,6 +69,13 @@ pub struct SetResult {
     /// With a policy: how many samples took each branch (`fresh`, `consume-stale-camera`,
     /// `drop-lidar`, ...), by name.
     pub branches: Vec<(String, usize)>,
+    /// Per evaluated sample, how old the data its detections were made from are
+    /// ([`consumed_staleness`]: the stalest modality kept after the set's and the policy's
+    /// drops), seconds; samples with every modality dropped are left out.
+    pub consumed_staleness_s: Vec<f64>,
+    /// Wall time of the detector on this set (batching, forward pass, post-processing),
+    /// seconds; divided by `samples`, the latency per frame at the eval batch size.
+    pub detect_s: f64,
 }
 
 /// The seed of a key's assembly draws: a function of the key alone, so a frame is assembled
@@ -199,6 +207,8 @@ impl SetRun<'_> {
         let mut failed = 0;
         let mut done = 0;
         let mut branches: BTreeMap<String, usize> = BTreeMap::new();
+        let mut consumed = Vec::new();
+        let mut detect_s = 0.0;
         for chunk in set_keys.chunks(opts.batch_size.max(1)) {
             let samples: Vec<Result<Sample, String>> = chunk
                 .par_iter()
@@ -215,7 +225,9 @@ impl SetRun<'_> {
             if samples.is_empty() {
                 continue;
             }
-            let detections = self.detect(&samples, &mut branches)?;
+            let started = Instant::now();
+            let detections = self.detect(&samples, &mut branches, &mut consumed)?;
+            detect_s += started.elapsed().as_secs_f64();
             for (sample, dets) in samples.iter().zip(&detections) {
                 let gt = ground_truth(sample);
                 evaluator.add_frame(dets, &gt);
@@ -240,19 +252,28 @@ impl SetRun<'_> {
             failed,
             unassembled: keys.len() - set_keys.len(),
             branches: branches.into_iter().collect(),
+            consumed_staleness_s: consumed,
+            detect_s,
         })
     }
 
     /// The detections of one batch: the set's dropped modalities for all, plus what the set's
-    /// policy drops per sample (its branches counted into `branches`).
+    /// policy drops per sample (its branches counted into `branches`, the age of what each
+    /// sample consumed pushed to `consumed`).
     fn detect(
         &self,
         samples: &[Sample],
         branches: &mut BTreeMap<String, usize>,
+        consumed: &mut Vec<f64>,
     ) -> Result<Vec<Vec<Detection>>, RunError> {
         let set = self.set;
         match &set.policy {
             None => {
+                consumed.extend(
+                    samples
+                        .iter()
+                        .filter_map(|s| consumed_staleness(&s.meta.staleness, &set.drop)),
+                );
                 let batch = to_tensors(samples, self.device)?;
                 Ok(self.model.detect(&batch, &set.drop, self.cfg)?)
             }
@@ -265,8 +286,11 @@ impl SetRun<'_> {
                     self.cfg,
                     self.device,
                 )?;
-                for b in chosen {
+                for (b, s) in chosen.into_iter().zip(samples) {
                     *branches.entry(b.name()).or_default() += 1;
+                    let mut drop = set.drop.clone();
+                    drop.extend(b.dropped());
+                    consumed.extend(consumed_staleness(&s.meta.staleness, &drop));
                 }
                 Ok(dets)
             }

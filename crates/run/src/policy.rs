@@ -113,6 +113,23 @@ impl Policy {
     }
 }
 
+/// How old the data a sample's detections are made from are: the largest staleness among the
+/// modalities present and not dropped (`drop`, which holds the set's and the policy's
+/// dropped modalities), at least 0 (data newer than on time are not older); `None` when every
+/// modality is dropped or missing. Seconds.
+pub fn consumed_staleness(s: &Staleness, drop: &[Modality]) -> Option<f64> {
+    [
+        (Modality::Camera, Some(s.camera_s)),
+        (Modality::Lidar, s.lidar_s),
+        (Modality::Radar, s.radar_s),
+    ]
+    .into_iter()
+    .filter(|(m, _)| !drop.contains(m))
+    .filter_map(|(_, v)| v)
+    .map(|v| v.max(0.0))
+    .reduce(f64::max)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -194,5 +211,27 @@ mod tests {
         assert!(Policy::from_name("threshold", -1.0).is_err());
         let e = Policy::from_name("sometimes", 0.1).unwrap_err();
         assert!(e.contains("sometimes") && e.contains("consume"), "{e}");
+    }
+
+    #[test]
+    fn the_consumed_staleness_is_that_of_the_stalest_modality_kept() {
+        let s = st(0.2, Some(0.05), Some(-0.03));
+        assert_eq!(consumed_staleness(&s, &[]), Some(0.2));
+        assert_eq!(consumed_staleness(&s, &[Modality::Camera]), Some(0.05));
+        // Radar newer than on time counts as fresh, not as negative age.
+        assert_eq!(
+            consumed_staleness(&s, &[Modality::Camera, Modality::Lidar]),
+            Some(0.0)
+        );
+        assert_eq!(
+            consumed_staleness(&st(0.0, None, None), &[Modality::Camera]),
+            None
+        );
+        // What a policy drops is what it does not consume.
+        let p = Policy::Threshold { threshold_s: 0.15 };
+        let d: Vec<Modality> = p.decide(&s).dropped().into_iter().collect();
+        assert_eq!(consumed_staleness(&s, &d), Some(0.05));
+        let d: Vec<Modality> = Policy::Consume.decide(&s).dropped().into_iter().collect();
+        assert_eq!(consumed_staleness(&s, &d), Some(0.2));
     }
 }

@@ -69,6 +69,11 @@ pub struct Args {
     /// Staleness step of the curve, ms.
     #[arg(long, default_value_t = 50)]
     curve_step_ms: u32,
+    /// The modalities the curve sweeps, comma separated (under the `capture` convention only
+    /// the camera's differs from `on-time`: a stale sweep or radar buffer is compensated to
+    /// the on-time T_C under both).
+    #[arg(long, value_delimiter = ',', default_value = "camera,lidar,radar")]
+    curve_modalities: Vec<String>,
     /// Override a config value, as `train --set` (use the same overrides as the training).
     #[arg(long = "set", value_name = "KEY=VALUE", value_parser = crate::cmd::train::parse_set)]
     overrides: Vec<(String, String)>,
@@ -89,6 +94,7 @@ impl Args {
             model_name: None,
             staleness_curve: false,
             curve_step_ms: 50,
+            curve_modalities: curve::CURVE_MODALITIES.map(String::from).to_vec(),
             overrides,
         }
     }
@@ -186,6 +192,8 @@ pub fn thresholds(
 }
 
 pub fn run(args: Args) -> Result<()> {
+    // A wrong curve modality fails before the evaluation, not after it.
+    curve_modalities(&args)?;
     let loaded = load_run(&args.config, &args.overrides, args.checkpoint.clone())?;
     let out = args.out.clone().unwrap_or_else(|| {
         let run = loaded.source.run_dir();
@@ -251,13 +259,25 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     let recs = records(&results, &name);
-    // What each policy set did with its samples.
-    let policy_lines: String = results
+    // What each policy set did with its samples, how old the data it consumed were and how
+    // long the detector took.
+    let policy_sets: Vec<&SetResult> = results.iter().filter(|r| !r.branches.is_empty()).collect();
+    let policy_lines: String = policy_sets
         .iter()
-        .filter(|r| !r.branches.is_empty())
         .map(|r| {
             let counts: Vec<String> = r.branches.iter().map(|(b, n)| format!("{b} {n}")).collect();
-            format!("- {}: {}\n", r.set, counts.join(", "))
+            let age = latency(r);
+            format!(
+                "- {}: {}; data consumed {:.0} ms old on average, 95 % within {:.0} ms, at \
+                 most {:.0} ms; detector {:.1} ms per frame (batch {})\n",
+                r.set,
+                counts.join(", "),
+                age.mean_ms,
+                age.p95_ms,
+                age.max_ms,
+                age.detect_ms,
+                opts.batch_size
+            )
         })
         .collect();
     // The paper's table, then F1 with its bootstrap interval over the evaluated frames.
@@ -274,6 +294,25 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("writing {}", out.join("table.md").display()))?;
     write_csv(&out.join("metrics.csv"), &recs)?;
     write_json(&out.join("metrics.json"), &recs)?;
+    if !policy_sets.is_empty() {
+        let rows: Vec<serde_json::Value> = policy_sets
+            .iter()
+            .map(|r| {
+                let age = latency(r);
+                serde_json::json!({
+                    "set": r.set,
+                    "model": name,
+                    "branches": r.branches.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
+                    "consumed_staleness_ms": {"mean": age.mean_ms, "p95": age.p95_ms, "max": age.max_ms},
+                    "detect_ms_per_frame": age.detect_ms,
+                    "batch_size": opts.batch_size,
+                })
+            })
+            .collect();
+        let path = out.join("policies.json");
+        let json = serde_json::to_string_pretty(&rows).context("policies as JSON")?;
+        std::fs::write(&path, json).with_context(|| format!("writing {}", path.display()))?;
+    }
     let diagnoses: Vec<(String, stalefusion_eval::Diagnosis)> = results
         .iter()
         .map(|r| (r.set.clone(), r.diagnosis.clone()))
@@ -303,6 +342,52 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// How old the data a set consumed were and the detector's time per frame, ms.
+struct Latency {
+    mean_ms: f64,
+    p95_ms: f64,
+    max_ms: f64,
+    detect_ms: f64,
+}
+
+fn latency(r: &SetResult) -> Latency {
+    let mut ages: Vec<f64> = r.consumed_staleness_s.iter().map(|s| s * 1e3).collect();
+    ages.sort_by(f64::total_cmp);
+    let n = ages.len();
+    let at = |q: f64| {
+        if n == 0 {
+            f64::NAN
+        } else {
+            ages[((q * n as f64).ceil() as usize).clamp(1, n) - 1]
+        }
+    };
+    Latency {
+        mean_ms: if n == 0 {
+            f64::NAN
+        } else {
+            ages.iter().sum::<f64>() / n as f64
+        },
+        p95_ms: at(0.95),
+        max_ms: at(1.0),
+        detect_ms: r.detect_s * 1e3 / r.samples.max(1) as f64,
+    }
+}
+
+/// The modalities of `--curve-modalities`.
+fn curve_modalities(args: &Args) -> Result<Vec<&'static str>> {
+    args.curve_modalities
+        .iter()
+        .map(|m| {
+            curve::CURVE_MODALITIES
+                .into_iter()
+                .find(|c| c == m)
+                .with_context(|| {
+                    format!("--curve-modalities: unknown modality {m:?} (camera, lidar or radar)")
+                })
+        })
+        .collect()
+}
+
 #[allow(clippy::too_many_arguments)]
 fn staleness_curve(
     args: &Args,
@@ -314,6 +399,7 @@ fn staleness_curve(
     out: &Path,
     name: &str,
 ) -> Result<()> {
+    let modalities = curve_modalities(args)?;
     let progress = bar();
     let report = |set: &str, done: usize, total: usize| {
         progress.set_message(format!("staleness curve: {set}"));
@@ -326,11 +412,12 @@ fn staleness_curve(
         val,
         base,
         args.curve_step_ms,
+        &modalities,
         device,
         &report,
     )?;
     progress.finish_and_clear();
-    let panels: Vec<LinePanel> = curve::CURVE_MODALITIES
+    let panels: Vec<LinePanel> = modalities
         .iter()
         .map(|&modality| {
             let mine: Vec<&curve::CurvePoint> =
