@@ -531,9 +531,15 @@ fn run_config_errors_name_the_key_and_the_file() {
     );
 }
 
-/// A fake run directory trained with `p_s` whose evaluation has the given F1 per class
-/// (Car, Cyc, Ped) on the synchronized set.
-fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3], n_gt: [usize; 3]) -> PathBuf {
+/// A fake run directory trained with `p_s` and `seed` whose evaluation has the given F1 per
+/// class (Car, Cyc, Ped) on the synchronized set.
+fn fake_run(
+    root: &Path,
+    name: &str,
+    (p_s, seed): (f64, u64),
+    f1: [f64; 3],
+    n_gt: [usize; 3],
+) -> PathBuf {
     use stalefusion_eval::{EvalRecord, write_json};
     use stalefusion_geom::Class;
     let dir = root.join(name);
@@ -546,7 +552,7 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3], n_gt: [usize; 3]) -
     std::fs::write(
         dir.join("run.toml"),
         format!(
-            "name = \"{name}\"\n[data]\nlogs = [\"x\"]\n[data.sample.mode]\n{mode}\n[model]\npreset = \"tiny\"\n[train]\nsteps = 1\n"
+            "name = \"{name}\"\n[data]\nlogs = [\"x\"]\n[data.sample.mode]\n{mode}\n[model]\npreset = \"tiny\"\n[train]\nsteps = 1\nseed = {seed}\n"
         ),
     )
     .expect("write");
@@ -576,12 +582,14 @@ fn fake_run(root: &Path, name: &str, p_s: f64, f1: [f64; 3], n_gt: [usize; 3]) -
 }
 
 #[test]
-fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
+fn sweep_report_normalizes_f1_by_the_mean_of_the_p_s_zero_runs() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let a = fake_run(dir.path(), "ps-0", 0.0, [0.5, 0.4, 0.2], [9, 3, 4]);
-    let b = fake_run(dir.path(), "ps-0.1", 0.1, [0.55, 0.4, 0.3], [9, 3, 4]);
+    let a = fake_run(dir.path(), "ps-0", (0.0, 1), [0.5, 0.4, 0.1], [9, 3, 4]);
+    // The second seed of P_S = 0: the baseline is the mean of both (Ped 0.2).
+    let a2 = fake_run(dir.path(), "ps-0-s2", (0.0, 2), [0.5, 0.4, 0.3], [9, 3, 4]);
+    let b = fake_run(dir.path(), "ps-0.1", (0.1, 1), [0.55, 0.4, 0.3], [9, 3, 4]);
     // A run whose frames hold no cyclist: its Cyc F1 is absent, not 0.
-    let c = fake_run(dir.path(), "ps-0.2", 0.2, [0.45, 0.0, 0.2], [9, 0, 4]);
+    let c = fake_run(dir.path(), "ps-0.2", (0.2, 1), [0.45, 0.0, 0.2], [9, 0, 4]);
     let out = dir.path().join("sweep");
     ok(&[
         "sweep-report",
@@ -589,17 +597,18 @@ fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
         p(&b),
         p(&a),
         p(&c),
+        p(&a2),
         "--sets",
         "synchronized",
         "--out",
         p(&out),
     ]);
     let csv = std::fs::read_to_string(out.join("ps_sweep.csv")).expect("csv");
-    // Car 0.55 / 0.5, Cyc 0.4 / 0.4, Ped 0.3 / 0.2.
+    // Car 0.55 / 0.5, Cyc 0.4 / 0.4, Ped 0.3 / mean(0.1, 0.3).
     for (class, norm) in [("Car", 1.1), ("Cyc", 1.0), ("Ped", 1.5)] {
         let line = csv
             .lines()
-            .find(|l| l.starts_with(&format!("0.1,synchronized,{class},")))
+            .find(|l| l.starts_with(&format!("0.1,1,synchronized,{class},")))
             .expect("row");
         let v: f64 = line
             .rsplit(',')
@@ -612,7 +621,7 @@ fn sweep_report_normalizes_f1_by_the_p_s_zero_run() {
     let md = std::fs::read_to_string(out.join("ps_sweep.md")).expect("md");
     let row = md
         .lines()
-        .find(|l| l.starts_with("| 0.2 |"))
+        .find(|l| l.starts_with("| 0.2 | 1 |"))
         .expect("P_S = 0.2 row");
     assert!(row.contains("| 0.900 | - | - |"), "{row}");
     assert!(out.join("ps_sweep.png").is_file());

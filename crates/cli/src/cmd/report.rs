@@ -62,8 +62,9 @@ pub fn table(args: TableArgs) -> Result<()> {
     Ok(())
 }
 
-/// Summarize a P_S sweep: each run's F1 per class normalized by the P_S = 0 run's, per set
-/// (the paper's Figure 4), as a Markdown table, CSV and PNG.
+/// Summarize a P_S sweep: each run's F1 per class normalized by the mean F1 of the P_S = 0
+/// runs (one per training seed), per set (the paper's Figure 4), as a Markdown table, CSV and
+/// PNG (the mean over seeds at each P_S, the bars spanning every seed's interval).
 #[derive(clap::Args)]
 pub struct SweepArgs {
     /// Run directories (each with run.toml and eval/metrics.json).
@@ -81,71 +82,97 @@ pub struct SweepArgs {
     out: PathBuf,
 }
 
-/// The stale-sample ratio a run trained with (0 for synchronized training).
-pub fn p_s_of(run: &Path) -> Result<f64> {
+/// The stale-sample ratio a run trained with (0 for synchronized training) and its training
+/// seed.
+pub fn p_s_of(run: &Path) -> Result<(f64, u64)> {
     let path = run.join("run.toml");
     let cfg: RunConfig = stalefusion_config::load(&path)?;
-    Ok(match cfg.data.sample.mode {
+    let p_s = match cfg.data.sample.mode {
         Mode::Augmented { p_s, .. } => p_s,
         _ => 0.0,
-    })
+    };
+    Ok((p_s, cfg.train.seed))
+}
+
+/// One evaluated run of a sweep.
+struct SweepRun {
+    p_s: f64,
+    seed: u64,
+    records: Vec<EvalRecord>,
+}
+
+/// F1 of `class` on `set` in `records`; `None` for a class without ground truth there (the
+/// table's `-`), which has no F1 rather than F1 = 0.
+fn f1_record(records: &[EvalRecord], set: &str, class: Class) -> Option<EvalRecord> {
+    records
+        .iter()
+        .find(|r| r.set == set && r.class == class && r.n_gt > 0)
+        .cloned()
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    (n > 0).then(|| sum / n as f64)
 }
 
 pub fn sweep(args: SweepArgs) -> Result<()> {
-    let mut runs: Vec<(f64, Vec<EvalRecord>)> = Vec::new();
+    let mut runs: Vec<SweepRun> = Vec::new();
     for run in &args.runs {
         let metrics = run.join("eval/metrics.json");
         if !metrics.is_file() {
             eprintln!("note: {} has no evaluation yet, left out", run.display());
             continue;
         }
-        runs.push((p_s_of(run)?, read_json(&metrics)?));
+        let (p_s, seed) = p_s_of(run)?;
+        runs.push(SweepRun {
+            p_s,
+            seed,
+            records: read_json(&metrics)?,
+        });
     }
-    runs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let Some((base_ps, base)) = runs.first().cloned() else {
+    runs.sort_by(|a, b| a.p_s.total_cmp(&b.p_s).then(a.seed.cmp(&b.seed)));
+    let Some(smallest) = runs.first().map(|r| r.p_s) else {
         bail!("no evaluated runs");
     };
-    if base_ps != 0.0 {
-        bail!("the sweep needs a P_S = 0 run as the baseline (smallest P_S here: {base_ps})");
+    if smallest != 0.0 {
+        bail!("the sweep needs a P_S = 0 run as the baseline (smallest P_S here: {smallest})");
     }
-    // A class without ground truth in the set has no F1 (the table's `-`), not F1 = 0.
-    let find = |records: &'_ [EvalRecord], set: &str, class: Class| -> Option<EvalRecord> {
-        records
-            .iter()
-            .find(|r| r.set == set && r.class == class && r.n_gt > 0)
-            .cloned()
+    // The baseline F1: the mean over the P_S = 0 runs (one per seed).
+    let baseline = |set: &str, class: Class| -> Option<f64> {
+        mean(
+            runs.iter()
+                .filter(|r| r.p_s == 0.0)
+                .filter_map(|r| f1_record(&r.records, set, class).map(|x| x.f1)),
+        )
     };
-    let mut csv = String::from("p_s,set,class,f1,f1_lo,f1_hi,f1_baseline,f1_normalized\n");
-    let mut md = String::from("| P_S | set |");
+    let mut csv = String::from("p_s,seed,set,class,f1,f1_lo,f1_hi,f1_baseline,f1_normalized\n");
+    let mut md = String::from("| P_S | seed | set |");
     for c in Class::ALL {
         md.push_str(&format!(" F1 {0} | F1/F1(0) {0} |", c.name()));
     }
-    md.push_str("\n|---:|:---|");
+    md.push_str("\n|---:|---:|:---|");
     md.push_str(&"---:|---:|".repeat(Class::ALL.len()));
     md.push('\n');
     let mut panels = Vec::new();
     for set in &args.sets {
-        let mut series: Vec<Series> = Class::ALL
-            .iter()
-            .map(|c| Series {
-                name: c.name().into(),
-                points: Vec::new(),
-                error_bars: Vec::new(),
-            })
-            .collect();
-        for (p_s, records) in &runs {
-            md.push_str(&format!("| {p_s} | {set} |"));
+        // Per class: per P_S, the normalized F1 of each seed and its normalized intervals.
+        let mut by_ps: Vec<Vec<(f64, Vec<f64>, Vec<(f64, f64)>)>> =
+            vec![Vec::new(); Class::ALL.len()];
+        for run in &runs {
+            md.push_str(&format!("| {} | {} | {set} |", run.p_s, run.seed));
             for (i, class) in Class::ALL.iter().enumerate() {
-                let record = find(records, set, *class);
+                let record = f1_record(&run.records, set, *class);
                 let v = record.as_ref().map(|r| r.f1);
-                let b = find(&base, set, *class).map(|r| r.f1);
+                let b = baseline(set, *class);
                 let interval = record.and_then(|r| r.f1_lo.zip(r.f1_hi));
                 let norm = match (v, b) {
                     (Some(v), Some(b)) if b > 0.0 => v / b,
                     _ => f64::NAN,
                 };
                 csv.push_str(&format!(
-                    "{p_s},{set},{},{},{},{},{},{norm}\n",
+                    "{},{},{set},{},{},{},{},{},{norm}\n",
+                    run.p_s,
+                    run.seed,
                     class.name(),
                     v.unwrap_or(f64::NAN),
                     interval.map_or(f64::NAN, |i| i.0),
@@ -165,14 +192,44 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
                         "-".into()
                     }
                 ));
-                series[i].points.push((*p_s, norm));
+                let slot = match by_ps[i].iter_mut().find(|(p, ..)| *p == run.p_s) {
+                    Some(slot) => slot,
+                    None => {
+                        by_ps[i].push((run.p_s, Vec::new(), Vec::new()));
+                        by_ps[i].last_mut().expect("just pushed")
+                    }
+                };
+                if norm.is_finite() {
+                    slot.1.push(norm);
+                }
                 // The interval, normalized by the same baseline F1.
                 if let (Some((lo, hi)), Some(b)) = (interval, b.filter(|b| *b > 0.0)) {
-                    series[i].error_bars.push((*p_s, lo / b, hi / b));
+                    slot.2.push((lo / b, hi / b));
                 }
             }
             md.push('\n');
         }
+        // The figure: the mean over seeds at each P_S; the bar spans every seed's interval.
+        let series = Class::ALL
+            .iter()
+            .zip(&by_ps)
+            .map(|(c, points)| Series {
+                name: c.name().into(),
+                points: points
+                    .iter()
+                    .map(|(p, v, _)| (*p, mean(v.iter().copied()).unwrap_or(f64::NAN)))
+                    .collect(),
+                error_bars: points
+                    .iter()
+                    .filter(|(_, _, iv)| !iv.is_empty())
+                    .map(|(p, _, iv)| {
+                        let lo = iv.iter().map(|x| x.0).fold(f64::INFINITY, f64::min);
+                        let hi = iv.iter().map(|x| x.1).fold(f64::NEG_INFINITY, f64::max);
+                        (*p, lo, hi)
+                    })
+                    .collect(),
+            })
+            .collect();
         panels.push(LinePanel {
             title: set.clone(),
             x_label: "P_S".into(),
