@@ -33,22 +33,30 @@ pub fn curve_offsets(step_ms: u32) -> Vec<i64> {
     (-200 / step..=200 / step).map(|i| i * step).collect()
 }
 
-/// Evaluates `model` with each of `modalities` (of [`CURVE_MODALITIES`]) stale by each offset
-/// of [`curve_offsets`] (the `<modality>-stale-<ms>ms` sets, under `base`'s sample config and
-/// reference convention); `progress(set, done, total)` is called after every batch.
+/// What a staleness curve sweeps.
+#[derive(Debug, Clone)]
+pub struct CurveSpec {
+    /// Staleness between points, ms ([`curve_offsets`]).
+    pub step_ms: u32,
+    /// The modalities swept, of [`CURVE_MODALITIES`].
+    pub modalities: Vec<&'static str>,
+}
+
+/// Evaluates `model` with each modality of `spec` stale by each of its offsets (the
+/// `<modality>-stale-<ms>ms` sets, under `base`'s sample config and reference convention);
+/// `progress(set, done, total)` is called after every batch.
 pub fn staleness_curve(
     model: &Detector,
     cfg: &DetectorConfig,
     val_logs: &[PathBuf],
     base: &EvalOptions,
-    step_ms: u32,
-    modalities: &[&'static str],
+    spec: &CurveSpec,
     device: &Device,
     progress: &dyn Fn(&str, usize, usize),
 ) -> Result<Vec<CurvePoint>, RunError> {
-    let offsets = curve_offsets(step_ms);
+    let offsets = curve_offsets(spec.step_ms);
     let mut points = Vec::new();
-    for &modality in modalities {
+    for &modality in &spec.modalities {
         let sets = offsets
             .iter()
             .map(|ms| {

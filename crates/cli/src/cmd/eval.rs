@@ -411,8 +411,10 @@ fn staleness_curve(
         model_cfg,
         val,
         base,
-        args.curve_step_ms,
-        &modalities,
+        &curve::CurveSpec {
+            step_ms: args.curve_step_ms,
+            modalities: modalities.clone(),
+        },
         device,
         &report,
     )?;

@@ -101,6 +101,15 @@ struct SweepRun {
     records: Vec<EvalRecord>,
 }
 
+/// One P_S of one class in the sweep's figure: the normalized F1 of each seed and their
+/// normalized intervals.
+#[derive(Clone)]
+struct PsPoint {
+    p_s: f64,
+    normalized: Vec<f64>,
+    intervals: Vec<(f64, f64)>,
+}
+
 /// F1 of `class` on `set` in `records`; `None` for a class without ground truth there (the
 /// table's `-`), which has no F1 rather than F1 = 0.
 fn f1_record(records: &[EvalRecord], set: &str, class: Class) -> Option<EvalRecord> {
@@ -156,8 +165,7 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
     let mut panels = Vec::new();
     for set in &args.sets {
         // Per class: per P_S, the normalized F1 of each seed and its normalized intervals.
-        let mut by_ps: Vec<Vec<(f64, Vec<f64>, Vec<(f64, f64)>)>> =
-            vec![Vec::new(); Class::ALL.len()];
+        let mut by_ps: Vec<Vec<PsPoint>> = vec![Vec::new(); Class::ALL.len()];
         for run in &runs {
             md.push_str(&format!("| {} | {} | {set} |", run.p_s, run.seed));
             for (i, class) in Class::ALL.iter().enumerate() {
@@ -192,19 +200,23 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
                         "-".into()
                     }
                 ));
-                let slot = match by_ps[i].iter_mut().find(|(p, ..)| *p == run.p_s) {
+                let slot = match by_ps[i].iter_mut().find(|p| p.p_s == run.p_s) {
                     Some(slot) => slot,
                     None => {
-                        by_ps[i].push((run.p_s, Vec::new(), Vec::new()));
+                        by_ps[i].push(PsPoint {
+                            p_s: run.p_s,
+                            normalized: Vec::new(),
+                            intervals: Vec::new(),
+                        });
                         by_ps[i].last_mut().expect("just pushed")
                     }
                 };
                 if norm.is_finite() {
-                    slot.1.push(norm);
+                    slot.normalized.push(norm);
                 }
                 // The interval, normalized by the same baseline F1.
                 if let (Some((lo, hi)), Some(b)) = (interval, b.filter(|b| *b > 0.0)) {
-                    slot.2.push((lo / b, hi / b));
+                    slot.intervals.push((lo / b, hi / b));
                 }
             }
             md.push('\n');
@@ -217,15 +229,26 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
                 name: c.name().into(),
                 points: points
                     .iter()
-                    .map(|(p, v, _)| (*p, mean(v.iter().copied()).unwrap_or(f64::NAN)))
+                    .map(|p| {
+                        let m = mean(p.normalized.iter().copied());
+                        (p.p_s, m.unwrap_or(f64::NAN))
+                    })
                     .collect(),
                 error_bars: points
                     .iter()
-                    .filter(|(_, _, iv)| !iv.is_empty())
-                    .map(|(p, _, iv)| {
-                        let lo = iv.iter().map(|x| x.0).fold(f64::INFINITY, f64::min);
-                        let hi = iv.iter().map(|x| x.1).fold(f64::NEG_INFINITY, f64::max);
-                        (*p, lo, hi)
+                    .filter(|p| !p.intervals.is_empty())
+                    .map(|p| {
+                        let lo = p
+                            .intervals
+                            .iter()
+                            .map(|x| x.0)
+                            .fold(f64::INFINITY, f64::min);
+                        let hi = p
+                            .intervals
+                            .iter()
+                            .map(|x| x.1)
+                            .fold(f64::NEG_INFINITY, f64::max);
+                        (p.p_s, lo, hi)
                     })
                     .collect(),
             })
