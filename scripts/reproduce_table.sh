@@ -193,6 +193,13 @@ for name in baseline augmented; do
 done
 if [[ ${#policy_metrics[@]} -gt 0 ]]; then
     policy_table=$("${bin[@]}" table --intervals --metrics "${policy_metrics[@]}")
+    # What each policy did per model: its branches, the age of the data consumed, the time.
+    for name in baseline augmented; do
+        t="$runs/$name/eval-on-vehicle/table.md"
+        [[ -f "$t" ]] || continue
+        policy_table+=$'\n\n'"$name, samples per policy branch:"$'\n\n'
+        policy_table+=$(sed -n '/^Samples per policy branch:$/,$p' "$t" | sed '1,2d')
+    done
 fi
 wall=$(( $(date +%s) - start ))
 # A hand-written discussion after a `<!-- discussion -->` line of the old file is kept.
