@@ -89,6 +89,24 @@ fn describe(d: &[Detection]) -> String {
         .join("; ")
 }
 
+/// Asserts that every detection of `these` has a counterpart in `others`.
+fn assert_each_matched(
+    name: &str,
+    what: &str,
+    these: &[Detection],
+    others_are: &str,
+    others: &[Detection],
+) {
+    for d in these {
+        assert!(
+            matched(d, others),
+            "{name}: {what} {}; {others_are}: {}",
+            describe(&[*d]),
+            describe(others)
+        );
+    }
+}
+
 #[test]
 fn shipped_models_find_the_objects_of_a_fixed_frame_as_recorded() {
     let sim_dir = tempfile::tempdir().expect("tempdir");
@@ -149,21 +167,7 @@ fn shipped_models_find_the_objects_of_a_fixed_frame_as_recorded() {
             !then.is_empty(),
             "{name}: the reference holds no confident detection"
         );
-        for d in &now {
-            assert!(
-                matched(d, &reference),
-                "{name}: new detection {}; recorded: {}",
-                describe(&[*d]),
-                describe(&reference)
-            );
-        }
-        for d in &then {
-            assert!(
-                matched(d, &dets),
-                "{name}: recorded detection {} is gone; now: {}",
-                describe(&[*d]),
-                describe(&dets)
-            );
-        }
+        assert_each_matched(name, "new detection", &now, "recorded", &reference);
+        assert_each_matched(name, "recorded detection (gone)", &then, "now", &dets);
     }
 }
