@@ -27,9 +27,6 @@ job() {
     echo "started: $* (output in $log)" >&2
     "$@" > "$log" 2>&1 &
     jobs_log[$!]="$log"
-    # Runs on one dataset rewrite its dataset.toml as they start, not atomically: starting
-    # them a few seconds apart keeps one from reading the other's half-written file.
-    sleep 5
 }
 
 # Waits for the next job to end and records a failure; fails when no job is left.

@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
@@ -94,16 +95,19 @@ pub fn simulate_dataset(
             } == *cfg
         })
     };
-    if !force
-        && let Ok(previous) = std::fs::read_to_string(&toml_path)
-        && !same_but_count(&previous)
-    {
+    let previous = std::fs::read_to_string(&toml_path).ok();
+    if !force && previous.as_deref().is_some_and(|p| !same_but_count(p)) {
         return Err(DatasetError::OtherConfig {
             dir: dir.to_path_buf(),
             toml: toml_path,
         });
     }
-    std::fs::write(&toml_path, resolved).map_err(io(&toml_path))?;
+    // Every run on this directory (a training beside an evaluation) comes through here: the
+    // file is rewritten only when it changes, and then by a rename, so that no run reads it
+    // half-written.
+    if previous.as_deref() != Some(resolved.as_str()) {
+        replace_file(&toml_path, &resolved).map_err(io(&toml_path))?;
+    }
     let todo = missing_segments(cfg, dir, force);
     if todo.is_empty() {
         return Ok(Vec::new());
@@ -135,6 +139,23 @@ pub fn simulate_dataset(
             })
             .collect()
     })
+}
+
+/// Writes `contents` to `path` through a file of its own beside it and a rename.
+fn replace_file(path: &Path, contents: &str) -> std::io::Result<()> {
+    static NEXT: AtomicUsize = AtomicUsize::new(0);
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(
+        ".{}-{}.tmp",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    ));
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, contents)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .inspect_err(|_| {
+            let _ = std::fs::remove_file(&tmp);
+        })
 }
 
 #[cfg(test)]
@@ -175,5 +196,73 @@ mod tests {
         cfg.seed = 3;
         let err = simulate_dataset(&cfg, dir.path(), false, 1, &|_, _| {}).unwrap_err();
         assert!(matches!(err, DatasetError::OtherConfig { .. }), "{err}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn runs_side_by_side_never_read_a_half_written_dataset_toml() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (one, two) = (
+            SimConfig {
+                segments: 1,
+                ..tiny()
+            },
+            tiny(),
+        );
+        simulate_dataset(&two, dir.path(), false, 1, &|_, _| {}).expect("sim");
+        let toml_path = dir.path().join(DATASET_TOML);
+        // The same config again leaves the file alone.
+        let inode = |p: &Path| {
+            use std::os::unix::fs::MetadataExt;
+            std::fs::metadata(p).expect("metadata").ino()
+        };
+        let before = inode(&toml_path);
+        simulate_dataset(&two, dir.path(), false, 1, &|_, _| {}).expect("sim");
+        assert_eq!(inode(&toml_path), before, "rewritten with the same content");
+        // Two runs that keep rewriting it (their segment counts differ) and one that keeps
+        // reading it: every read is one whole config. The first failure stops all three.
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let failures = Mutex::new(Vec::<String>::new());
+        let fail = |why: String| {
+            stop.store(true, Ordering::Relaxed);
+            failures.lock().expect("lock").push(why);
+        };
+        std::thread::scope(|s| {
+            for cfg in [&one, &two] {
+                let (stop, fail, dir) = (&stop, &fail, dir.path());
+                s.spawn(move || {
+                    while !stop.load(Ordering::Relaxed) {
+                        if let Err(e) = simulate_dataset(cfg, dir, false, 1, &|_, _| {}) {
+                            fail(format!("a run failed: {e}"));
+                        }
+                    }
+                });
+            }
+            for _ in 0..2000 {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let read = std::fs::read_to_string(&toml_path)
+                    .map_err(|e| e.to_string())
+                    .and_then(|text| {
+                        stalefusion_config::from_str::<SimConfig>(&text, &toml_path)
+                            .map_err(|e| format!("{e}: {text:?}"))
+                    });
+                match read {
+                    Ok(read) if read == one || read == two => {}
+                    Ok(read) => fail(format!("read another config: {read:?}")),
+                    Err(e) => fail(format!("read a broken file: {e}")),
+                }
+            }
+            stop.store(true, Ordering::Relaxed);
+        });
+        let failures = failures.into_inner().expect("lock");
+        assert!(failures.is_empty(), "{failures:#?}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+            .collect();
+        assert!(left.is_empty(), "temporary files left: {left:?}");
     }
 }
