@@ -20,7 +20,7 @@
 # (this model only, e.g. baseline-s2; with --no-collect), --curves (staleness curves, -200 ...
 # +200 ms, of seed 1's baseline and augmented under both conventions, at most
 # --curve-samples 300 frames per point), --on-vehicle (seed 1's models on the validation logs
-# of configs/sim/busy.toml under the three stale-data policies), --baseline-config /
+# of configs/sim/busy.toml under the four stale-data policies), --baseline-config /
 # --augmented-config <run.toml> (defaults configs/train/small-{baseline,augmented}.toml),
 # --runs <dir> (default out/runs), --results <file> (default docs/results.md), --bin
 # <stalefusion>, --jobs N (N models at once; 2 trains about 1.6x the samples per hour of one
@@ -107,7 +107,7 @@ fi
 start=$(date +%s)
 base_sets=synchronized,camera-stale-100ms@on-time,camera-stale-100ms@capture,camera-dropout,lidar-stale-100ms,radar-stale-100ms
 aug_sets=synchronized,camera-stale-100ms@on-time,camera-stale-100ms@capture,lidar-stale-100ms,radar-stale-100ms
-policy_sets=on-vehicle+consume,on-vehicle+drop,on-vehicle+threshold-150ms
+policy_sets=on-vehicle+consume,on-vehicle+drop,on-vehicle+drop-camera,on-vehicle+threshold-150ms
 # The busy logs hold 4 segments: every 2nd is validation.
 busy=(--set 'data.sim.0.config="configs/sim/busy.toml"' --set 'data.sim.0.dir="out/sim/busy"'
     --set data.val_every=2)
@@ -239,7 +239,8 @@ first="$runs/${names[0]}"
         echo "On-vehicle policies (the paper's recommendation), seed 1's models on the validation"
         echo "logs of \`configs/sim/busy.toml\` (every 2nd of 4), \`on-vehicle\` mode: what had"
         echo "arrived by the decision time; \`+consume\` keeps every modality, \`+drop\` drops the"
-        echo "stale one, \`+threshold-150ms\` drops one staler than 150 ms:"
+        echo "stale one, \`+drop-camera\` drops a late image and consumes a late sweep,"
+        echo "\`+threshold-150ms\` drops one staler than 150 ms:"
         echo
         echo "$policy_table"
     fi

@@ -534,7 +534,7 @@ pub struct EvalSet {
     /// The reference convention, where the name gives one (`@on-time`, `@capture`); else the
     /// run's `data.sample.reference`.
     pub reference: Option<Reference>,
-    /// A policy for stale data applied to every sample (`+consume`, `+drop`,
+    /// A policy for stale data applied to every sample (`+consume`, `+drop`, `+drop-camera`,
     /// `+threshold-<ms>ms`): the modality it drops is dropped at inference, on top of `drop`.
     pub policy: Option<Policy>,
 }
@@ -583,7 +583,7 @@ impl EvalSet {
     }
 }
 
-/// `consume`, `drop` or `threshold-<ms>ms`.
+/// `consume`, `drop`, `drop-<modality>` or `threshold-<ms>ms`.
 fn parse_policy(name: &str) -> Result<Policy, String> {
     if let Some(ms) = name
         .strip_prefix("threshold-")
@@ -595,10 +595,11 @@ fn parse_policy(name: &str) -> Result<Policy, String> {
         return Policy::from_name("threshold", ms / 1000.0);
     }
     match name {
-        "consume" | "drop" => Policy::from_name(name, 0.0),
-        _ => Err(format!(
-            "unknown policy {name:?}: expected consume, drop or threshold-<ms>ms"
+        "threshold" => Err(format!(
+            "policy {name:?}: give the threshold, e.g. threshold-150ms"
         )),
+        _ => Policy::from_name(name, 0.0)
+            .map_err(|_| format!("unknown policy {name:?}: expected consume, drop, drop-<modality> or threshold-<ms>ms")),
     }
 }
 
@@ -789,9 +790,17 @@ steps = 10
             EvalSet::parse("on-vehicle+drop").expect("set").policy,
             Some(Policy::Drop)
         );
+        assert_eq!(
+            EvalSet::parse("on-vehicle+drop-camera")
+                .expect("set")
+                .policy,
+            Some(Policy::DropStale(Modality::Camera))
+        );
         assert_eq!(EvalSet::parse("on-vehicle").expect("set").policy, None);
         for bad in [
             "on-vehicle+sometimes",
+            "on-vehicle+threshold",
+            "on-vehicle+drop-sonar",
             "on-vehicle+threshold-xms",
             "on-vehicle+threshold--5ms",
         ] {

@@ -1,6 +1,7 @@
 //! What to do with stale data on the vehicle: the paper's recommendation (consume a modality
 //! stale below a threshold, drop one staler than that) and the two extremes it is measured
-//! against (always consume, always drop).
+//! against (always consume, always drop), and one per modality (drop a late image, consume a
+//! late sweep).
 
 use stalefusion_data::Staleness;
 use stalefusion_fusion::Modality;
@@ -51,11 +52,27 @@ pub enum Policy {
     Consume,
     /// Drop the stalest modality that is not on time (or missing).
     Drop,
+    /// Drop this modality whenever it is not on time (or missing) and consume any other
+    /// stale one: `drop-camera` keeps a late LiDAR sweep (eq. 2 moves its points to the
+    /// on-time `T_C`) but not a late image (whose pixels cannot be moved).
+    DropStale(Modality),
 }
 
 impl Policy {
-    /// Parses `threshold`, `consume` or `drop`; `threshold_s` is the threshold's.
+    /// Parses `threshold`, `consume`, `drop` or `drop-<modality>`; `threshold_s` is the
+    /// threshold's.
     pub fn from_name(name: &str, threshold_s: f64) -> Result<Self, String> {
+        if let Some(m) = name.strip_prefix("drop-") {
+            return [Modality::Camera, Modality::Lidar, Modality::Radar]
+                .into_iter()
+                .find(|c| c.name() == m)
+                .map(Policy::DropStale)
+                .ok_or_else(|| {
+                    format!(
+                        "unknown policy {name:?}: expected drop-camera, drop-lidar or drop-radar"
+                    )
+                });
+        }
         match name {
             "threshold" if threshold_s.is_finite() && threshold_s >= 0.0 => {
                 Ok(Policy::Threshold { threshold_s })
@@ -64,27 +81,34 @@ impl Policy {
             "consume" => Ok(Policy::Consume),
             "drop" => Ok(Policy::Drop),
             other => Err(format!(
-                "unknown policy {other:?}: expected threshold, consume or drop"
+                "unknown policy {other:?}: expected threshold, consume, drop or drop-<modality>"
             )),
         }
     }
 
-    /// The name in tables: `threshold-150ms`, `consume` or `drop`.
+    /// The name in tables: `threshold-150ms`, `consume`, `drop` or `drop-camera`.
     pub fn name(&self) -> String {
         match self {
             Policy::Threshold { threshold_s } => format!("threshold-{:.0}ms", threshold_s * 1e3),
             Policy::Consume => "consume".into(),
             Policy::Drop => "drop".into(),
+            Policy::DropStale(m) => format!("drop-{}", m.name()),
+        }
+    }
+
+    /// The staleness above which modality `m` is dropped, seconds.
+    fn threshold_s(&self, m: Modality) -> f64 {
+        match *self {
+            Policy::Threshold { threshold_s } => threshold_s,
+            Policy::Consume => f64::INFINITY,
+            Policy::Drop => ON_TIME_S,
+            Policy::DropStale(d) if d == m => ON_TIME_S,
+            Policy::DropStale(_) => f64::INFINITY,
         }
     }
 
     /// The choice for one sample of the given staleness.
     pub fn decide(&self, s: &Staleness) -> Branch {
-        let threshold_s = match *self {
-            Policy::Threshold { threshold_s } => threshold_s,
-            Policy::Consume => f64::INFINITY,
-            Policy::Drop => ON_TIME_S,
-        };
         let staleness = [
             (Modality::Lidar, s.lidar_s),
             (Modality::Camera, Some(s.camera_s)),
@@ -95,7 +119,7 @@ impl Policy {
         for (m, v) in staleness {
             // A missing modality is dropped under every policy: it counts as infinitely stale.
             let (v, over) = match v {
-                Some(v) => (v, v > threshold_s),
+                Some(v) => (v, v > self.threshold_s(m)),
                 None => (f64::INFINITY, true),
             };
             if over && worst.is_none_or(|(_, w)| v > w) {
@@ -211,6 +235,39 @@ mod tests {
         assert!(Policy::from_name("threshold", -1.0).is_err());
         let e = Policy::from_name("sometimes", 0.1).unwrap_err();
         assert!(e.contains("sometimes") && e.contains("consume"), "{e}");
+    }
+
+    #[test]
+    fn drop_camera_drops_a_late_image_and_consumes_a_late_sweep() {
+        let p = Policy::from_name("drop-camera", 0.15).expect("policy");
+        assert_eq!(p, Policy::DropStale(Modality::Camera));
+        assert_eq!(p.name(), "drop-camera");
+        // A late image (however little) is dropped, a late sweep of any age is consumed.
+        assert_eq!(
+            p.decide(&st(0.05, Some(0.0), Some(0.0))),
+            Branch::Drop(Modality::Camera)
+        );
+        assert_eq!(
+            p.decide(&st(0.0, Some(0.3), Some(0.0))),
+            Branch::ConsumeStale(Modality::Lidar)
+        );
+        // Both late: the image goes, the sweep stays and is what the detections are made of.
+        let both = st(0.1, Some(0.1), Some(0.0));
+        assert_eq!(p.decide(&both), Branch::Drop(Modality::Camera));
+        let d: Vec<Modality> = p.decide(&both).dropped().into_iter().collect();
+        assert_eq!(consumed_staleness(&both, &d), Some(0.1));
+        // A missing sweep is still dropped; an image in the on-time band is kept.
+        assert_eq!(
+            p.decide(&st(0.0, None, Some(0.0))),
+            Branch::Drop(Modality::Lidar)
+        );
+        assert_eq!(p.decide(&st(0.01, Some(0.0), Some(0.0))), Branch::Fresh);
+        assert_eq!(
+            Policy::from_name("drop-lidar", 0.0),
+            Ok(Policy::DropStale(Modality::Lidar))
+        );
+        let e = Policy::from_name("drop-sonar", 0.0).unwrap_err();
+        assert!(e.contains("drop-sonar") && e.contains("drop-camera"), "{e}");
     }
 
     #[test]

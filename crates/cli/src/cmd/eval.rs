@@ -27,7 +27,8 @@ use crate::cmd::train::{run_dir, simulation_bar};
 /// decision time). A set name may end in @on-time or @capture to assemble it under that
 /// reference convention (default: the config's data.sample.reference; docs/data.md), e.g.
 /// camera-stale-100ms@capture. A set name may also carry a policy for stale data applied to
-/// each sample before the convention, +consume, +drop or +threshold-<ms>ms (the paper's
+/// each sample before the convention, +consume, +drop, +drop-camera (a late image dropped,
+/// a late sweep consumed; also drop-lidar, drop-radar) or +threshold-<ms>ms (the paper's
 /// on-vehicle recommendation: on-vehicle+threshold-150ms); the table then lists how many
 /// samples took each branch. The matching rule is in docs/evaluation.md.
 #[derive(clap::Args)]

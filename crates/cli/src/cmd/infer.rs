@@ -34,7 +34,9 @@ pub struct Args {
     out: PathBuf,
     /// What to do with stale data: threshold (the paper's: drop a modality staler than
     /// --threshold-ms or missing, consume one stale below it), consume (everything that
-    /// arrived, however stale) or drop (every modality that is not on time).
+    /// arrived, however stale), drop (every modality that is not on time) or
+    /// drop-<camera|lidar|radar> (that modality whenever it is not on time, any other
+    /// consumed however stale).
     #[arg(long, default_value = "threshold")]
     policy: String,
     /// Staleness above which a modality is dropped instead of consumed, ms (--policy threshold).
