@@ -25,7 +25,9 @@ job() {
     done
     mkdir -p "$(dirname "$log")"
     echo "started: $* (output in $log)" >&2
-    "$@" > "$log" 2>&1 &
+    # Appended: a resumed run keeps the output of its earlier attempts.
+    echo "=== $(date -u '+%Y-%m-%d %H:%M:%S') $*" >> "$log"
+    "$@" >> "$log" 2>&1 &
     jobs_log[$!]="$log"
 }
 
