@@ -28,8 +28,8 @@
 # the table / no table); arguments after `--` are `--set` overrides passed to every command.
 #
 # Resumable: each model resumes from its last checkpoint; finished calibrations and
-# evaluations are kept. Budget on 2 AVX-512 cores with --jobs 2: about 50 min per pair of
-# models (7000 steps each), so about 2.5 h for the five.
+# evaluations are kept. Budget on 2 AVX-512 cores with --jobs 2: 50-95 min per pair of
+# models (7000 steps each), so 2.5-4.5 h for the five.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 self=scripts/$(basename "$0")

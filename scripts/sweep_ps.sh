@@ -23,7 +23,7 @@
 # Resumable: finished runs (with eval/metrics.json) are skipped, interrupted ones resume from
 # their last checkpoint. Arguments after `--` are `--set` overrides passed to `train`,
 # `calibrate` and `eval`. Budget on 2 AVX-512 cores with --jobs 2: two runs of 2000 steps
-# side by side take about 15 min, so the nine about 75 min.
+# side by side take 15-23 min (machines differ), so the nine 75-115 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 self=scripts/$(basename "$0")
