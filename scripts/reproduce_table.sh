@@ -112,6 +112,16 @@ policy_sets=on-vehicle+consume,on-vehicle+drop,on-vehicle+drop-camera,on-vehicle
 busy=(--set 'data.sim.0.config="configs/sim/busy.toml"' --set 'data.sim.0.dir="out/sim/busy"'
     --set data.val_every=2)
 
+# Whether the evaluation `$1` (metrics.json) holds every set of the comma list `$2`: an
+# evaluation made before a set was added to the lists above is run again.
+has_sets() {
+    [[ -f "$1" ]] || return 1
+    local s
+    for s in ${2//,/ }; do
+        grep -q "\"set\": *\"$s\"" "$1" || return 1
+    done
+}
+
 # One model: train (resuming), calibrate, evaluate; what exists is kept.
 one() {
     local name="$1" cfg="$2" overrides="$3"
@@ -128,7 +138,7 @@ one() {
         "${bin[@]}" calibrate --config "$cfg" --checkpoint "$dir" "${sets[@]}"
     local table_sets="$aug_sets"
     [[ "$name" == baseline* ]] && table_sets="$base_sets"
-    [[ -f "$dir/eval/metrics.json" ]] ||
+    has_sets "$dir/eval/metrics.json" "$table_sets" ||
         "${bin[@]}" eval --config "$cfg" --checkpoint "$dir" --out "$dir/eval" \
             --sets "$table_sets" "${sets[@]}"
     [[ "$name" == baseline || "$name" == augmented ]] || return 0
@@ -146,7 +156,8 @@ one() {
                     --set "data.sample.reference=\"$reference\""
         done
     fi
-    if [[ "$on_vehicle" == 1 && ! -f "$dir/eval-on-vehicle/metrics.json" ]]; then
+    if [[ "$on_vehicle" == 1 ]] &&
+        ! has_sets "$dir/eval-on-vehicle/metrics.json" "synchronized,$policy_sets"; then
         "${bin[@]}" eval --config "$cfg" --checkpoint "$dir" --out "$dir/eval-on-vehicle" \
             --sets "synchronized,$policy_sets" "${sets[@]}" "${busy[@]}"
     fi

@@ -56,9 +56,7 @@ pub fn save_config(cfg: &DetectorConfig, dir: &Path) -> Result<(), DetectorError
 
 fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), DetectorError> {
     let path = dir.join(name);
-    let tmp = dir.join(format!("{name}.tmp"));
-    fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
-    fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))
+    stalefusion_logs::atomic::write_atomic(&path, bytes).map_err(|e| io_err(&path, e))
 }
 
 /// Reads the config saved in the model directory `dir`; configs saved before a field existed

@@ -11,6 +11,7 @@
 //! Damaged files (truncated, corrupt chunks) stay readable where they are intact; every error
 //! from file content names the file and the byte offset of the record ([`Damage`]).
 
+pub mod atomic;
 pub mod codec;
 mod error;
 mod fastindex;

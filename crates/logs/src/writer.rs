@@ -5,7 +5,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use foxglove::Encode;
 use stalefusion_geom::{CameraModel, Nanos, Pose};
@@ -91,7 +90,7 @@ impl LogWriter {
     /// Starts a log at `path`.
     pub fn create_with(path: impl AsRef<Path>, options: WriterOptions) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let tmp = tmp_path(&path);
+        let tmp = crate::atomic::tmp_path(&path);
         let file = File::create(&tmp).map_err(|source| LogError::Io {
             path: tmp.clone(),
             source,
@@ -398,21 +397,6 @@ impl LogWriter {
         std::fs::rename(&self.tmp, &self.path).map_err(io(&self.path))?;
         Ok(())
     }
-}
-
-/// `<path>.<pid>-<n>.tmp`: a name of its own per writer. Two runs started at once on a
-/// dataset that is not simulated yet write the same segments; with one shared `<path>.tmp`
-/// they would write into one file and the second rename would fail. Each now finishes its own
-/// copy and the last rename wins (the simulator's copies are byte-identical).
-fn tmp_path(path: &Path) -> PathBuf {
-    static NEXT: AtomicU64 = AtomicU64::new(0);
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(format!(
-        ".{}-{}.tmp",
-        std::process::id(),
-        NEXT.fetch_add(1, Ordering::Relaxed)
-    ));
-    PathBuf::from(tmp)
 }
 
 impl Drop for LogWriter {

@@ -4,7 +4,6 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
@@ -106,7 +105,8 @@ pub fn simulate_dataset(
     // file is rewritten only when it changes, and then by a rename, so that no run reads it
     // half-written.
     if previous.as_deref() != Some(resolved.as_str()) {
-        replace_file(&toml_path, &resolved).map_err(io(&toml_path))?;
+        stalefusion_logs::atomic::write_atomic(&toml_path, resolved.as_bytes())
+            .map_err(io(&toml_path))?;
     }
     let todo = missing_segments(cfg, dir, force);
     if todo.is_empty() {
@@ -139,23 +139,6 @@ pub fn simulate_dataset(
             })
             .collect()
     })
-}
-
-/// Writes `contents` to `path` through a file of its own beside it and a rename.
-fn replace_file(path: &Path, contents: &str) -> std::io::Result<()> {
-    static NEXT: AtomicUsize = AtomicUsize::new(0);
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(format!(
-        ".{}-{}.tmp",
-        std::process::id(),
-        NEXT.fetch_add(1, Ordering::Relaxed)
-    ));
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, contents)
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .inspect_err(|_| {
-            let _ = std::fs::remove_file(&tmp);
-        })
 }
 
 #[cfg(test)]
@@ -221,7 +204,8 @@ mod tests {
         assert_eq!(inode(&toml_path), before, "rewritten with the same content");
         // Two runs that keep rewriting it (their segment counts differ) and one that keeps
         // reading it: every read is one whole config. The first failure stops all three.
-        let stop = std::sync::atomic::AtomicBool::new(false);
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = AtomicBool::new(false);
         let failures = Mutex::new(Vec::<String>::new());
         let fail = |why: String| {
             stop.store(true, Ordering::Relaxed);

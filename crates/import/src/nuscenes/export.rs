@@ -174,13 +174,10 @@ fn create_dir(dir: &Path) -> Result<(), ImportError> {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ImportError> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes)
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|source| ImportError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
+    stalefusion_logs::atomic::write_atomic(path, bytes).map_err(|source| ImportError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// One log as one scene; returns its `log` token.
