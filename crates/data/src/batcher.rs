@@ -29,6 +29,7 @@
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
+use crate::config::LIDAR_DEPTH_FEATURE;
 use crate::error::{DataError, Result};
 use crate::pillars::Pillars;
 use crate::sample::{Sample, SampleKey, SampleMeta};
@@ -46,6 +47,9 @@ pub struct SampleBatch {
     pub lidar_points: Tensor<4>,
     /// `[B, P, N_L]` LiDAR mask, 1.0 real point, 0.0 padding.
     pub lidar_mask: Tensor<3>,
+    /// `[B, P·4^l]` for `l = 0, 1, 2`: the nearest LiDAR depth (m, `0` = no point) of every
+    /// pillar cell, and of its half and quarter cells ([`Pillars::nearest_levels`]).
+    pub lidar_nearest: [Tensor<2>; 3],
     /// `[B, P, N_R, D_R]` dense radar pillars.
     pub radar_points: Tensor<4>,
     /// `[B, P, N_R]` radar mask, 1.0 real point, 0.0 padding.
@@ -240,6 +244,18 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
         )));
     }
     let p = lidar.grid.0 * lidar.grid.1;
+    let stride = w.div_ceil(lidar.grid.1) as f32;
+    let mut nearest: [Vec<f32>; 3] = Default::default();
+    for s in samples {
+        let levels = s.lidar_pillars.nearest_levels(LIDAR_DEPTH_FEATURE, stride);
+        for (all, one) in nearest.iter_mut().zip(levels) {
+            all.extend(one);
+        }
+    }
+    let lidar_nearest = nearest.map(|v| {
+        let cells = v.len() / b;
+        Tensor::from_data(TensorData::new(v, [b, cells]), device)
+    });
 
     let num_targets: Vec<usize> = samples.iter().map(|s| s.targets.len()).collect();
     let t = stack_targets(samples, &num_targets, w, h)?;
@@ -254,6 +270,7 @@ pub fn to_tensors(samples: &[Sample], device: &Device) -> Result<SampleBatch> {
         image: Tensor::from_data(TensorData::new(image, [b, 3, h, w]), device),
         lidar_points: Tensor::from_data(TensorData::new(lidar.features, [b, p, nl, dl]), device),
         lidar_mask: Tensor::from_data(TensorData::new(lidar.mask, [b, p, nl]), device),
+        lidar_nearest,
         radar_points: Tensor::from_data(TensorData::new(radar.features, [b, p, nr, dr]), device),
         radar_mask: Tensor::from_data(TensorData::new(radar.mask, [b, p, nr]), device),
         classes: Tensor::from_data(TensorData::new(t.classes, [b, m]), device),

@@ -440,6 +440,9 @@ impl SampleConfig {
 /// `dt = T_C - T_i` (s). `dt` is last so the ablation drops the last column.
 pub const LIDAR_FEATURES: [&str; 6] = ["x", "y", "z", "intensity", "range", "dt"];
 
+/// The LiDAR feature the detector reads depth from: `z`, the distance along the camera axis.
+pub const LIDAR_DEPTH_FEATURE: usize = 2;
+
 /// Radar point features: camera-frame position (m), RCS (dBsm), SNR (dB), Doppler (m/s),
 /// Doppler interval (m/s), `dt` (s).
 pub const RADAR_FEATURES: [&str; 8] = [

@@ -90,8 +90,9 @@ pub mod stats;
 
 pub use batcher::{BOX3_VALUES, SampleBatch, SampleBatcher, to_tensors};
 pub use config::{
-    IgnoreRule, LIDAR_FEATURES, LabelTiming, MAX_LABEL_GAP_S, Mode, Normalization,
-    PILLAR_EXTRA_FEATURES, RADAR_FEATURES, Reference, SampleConfig, point_feature_scale,
+    IgnoreRule, LIDAR_DEPTH_FEATURE, LIDAR_FEATURES, LabelTiming, MAX_LABEL_GAP_S, Mode,
+    Normalization, PILLAR_EXTRA_FEATURES, RADAR_FEATURES, Reference, SampleConfig,
+    point_feature_scale,
 };
 pub use dataset::{DEFAULT_OPEN_READERS, Dataset};
 pub use error::{DataError, Result};

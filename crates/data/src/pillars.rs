@@ -90,6 +90,50 @@ impl Pillars {
         nearest
     }
 
+    /// The nearest-depth maps of the detector's depth read, at 1x, 2x and 4x the grid's
+    /// resolution (level `l`: `[grid_h·2^l · grid_w·2^l]`, row-major): the smallest positive
+    /// value of point feature `feature` over the real points whose pixel falls in that cell,
+    /// `0` where none does. A point's half and quarter cell come from its pixel's offsets to
+    /// the cell centre (the last two features: `u`, then `v`) at a cell size of `stride`
+    /// pixels; built here once per sample instead of as `[B, P, N, 16]` tensors per forward.
+    pub fn nearest_levels(&self, feature: usize, stride: f32) -> [Vec<f32>; 3] {
+        let (gh, gw, n, d) = (self.grid_h, self.grid_w, self.max_points, self.num_features);
+        let mut levels = [1usize, 2, 4].map(|f| vec![f32::MAX; gh * f * gw * f]);
+        // The quarter of the cell an offset falls in (0..4), as the f32 expression
+        // `floor((offset + s/2) / (s/4))` clamped; a half is two quarters.
+        let quarter = |offset: f32| {
+            ((offset + stride / 2.0) / (stride / 4.0))
+                .floor()
+                .clamp(0.0, 3.0) as usize
+        };
+        for (p, &cell) in self.cells.iter().enumerate() {
+            let (row, col) = (cell as usize / gw.max(1), cell as usize % gw.max(1));
+            for slot in 0..n {
+                let i = p * n + slot;
+                let pt = &self.features[i * d..(i + 1) * d];
+                let z = pt[feature];
+                if self.mask[i] == 0 || z.is_nan() || z <= 0.0 {
+                    continue;
+                }
+                let (qr, qc) = (quarter(pt[d - 1]), quarter(pt[d - 2]));
+                let cells = [
+                    row * gw + col,
+                    (row * 2 + qr / 2) * gw * 2 + col * 2 + qc / 2,
+                    (row * 4 + qr) * gw * 4 + col * 4 + qc,
+                ];
+                for (map, c) in levels.iter_mut().zip(cells) {
+                    map[c] = map[c].min(z);
+                }
+            }
+        }
+        for map in &mut levels {
+            for z in map.iter_mut().filter(|z| **z == f32::MAX) {
+                *z = 0.0;
+            }
+        }
+        levels
+    }
+
     /// Lengths of the dense layout: `grid_h * grid_w * N * D` features and
     /// `grid_h * grid_w * N` mask values.
     pub fn dense_len(&self) -> (usize, usize) {

@@ -188,3 +188,42 @@ fn nearest_per_cell_takes_the_smallest_positive_value_of_real_points() {
     assert_eq!(got[0], 7.0);
     assert!(got[1].is_infinite() && got[2].is_infinite(), "{got:?}");
 }
+
+/// The depth read's maps at 1x, 2x and 4x the grid, by hand: a 1 x 2 grid of 8-pixel cells.
+#[test]
+fn nearest_levels_place_each_point_by_its_pixel() {
+    let point = |u: f32, v: f32, z: f32| ([u, v], [0.0, 0.0, z, 0.0, z.abs(), 0.0]);
+    let set = point_set(&[
+        point(1.0, 1.0, 5.0),   // cell 0, top-left quarter
+        point(7.0, 7.0, 3.0),   // cell 0, bottom-right quarter
+        point(6.0, 1.0, 2.0),   // cell 0, top-right quarter: the cell's nearest
+        point(12.0, 4.0, -1.0), // cell 1, behind the camera: never a depth
+        point(9.0, 2.0, 4.0),   // cell 1, second quarter row, first column
+    ]);
+    let p = bin_points(&set, 16, 8, 8, 4, &mut ChaCha8Rng::seed_from_u64(0));
+    let [l0, l1, l2] = p.nearest_levels(2, 8.0);
+    assert_eq!(l0, vec![2.0, 4.0]);
+    #[rustfmt::skip]
+    assert_eq!(l1, vec![
+        5.0, 2.0, 4.0, 0.0,
+        0.0, 3.0, 0.0, 0.0,
+    ]);
+    let mut want = vec![0.0; 4 * 8];
+    want[0] = 5.0;
+    want[3] = 2.0;
+    want[3 * 8 + 3] = 3.0;
+    want[8 + 4] = 4.0;
+    assert_eq!(l2, want);
+    // No point at all: every level is empty.
+    let none = bin_points(
+        &point_set(&[]),
+        16,
+        8,
+        8,
+        4,
+        &mut ChaCha8Rng::seed_from_u64(0),
+    );
+    let [e0, e1, e2] = none.nearest_levels(2, 8.0);
+    assert_eq!((e0.len(), e1.len(), e2.len()), (2, 8, 32));
+    assert!(e0.iter().chain(&e1).chain(&e2).all(|&z| z == 0.0));
+}

@@ -24,7 +24,7 @@ use crate::targets::image_targets;
 
 /// Column of the LiDAR point features holding the depth `z` (camera frame, metres), as the
 /// data pipeline lays them out (`stalefusion_data::LIDAR_FEATURES`).
-pub const LIDAR_DEPTH_FEATURE: usize = 2;
+pub use stalefusion_data::LIDAR_DEPTH_FEATURE;
 
 impl DetectorConfig {
     /// Builds the detector on `device`.
@@ -172,77 +172,24 @@ impl Detector {
     ///
     /// [`depth_fine_cells`]: stalefusion_dino::DinoHead::depth_fine_cells
     pub fn lidar_depth_map(&self, batch: &SampleBatch, opts: &ForwardOptions) -> DepthMap {
-        let [b, p, n, d] = batch.lidar_points.dims();
-        let device = batch.lidar_points.device();
-        let feature = |i: usize| {
-            batch
-                .lidar_points
-                .clone()
-                .narrow(3, i, 1)
-                .reshape([b, p, n])
-        };
-        let z = feature(LIDAR_DEPTH_FEATURE);
-        // Padding, non-positive depths and every point of a dropped LiDAR never win the
-        // minimum; a cell left at the sentinel has no point (0).
-        let dropped = TensorData::new(opts.dropped(Modality::Lidar, b), [b]);
-        let dropped = Tensor::<1, Bool>::from_data(dropped, &device)
-            .reshape([b, 1, 1])
-            .expand([b, p, n]);
-        let unusable = batch
-            .lidar_mask
-            .clone()
-            .lower_equal_elem(0.5)
-            .bool_or(z.clone().lower_equal_elem(0.0))
-            .bool_or(dropped);
-        let z = z.mask_fill(unusable, f32::MAX);
-        let nearest_of = |z: Tensor<3>| {
-            let empty = z.clone().greater_equal_elem(f32::MAX);
-            z.mask_fill(empty, 0.0)
-        };
-        let coarse = nearest_of(z.clone().min_dim(2)).reshape([b, p]);
-        let map = DepthMap::from_nearest(coarse, batch.grid, self.head.ln_depth_prior());
+        // The loader built the maps (`SampleBatch::lidar_nearest`); a dropped LiDAR's are
+        // zeroed, so its cells read the prior like cells without a point.
+        let b = batch.batch_size();
+        let keep: Vec<f32> = opts
+            .dropped(Modality::Lidar, b)
+            .into_iter()
+            .map(|dropped| if dropped { 0.0 } else { 1.0 })
+            .collect();
+        let keep = Tensor::<2>::from_data(
+            TensorData::new(keep, [b, 1]),
+            &batch.lidar_nearest[0].device(),
+        );
+        let level = |l: usize| batch.lidar_nearest[l].clone() * keep.clone();
+        let map = DepthMap::from_nearest(level(0), batch.grid, self.head.ln_depth_prior());
         if !self.head.depth_fine_cells() {
             return map;
         }
-        // The quarter of the cell each point's pixel falls in, per axis (0..4): the pillar
-        // features end with the pixel's offsets to the cell centre.
-        let (gh, gw) = batch.grid;
-        let stride = batch.image_size.0.div_ceil(gw.max(1)) as f32;
-        let quarter = |i: usize| {
-            feature(i)
-                .add_scalar(stride / 2.0)
-                .div_scalar(stride / 4.0)
-                .floor()
-                .clamp(0.0, 3.0)
-        };
-        let sub = quarter(d - 1).mul_scalar(4.0) + quarter(d - 2);
-        // [B, P, N, 16]: each point's depth in the column of its sub-cell, the sentinel
-        // elsewhere; the minimum over the points is the sub-cell's nearest.
-        let ids = Tensor::<1, Int>::arange(0..16, &device)
-            .float()
-            .reshape([1, 1, 1, 16]);
-        let other = sub
-            .unsqueeze_dim::<4>(3)
-            .expand([b, p, n, 16])
-            .not_equal(ids.expand([b, p, n, 16]));
-        let z16 = z
-            .unsqueeze_dim::<4>(3)
-            .expand([b, p, n, 16])
-            .mask_fill(other, f32::MAX)
-            .min_dim(2)
-            .reshape([b, gh, gw, 4, 4]);
-        // Quarter cells, then half cells (the minimum over 2 x 2 quarters), row-major.
-        let half = z16
-            .clone()
-            .reshape([b, gh, gw, 2, 2, 2, 2])
-            .min_dim(6)
-            .min_dim(4)
-            .reshape([b, gh, gw, 2, 2]);
-        let grid_of = |t: Tensor<5>, f: usize| {
-            nearest_of(t.permute([0, 1, 3, 2, 4]).reshape([b, gh * f, gw * f]))
-                .reshape([b, gh * f * gw * f])
-        };
-        map.with_fine_levels(vec![grid_of(half, 2), grid_of(z16, 4)])
+        map.with_fine_levels(vec![level(1), level(2)])
     }
 
     /// The full forward pass.
