@@ -43,6 +43,12 @@ build() { # rev -> path of its binary
     fi
     echo "$root/bin-$sha"
 }
+# The worktree builds write the shared target's release binary; put this checkout's back after.
+main_bin="$CARGO_TARGET_DIR/release/stalefusion"
+if [[ -x $main_bin ]]; then
+    cp -p "$main_bin" "$root/main-bin.keep"
+    trap 'mv -f "$root/main-bin.keep" "$main_bin"' EXIT
+fi
 bin_a=$(build "$rev_a")
 bin_b=$(build "$rev_b")
 echo "A = $rev_a ($bin_a), B = $rev_b ($bin_b), $rounds rounds of: bench model ${bench_args[*]}" >&2
