@@ -13,7 +13,7 @@
 #   scripts/sweep_ps.sh --collect            # only the final table and figure
 #
 # Options: --config <run.toml> (default configs/train/small-augmented.toml),
-#          --values "0 0.0025 0.0125 0.05 0.1 0.2 0.5", --seed2-values "0 0.0125" (these
+#          --values "0 0.0025 0.0125 0.05 0.1 0.2 0.5", --seed2-values "0 0.0125 0.1 0.5" (these
 #          also at training seed 2, as ps-<P_S>-s2; "" for none), --steps 2000 (training steps
 #          per run; the cosine schedule spans them), --seed N (only the runs of seed N),
 #          --out <dir> (default out/sweep),
@@ -23,14 +23,14 @@
 # Resumable: finished runs (with eval/metrics.json) are skipped, interrupted ones resume from
 # their last checkpoint. Arguments after `--` are `--set` overrides passed to `train`,
 # `calibrate` and `eval`. Budget on 2 AVX-512 cores with --jobs 2: two runs of 2000 steps
-# side by side take 15-23 min (machines differ), so the nine 75-115 min.
+# side by side take 15-23 min (machines differ), so the eleven 90-140 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 self=scripts/$(basename "$0")
 
 config=configs/train/small-augmented.toml
 values="0 0.0025 0.0125 0.05 0.1 0.2 0.5"
-seed2_values="0 0.0125"
+seed2_values="0 0.0125 0.1 0.5"
 only_seed=""
 steps=2000
 out=out/sweep
