@@ -242,9 +242,10 @@ where
     Some(Tensor::from_primitive::<Autodiff<Flex, C>>(out))
 }
 
-/// Fewest output pixels per tile of [`dense_forward`] for it to be used (at 24, for 256
-/// channels at 12x24, it was ~10% slower than Flex's forward).
-const MIN_FORWARD_TILE_PIXELS: usize = 128;
+/// Fewest output pixels per tile of [`dense_forward`] for it to be used: at 24 (256 channels
+/// at 12x24) it was ~10% slower than Flex's forward; at 109 (the fusion's 112 -> 64 channel
+/// 3x3 convolution) it is faster, with the AVX-512 GEMM kernels (the neck's inference 0.63x).
+const MIN_FORWARD_TILE_PIXELS: usize = 64;
 
 /// The geometry of a dense (`groups == 1`) convolution whose forward is faster as the tiled
 /// im2col + GEMM of [`dense_forward`] than as Flex's `conv2d`: every one but the 1x1,
