@@ -38,6 +38,7 @@
 //! `STALEFUSION_CONV` (`fused` or `composed`), read once.
 
 use crate::flex::{as_autodiff, as_flex, autodiff_context};
+use crate::gemm::{Strided, gemm};
 use crate::switch::PathSwitch;
 
 use burn::backend::autodiff::NodeId;
@@ -47,8 +48,8 @@ use burn::backend::autodiff::checkpoint::strategy::{
 };
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-use burn::backend::flex::{FlexTensor, Layout};
-use burn::backend::ops::{FloatTensorOps, ModuleOps};
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::ModuleOps;
 use burn::backend::{
     Autodiff, DispatchAutodiffContext, DispatchKindConversion, DispatchTensor, Flex,
     GradientCheckpointingStrategy, TensorMetadata,
@@ -56,8 +57,8 @@ use burn::backend::{
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
+use burn::tensor::DType;
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::{DType, Shape};
 use rayon::prelude::*;
 
 /// Which implementation [`conv2d`] (and so every YOLOX `BaseConv`) uses.
@@ -304,10 +305,10 @@ fn dense_inference(
 }
 
 /// The forward of a dense (`groups == 1`) convolution as `W[C_out, K] × cols[K, n]` per tile
-/// of output rows of one image (`K = C_in·k_h·k_w`, `cols` the tile's im2col, the tiles sized
-/// as those of [`dense_weight_grad`]), on Flex's matmul, plus the bias. Flex's own forward
-/// transposes the whole input to NHWC on one thread first, and gathers its im2col pixel by
-/// pixel.
+/// of output rows of one image (`K = C_in·k_h·k_w`, `cols` the tile's im2col), each tile a
+/// rayon task with a scratch im2col reused across the tasks of a thread, plus the bias. Flex's
+/// own forward transposes the whole input to NHWC on one thread first, and gathers its im2col
+/// pixel by pixel.
 fn dense_forward(
     x: &FlexTensor,
     weight: &FlexTensor,
@@ -325,21 +326,28 @@ fn dense_forward(
     let split = phased.then(|| kernel::split_rows(slice(&x), w));
     let x_data = split.as_deref().unwrap_or(slice(&x));
     let weight = weight.to_contiguous();
-    let w_mat = weight.clone().with_layout(Layout::new(
-        Shape::new([c_out, k]),
-        vec![k as isize, 1],
-        weight.layout().start_offset(),
-    ));
+    let w_data = slice(&weight);
     let image_len = geo.c_in * geo.in_plane();
-    let parts: Vec<FlexTensor> = (0..geo.batch * tiles_per_image)
+    let parts: Vec<Vec<f32>> = (0..geo.batch * tiles_per_image)
         .into_par_iter()
-        .map(|i| {
+        .map_init(Vec::new, |cols, i| {
             let (b, oh0) = (i / tiles_per_image, (i % tiles_per_image) * rows);
-            let rows = rows.min(h.output - oh0);
+            let n = rows.min(h.output - oh0) * wo;
             let image = &x_data[b * image_len..][..image_len];
-            let cols = kernel::im2col(image, geo, oh0, rows, phased);
-            let cols = FlexTensor::from_data(TensorData::new(cols, [k, rows * wo]));
-            Flex::float_matmul(w_mat.clone(), cols).to_contiguous()
+            cols.resize(k * n, 0.0);
+            kernel::im2col(image, geo, oh0, n / wo, phased, 0..k, cols);
+            let mut out = vec![0.0f32; c_out * n];
+            gemm(
+                [c_out, n, k],
+                &mut out,
+                Strided::row_major(0, n),
+                false,
+                w_data,
+                Strided::row_major(0, k),
+                cols,
+                Strided::row_major(0, n),
+            );
+            out
         })
         .collect();
     let bias = bias.map(|b| b.to_contiguous());
@@ -351,7 +359,7 @@ fn dense_forward(
             let (b, co) = (i / c_out, i % c_out);
             let parts = &parts[b * tiles_per_image..][..tiles_per_image];
             for (dst, part) in dst_plane.chunks_mut(rows * wo).zip(parts) {
-                let src = &slice(part)[co * dst.len()..][..dst.len()];
+                let src = &part[co * dst.len()..][..dst.len()];
                 match bias {
                     Some(bias) => {
                         let bv = bias[co];
@@ -587,102 +595,129 @@ impl Geometry {
 }
 
 /// Work per GEMM below which Flex runs it on one thread (its `PARALLEL_THRESHOLD`, 192³):
-/// the tiles are sized under it, and run in parallel here, rather than nesting parallelism.
+/// the forward's tiles are sized under it, and run in parallel here, rather than nesting
+/// parallelism.
 const GEMM_SERIAL_WORK: usize = 192 * 192 * 192 - 1;
 /// At most this many floats of im2col per tile (1 MiB: cache-sized, bounded memory).
 const TILE_FLOATS: usize = 1 << 18;
+/// Columns of the weight gradient's `K` per task of [`dense_weight_grad`].
+const WEIGHT_GRAD_COLUMNS: usize = 128;
+/// Output channels from which [`dense_weight_grad`] lets `gemm` pack `g` rather than the im2col
+/// (its AVX-512 microkernel spans 64 rows; fewer channels would leave most of it idle).
+const WEIGHT_GRAD_PACK_G: usize = 64;
+/// Tasks [`dense_weight_grad`] aims at (the images are split into groups when the columns
+/// alone give fewer); a constant, so that the sums do not depend on the thread count.
+const WEIGHT_GRAD_TASKS: usize = 8;
 
-/// `∂L/∂W` of a dense (`groups == 1`) convolution as `Σ_tiles g[C_out, n] × cols[n, K]` over
-/// tiles of output rows of one image, `K = C_in·k_h·k_w` and `cols` the tile's im2col.
+/// `∂L/∂W` of a dense (`groups == 1`) convolution, `Σ_tiles g[C_out, n] × colsᵀ[n, K]` over
+/// tiles of output rows, `K = C_in·k_h·k_w` and `cols` the tile's im2col (the input itself
+/// for a 1x1, stride-1, unpadded convolution).
+///
+/// One task per block of [`WEIGHT_GRAD_COLUMNS`] of `K` and group of images: it builds only its
+/// rows of the im2col and accumulates into its block of the gradient tile after tile, so no
+/// partial matrix is made per tile. With [`WEIGHT_GRAD_PACK_G`] output channels or more the
+/// block is stored as `∂L/∂Wᵀ`, so that `gemm` packs only `g` (`C_out` rows) and reads the
+/// im2col in place; with fewer, as `∂L/∂W`, so that its microkernel's rows run along the
+/// block's columns (it then packs the im2col). Image groups are summed in order, so the
+/// gradient does not depend on the thread schedule or count.
 fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> Vec<f32> {
-    let (h, w) = (&geo.h, &geo.w);
-    let k = geo.c_in * geo.taps();
-    let wo = w.output;
-    // A 1x1, stride-1, unpadded convolution's im2col is the input itself.
+    let (h, wo) = (&geo.h, geo.w.output);
+    let (c_out, k) = (geo.c_out, geo.c_in * geo.taps());
+    let (in_plane, plane) = (geo.in_plane(), geo.out_plane());
     let pointwise = geo.is_pointwise();
-    let by_work = GEMM_SERIAL_WORK / (geo.c_out * k).max(1);
-    let by_memory = if pointwise {
-        usize::MAX
-    } else {
-        TILE_FLOATS / k
-    };
-    let rows = (by_work.min(by_memory) / wo).clamp(1, h.output);
-    let tiles: Vec<(usize, usize)> = (0..geo.batch)
-        .flat_map(|b| (0..h.output).step_by(rows).map(move |oh| (b, oh)))
-        .collect();
+    let pack_g = c_out >= WEIGHT_GRAD_PACK_G;
+    let blocks = k.div_ceil(WEIGHT_GRAD_COLUMNS).max(1);
+    let groups = (WEIGHT_GRAD_TASKS / blocks).clamp(1, geo.batch.max(1));
+    let per_group = geo.batch.div_ceil(groups);
     let x_data = slice(x);
-    let parts: Vec<FlexTensor> = tiles
+    let g_data = slice(grad_out);
+    let parts: Vec<Vec<f32>> = (0..groups * blocks)
         .into_par_iter()
-        .map(|(b, oh0)| {
-            let rows = rows.min(h.output - oh0);
-            let n = rows * wo;
-            let g = grad_rows(grad_out, geo, b, oh0, rows);
-            // `cols` as `[K, n]`, read transposed.
-            let cols = if pointwise {
-                x.clone().with_layout(Layout::new(
-                    Shape::new([geo.c_in, n]),
-                    vec![geo.in_plane() as isize, 1],
-                    x.layout().start_offset() + b * geo.c_in * geo.in_plane() + oh0 * wo,
-                ))
+        .map(|task| {
+            let (group, block) = (task / blocks, task % blocks);
+            let columns = block * WEIGHT_GRAD_COLUMNS..((block + 1) * WEIGHT_GRAD_COLUMNS).min(k);
+            let width = columns.len();
+            let mut part = vec![0.0f32; width * c_out];
+            let dst = if pack_g {
+                Strided::col_major(0, c_out)
             } else {
-                let image = &x_data[b * geo.c_in * geo.in_plane()..][..geo.c_in * geo.in_plane()];
-                let cols = kernel::im2col(image, geo, oh0, rows, false);
-                FlexTensor::from_data(TensorData::new(cols, [k, n]))
+                Strided::row_major(0, width)
             };
-            Flex::float_matmul(g, cols.transpose(0, 1))
+            let rows = if pointwise {
+                h.output
+            } else {
+                (TILE_FLOATS / (width * wo)).clamp(1, h.output)
+            };
+            let mut cols = Vec::new();
+            let mut first = true;
+            let images = group * per_group..((group + 1) * per_group).min(geo.batch);
+            for b in images {
+                let image = &x_data[b * geo.c_in * in_plane..][..geo.c_in * in_plane];
+                for oh0 in (0..h.output).step_by(rows) {
+                    let n = rows.min(h.output - oh0) * wo;
+                    let g = Strided::row_major(b * c_out * plane + oh0 * wo, plane);
+                    let (rhs, r): (&[f32], _) = if pointwise {
+                        // `colsᵀ[n, K]` is the input read with the channels as columns.
+                        let at = columns.start * in_plane + oh0 * wo;
+                        (image, Strided::col_major(at, in_plane))
+                    } else {
+                        cols.resize(width * n, 0.0);
+                        kernel::im2col(image, geo, oh0, n / wo, false, columns.clone(), &mut cols);
+                        (&cols, Strided::col_major(0, n))
+                    };
+                    gemm([c_out, width, n], &mut part, dst, !first, g_data, g, rhs, r);
+                    first = false;
+                }
+            }
+            part
         })
         .collect();
-    // Summed in tile order, so that the gradient does not depend on the thread schedule.
-    let mut sum = vec![0.0f32; geo.c_out * k];
-    for part in &parts {
-        sum.iter_mut().zip(slice(part)).for_each(|(a, b)| *a += b);
+    let mut sum = vec![0.0f32; c_out * k];
+    for (task, part) in parts.iter().enumerate() {
+        let start = (task % blocks) * WEIGHT_GRAD_COLUMNS;
+        let width = part.len() / c_out.max(1);
+        for co in 0..c_out {
+            let dst = &mut sum[co * k + start..][..width];
+            if pack_g {
+                dst.iter_mut()
+                    .zip(part.iter().skip(co).step_by(c_out))
+                    .for_each(|(d, v)| *d += v);
+            } else {
+                let src = &part[co * width..][..width];
+                dst.iter_mut().zip(src).for_each(|(d, v)| *d += v);
+            }
+        }
     }
     sum
 }
 
-/// Output rows `oh0..oh0 + rows` of image `b` of the contiguous output gradient,
-/// `g[b, :, oh0.., :]`, as a `[C_out, rows·W_o]` view.
-fn grad_rows(
-    grad_out: &FlexTensor,
-    geo: &Geometry,
-    b: usize,
-    oh0: usize,
-    rows: usize,
-) -> FlexTensor {
-    let wo = geo.w.output;
-    grad_out.clone().with_layout(Layout::new(
-        Shape::new([geo.c_out, rows * wo]),
-        vec![geo.out_plane() as isize, 1],
-        grad_out.layout().start_offset() + b * geo.c_out * geo.out_plane() + oh0 * wo,
-    ))
-}
-
 /// `∂L/∂x` of a dense (`groups == 1`), not pointwise, convolution: per tile of output rows
-/// of one image (sized as the forward's), `dcols[K, n] = Wᵀ[K, C_out] × g[C_out, n]` on
-/// Flex's matmul, added back onto the input by [`kernel::col2im`], the adjoint of the
+/// of one image (sized as the forward's), `dcols[K, n] = Wᵀ[K, C_out] × g[C_out, n]` into a
+/// scratch matrix, added back onto the input by [`kernel::col2im`], the adjoint of the
 /// forward's im2col. Images run in parallel and an image's tiles in order, so the sums do not
 /// depend on the thread schedule.
 fn dense_input_grad(grad_out: &FlexTensor, weight: &FlexTensor, geo: &Geometry) -> Vec<f32> {
-    let k = geo.c_in * geo.taps();
-    let wo = geo.w.output;
+    let (c_out, k) = (geo.c_out, geo.c_in * geo.taps());
+    let (wo, plane) = (geo.w.output, geo.out_plane());
     let rows = (geo.forward_tile_pixels() / wo).clamp(1, geo.h.output);
     let weight = weight.to_contiguous();
-    // `Wᵀ` as a `[K, C_out]` view of the row-major `[C_out, K]` weight.
-    let w_t = weight.clone().with_layout(Layout::new(
-        Shape::new([k, geo.c_out]),
-        vec![1, k as isize],
-        weight.layout().start_offset(),
-    ));
+    let w_data = slice(&weight);
+    let g_data = slice(grad_out);
     let image_len = geo.c_in * geo.in_plane();
     let mut dx = vec![0.0f32; geo.batch * image_len];
     dx.par_chunks_exact_mut(image_len)
         .enumerate()
         .for_each(|(b, dx_image)| {
+            let mut dcols = Vec::new();
             for oh0 in (0..geo.h.output).step_by(rows) {
                 let rows = rows.min(geo.h.output - oh0);
-                let g = grad_rows(grad_out, geo, b, oh0, rows);
-                let dcols = Flex::float_matmul(w_t.clone(), g).to_contiguous();
-                kernel::col2im(slice(&dcols), geo, oh0, rows, dx_image);
+                let n = rows * wo;
+                dcols.resize(k * n, 0.0);
+                // `Wᵀ` is the row-major `[C_out, K]` weight read column-major.
+                let g = Strided::row_major(b * c_out * plane + oh0 * wo, plane);
+                let (w_t, d) = (Strided::col_major(0, k), Strided::row_major(0, n));
+                gemm([k, n, c_out], &mut dcols, d, false, w_data, w_t, g_data, g);
+                kernel::col2im(&dcols, geo, oh0, rows, dx_image);
             }
         });
     dx
@@ -896,29 +931,35 @@ mod kernel {
         }
     }
 
-    /// The im2col of output rows `oh0..oh0 + rows` of one image `[C_in, H, W]`, as
-    /// `[C_in·k_h·k_w, rows·W_o]` (row `(ci·k_h + kh)·k_w + kw`, zero where it reads padding);
-    /// `phased`: each row of `image` is split into its width-stride phases ([`split_rows`]).
+    /// Rows `kk` of the im2col of output rows `oh0..oh0 + rows` of one image `[C_in, H, W]`,
+    /// into `cols` as `[kk.len(), rows·W_o]`: of the whole `[C_in·k_h·k_w, rows·W_o]` (row
+    /// `(ci·k_h + kh)·k_w + kw`, zero where it reads padding), the rows `kk`; `phased`: each
+    /// row of `image` is split into its width-stride phases ([`split_rows`]). Every element
+    /// of `cols` is written, so a scratch buffer can be reused.
     pub(super) fn im2col(
         image: &[f32],
         geo: &Geometry,
         oh0: usize,
         rows: usize,
         phased: bool,
-    ) -> Vec<f32> {
+        kk: std::ops::Range<usize>,
+        cols: &mut [f32],
+    ) {
         let (h, w) = (&geo.h, &geo.w);
         let (wi, wo) = (w.input, w.output);
         let n = rows * wo;
-        let mut cols = vec![0.0f32; geo.c_in * geo.taps() * n];
-        for (i, dst) in cols.chunks_exact_mut(n).enumerate() {
+        for (i, dst) in kk.zip(cols.chunks_exact_mut(n)) {
             let (ci, kh, kw) = (i / geo.taps(), (i / w.kernel) % h.kernel, i % w.kernel);
             let tap = geo.taps_w[kw];
             let plane = &image[ci * geo.in_plane()..][..geo.in_plane()];
             for (t, seg) in dst.chunks_exact_mut(wo).enumerate() {
                 let ih = ((oh0 + t) * h.stride) as isize + h.offset(kh);
                 if ih < 0 || ih as usize >= h.input || tap.lo == tap.hi {
+                    seg.fill(0.0);
                     continue;
                 }
+                seg[..tap.lo].fill(0.0);
+                seg[tap.hi..].fill(0.0);
                 let row = &plane[ih as usize * wi..][..wi];
                 let seg = &mut seg[tap.lo..tap.hi];
                 if phased {
@@ -935,7 +976,6 @@ mod kernel {
                 }
             }
         }
-        cols
     }
 }
 
@@ -1005,8 +1045,8 @@ mod tests {
 
     /// The YOLOX shapes (depthwise 3x3 stride 1 and 2, dense 1x1 and 3x3) at odd sizes, and
     /// the other cases the kernels handle: 5x5, dilation, asymmetric `Same` padding, unequal
-    /// strides, bias, no padding, several im2col tiles, and a grouped convolution (Burn's
-    /// backward inside the node).
+    /// strides, bias, no padding, several im2col tiles and weight-gradient blocks, and a
+    /// grouped convolution (Burn's backward inside the node).
     fn cases() -> Vec<Case> {
         let mut cases = vec![
             Case::depthwise([2, 5, 9, 13], 3, 1),
@@ -1020,6 +1060,12 @@ mod tests {
             Case::new([2, 12, 40, 200], 16, 3, 1, 1),
             Case::new([1, 64, 20, 200], 64, 1, 1, 1),
             Case::new([2, 6, 9, 10], 4, 3, 1, 2),
+            // The weight gradient's blocks of `K` (3x3: 180 columns, 2 blocks, 3 image
+            // groups; 1x1: 300 columns, 3 blocks, a short last one), with the im2col packed
+            // (few output channels) and with `g` packed (64).
+            Case::new([3, 20, 9, 11], 6, 3, 1, 1),
+            Case::new([2, 300, 5, 6], 4, 1, 1, 1),
+            Case::new([2, 20, 6, 7], 64, 3, 1, 1),
         ];
         let mut dilated = Case::depthwise([2, 4, 13, 12], 3, 1);
         dilated.dilation = [2, 3];

@@ -4,6 +4,7 @@
 
 pub mod conv;
 pub mod flex;
+mod gemm;
 pub mod isa;
 pub mod norm_act;
 pub mod resample;
