@@ -7,26 +7,28 @@
 //! Both are slow for the depthwise and 1x1 convolutions of YOLOX-Nano. [`conv2d`] registers
 //! ONE graph node instead, whose forward is Flex's own `conv2d` (so its values are those of
 //! the composed path, bit for bit), except for dense (`groups == 1`) convolutions other than
-//! the 1x1, stride-1, unpadded ones: there it is a tiled im2col + GEMM on Flex's matmul
-//! (Flex's forward transposes the whole input to NHWC on one thread and is several times
-//! slower), equal to Flex's up to the summation order (~1e-6 relative). Its backward computes
+//! the 1x1, stride-1, unpadded ones: there it is a tiled im2col + GEMM on the `gemm` crate
+//! that Flex's matmul runs (this crate's `gemm` module; Flex's forward transposes the whole
+//! input to NHWC on one thread and is several times slower), equal to Flex's up to the
+//! summation order (~1e-6 relative). Its backward computes
 //!
 //! - **depthwise** (`groups == C_in == C_out`): the weight and input gradients directly, one
 //!   `(batch, channel)` plane per rayon task; an input row is split into its `stride` phases
 //!   (`x[s·j + r]`) once, so every tap is a contiguous multiply-add over an output row that
 //!   vectorizes, for any stride, padding, dilation and kernel size;
 //! - **dense** (`groups == 1`): the weight gradient as `g[C_out, n] × colsᵀ[n, C_in·k_h·k_w]`
-//!   summed over tiles of output rows, `cols` the im2col of the tile (a view of the input for
-//!   a 1x1, stride-1, unpadded convolution), on Flex's matmul; the input gradient of such a
-//!   1x1 convolution is Flex's forward 1x1 convolution of `g` with `Wᵀ` (about twice as fast
-//!   as its transposed convolution), of the others `Wᵀ[K, C_out] × g[C_out, n]` per tile
-//!   added back onto the input (col2im, the adjoint of the im2col), one image per rayon
-//!   task (Flex's transposed convolution runs its scatter on one thread);
+//!   accumulated in place over tiles of output rows, one rayon task per block of columns and
+//!   group of images, `cols` the im2col of the tile (a view of the input for a 1x1, stride-1,
+//!   unpadded convolution); the input gradient of such a 1x1 convolution is Flex's forward 1x1
+//!   convolution of `g` with `Wᵀ` (about twice as fast as its transposed convolution), of the
+//!   others `Wᵀ[K, C_out] × g[C_out, n]` per tile added back onto the input (col2im, the
+//!   adjoint of the im2col), one image per rayon task (Flex's transposed convolution runs its
+//!   scatter on one thread);
 //! - other group counts: Burn's backward;
 //! - the bias gradient (if any): a per-channel sum.
 //!
 //! Partial sums are added in a fixed order, so the gradients do not depend on the thread
-//! schedule.
+//! schedule or count.
 //!
 //! The loops are compiled for AVX-512F, AVX2 and the baseline, and the best one the CPU has
 //! runs. The fused node is used where the input, weight and bias are `f32` Flex tensors and
