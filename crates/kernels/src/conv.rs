@@ -1092,6 +1092,22 @@ mod tests {
         pointwise_bias.bias = true;
         let mut pointwise_padded = Case::new([2, 5, 6, 7], 3, 1, 1, 1);
         pointwise_padded.padding = PaddingConfig2d::Explicit(1, 0, 1, 2);
+        // Dense convolutions with the fusion neck's channel counts (32 or more): `g` packed
+        // or not, dilated with uneven padding, an even kernel with `Same` padding, bias.
+        let mut wide_dilated = Case::new([2, 32, 13, 12], 4, 3, 1, 1);
+        wide_dilated.dilation = [2, 3];
+        wide_dilated.padding = PaddingConfig2d::Explicit(2, 3, 1, 2);
+        let mut wide_same = Case::new([2, 33, 10, 11], 5, 4, 1, 1);
+        wide_same.padding = PaddingConfig2d::Same;
+        let mut wide_bias = Case::new([3, 40, 7, 9], 6, 3, 1, 1);
+        wide_bias.bias = true;
+        cases.extend([
+            Case::new([2, 36, 6, 11], 64, 3, 1, 1),
+            Case::new([1, 48, 9, 8], 7, 5, 1, 1),
+            wide_dilated,
+            wide_same,
+            wide_bias,
+        ]);
         cases.extend([
             dense_dilated,
             dense_strided,
@@ -1248,6 +1264,9 @@ mod tests {
             Case::new([2, 12, 40, 200], 16, 3, 1, 1),
             Case::new([1, 64, 9, 30], 64, 3, 2, 1),
             Case::new([2, 5, 6, 7], 3, 1, 2, 1),
+            // Many channels, several tiles.
+            Case::new([2, 64, 12, 30], 16, 3, 1, 1),
+            Case::new([1, 64, 40, 20], 8, 3, 1, 1),
         ];
         for (i, padding) in [
             PaddingConfig2d::Valid,
