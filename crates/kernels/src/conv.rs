@@ -332,23 +332,16 @@ fn dense_forward(
     let image_len = geo.c_in * geo.in_plane();
     let parts: Vec<Vec<f32>> = (0..geo.batch * tiles_per_image)
         .into_par_iter()
-        .map_init(Vec::new, |cols, i| {
+        .map(|i| {
             let (b, oh0) = (i / tiles_per_image, (i % tiles_per_image) * rows);
             let n = rows.min(h.output - oh0) * wo;
             let image = &x_data[b * image_len..][..image_len];
-            cols.resize(k * n, 0.0);
-            kernel::im2col(image, geo, oh0, n / wo, phased, 0..k, cols);
             let mut out = vec![0.0f32; c_out * n];
-            gemm(
-                [c_out, n, k],
-                &mut out,
-                Strided::row_major(0, n),
-                false,
-                w_data,
-                Strided::row_major(0, k),
-                cols,
-                Strided::row_major(0, n),
-            );
+            with_scratch(k * n, |cols| {
+                kernel::im2col(image, geo, oh0, n / wo, phased, 0..k, cols);
+                let (d, w) = (Strided::row_major(0, n), Strided::row_major(0, k));
+                gemm([c_out, n, k], &mut out, d, false, w_data, w, cols, d);
+            });
             out
         })
         .collect();
@@ -596,6 +589,43 @@ impl Geometry {
     }
 }
 
+/// `len` zeros, written now, for a buffer that is then accumulated into (`+=`). The zeros of
+/// `vec![0.0; len]` are fresh pages that the kernel maps to its shared zero page on the first
+/// read; the write after it faults a second time to copy the page, and that fault flushes the
+/// other cores' TLBs with an interrupt each (a sixth of the fusion neck's backward went to it).
+/// Written zeros (in parallel, so that each page is first touched by a write) cost one fault
+/// per page and no flush.
+fn written_zeros(len: usize) -> Vec<f32> {
+    let mut v: Vec<f32> = Vec::with_capacity(len);
+    v.spare_capacity_mut()
+        .par_chunks_mut(1 << 14)
+        .for_each(|chunk| chunk.iter_mut().for_each(|x| _ = x.write(0.0)));
+    // SAFETY: the first `len` elements (the whole spare capacity or more) were just written.
+    unsafe { v.set_len(len) };
+    v
+}
+
+thread_local! {
+    /// Each thread's im2col / col2im buffer, kept between calls: a fresh one per tile or task
+    /// (hundreds of KiB) is mapped and unmapped by the allocator every time, and each unmap
+    /// interrupts the other cores to flush their TLBs (a sixth of the neck's backward was
+    /// spent so).
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's scratch buffer, grown to at least `len` floats; its contents are
+/// whatever the last user left (`f` must write what it reads). `f` must not reach another
+/// [`with_scratch`] on this thread (no rayon inside: a stolen task could).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with(|scratch| {
+        let mut buffer = scratch.borrow_mut();
+        if buffer.len() < len {
+            buffer.resize(len, 0.0);
+        }
+        f(&mut buffer[..len])
+    })
+}
+
 /// Work per GEMM below which Flex runs it on one thread (its `PARALLEL_THRESHOLD`, 192³):
 /// the forward's tiles are sized under it, and run in parallel here, rather than nesting
 /// parallelism.
@@ -650,7 +680,6 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
             } else {
                 (TILE_FLOATS / (width * wo)).clamp(1, h.output)
             };
-            let mut cols = Vec::new();
             let mut first = true;
             let images = group * per_group..((group + 1) * per_group).min(geo.batch);
             for b in images {
@@ -658,23 +687,43 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
                 for oh0 in (0..h.output).step_by(rows) {
                     let n = rows.min(h.output - oh0) * wo;
                     let g = Strided::row_major(b * c_out * plane + oh0 * wo, plane);
-                    let (rhs, r): (&[f32], _) = if pointwise {
+                    if pointwise {
                         // `colsᵀ[n, K]` is the input read with the channels as columns.
                         let at = columns.start * in_plane + oh0 * wo;
-                        (image, Strided::col_major(at, in_plane))
+                        let r = Strided::col_major(at, in_plane);
+                        gemm(
+                            [c_out, width, n],
+                            &mut part,
+                            dst,
+                            !first,
+                            g_data,
+                            g,
+                            image,
+                            r,
+                        );
                     } else {
-                        cols.resize(width * n, 0.0);
-                        kernel::im2col(image, geo, oh0, n / wo, false, columns.clone(), &mut cols);
-                        (&cols, Strided::col_major(0, n))
-                    };
-                    gemm([c_out, width, n], &mut part, dst, !first, g_data, g, rhs, r);
+                        with_scratch(width * n, |cols| {
+                            kernel::im2col(image, geo, oh0, n / wo, false, columns.clone(), cols);
+                            let r = Strided::col_major(0, n);
+                            gemm(
+                                [c_out, width, n],
+                                &mut part,
+                                dst,
+                                !first,
+                                g_data,
+                                g,
+                                cols,
+                                r,
+                            );
+                        });
+                    }
                     first = false;
                 }
             }
             part
         })
         .collect();
-    let mut sum = vec![0.0f32; c_out * k];
+    let mut sum = written_zeros(c_out * k);
     for (task, part) in parts.iter().enumerate() {
         let start = (task % blocks) * WEIGHT_GRAD_COLUMNS;
         let width = part.len() / c_out.max(1);
@@ -706,20 +755,20 @@ fn dense_input_grad(grad_out: &FlexTensor, weight: &FlexTensor, geo: &Geometry) 
     let w_data = slice(&weight);
     let g_data = slice(grad_out);
     let image_len = geo.c_in * geo.in_plane();
-    let mut dx = vec![0.0f32; geo.batch * image_len];
+    let mut dx = written_zeros(geo.batch * image_len);
     dx.par_chunks_exact_mut(image_len)
         .enumerate()
         .for_each(|(b, dx_image)| {
-            let mut dcols = Vec::new();
             for oh0 in (0..geo.h.output).step_by(rows) {
                 let rows = rows.min(geo.h.output - oh0);
                 let n = rows * wo;
-                dcols.resize(k * n, 0.0);
-                // `Wᵀ` is the row-major `[C_out, K]` weight read column-major.
-                let g = Strided::row_major(b * c_out * plane + oh0 * wo, plane);
-                let (w_t, d) = (Strided::col_major(0, k), Strided::row_major(0, n));
-                gemm([k, n, c_out], &mut dcols, d, false, w_data, w_t, g_data, g);
-                kernel::col2im(&dcols, geo, oh0, rows, dx_image);
+                with_scratch(k * n, |dcols| {
+                    // `Wᵀ` is the row-major `[C_out, K]` weight read column-major.
+                    let g = Strided::row_major(b * c_out * plane + oh0 * wo, plane);
+                    let (w_t, d) = (Strided::col_major(0, k), Strided::row_major(0, n));
+                    gemm([k, n, c_out], dcols, d, false, w_data, w_t, g_data, g);
+                    kernel::col2im(dcols, geo, oh0, rows, dx_image);
+                });
             }
         });
     dx
@@ -855,7 +904,7 @@ mod kernel {
     /// `∂L/∂x` of a depthwise convolution, `[B, C, H, W]` flattened, per plane in parallel.
     pub(super) fn depthwise_input_grad(g: &[f32], weight: &[f32], geo: &Geometry) -> Vec<f32> {
         let (c, taps) = (geo.c_in, geo.taps());
-        let mut dx = vec![0.0f32; geo.batch * c * geo.in_plane()];
+        let mut dx = written_zeros(geo.batch * c * geo.in_plane());
         dx.par_chunks_exact_mut(geo.in_plane())
             .zip(g.par_chunks_exact(geo.out_plane()))
             .enumerate()
