@@ -687,34 +687,17 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
                 for oh0 in (0..h.output).step_by(rows) {
                     let n = rows.min(h.output - oh0) * wo;
                     let g = Strided::row_major(b * c_out * plane + oh0 * wo, plane);
+                    let mut product = |rhs: &[f32], r: Strided| {
+                        gemm([c_out, width, n], &mut part, dst, !first, g_data, g, rhs, r);
+                    };
                     if pointwise {
                         // `colsᵀ[n, K]` is the input read with the channels as columns.
                         let at = columns.start * in_plane + oh0 * wo;
-                        let r = Strided::col_major(at, in_plane);
-                        gemm(
-                            [c_out, width, n],
-                            &mut part,
-                            dst,
-                            !first,
-                            g_data,
-                            g,
-                            image,
-                            r,
-                        );
+                        product(image, Strided::col_major(at, in_plane));
                     } else {
                         with_scratch(width * n, |cols| {
                             kernel::im2col(image, geo, oh0, n / wo, false, columns.clone(), cols);
-                            let r = Strided::col_major(0, n);
-                            gemm(
-                                [c_out, width, n],
-                                &mut part,
-                                dst,
-                                !first,
-                                g_data,
-                                g,
-                                cols,
-                                r,
-                            );
+                            product(cols, Strided::col_major(0, n));
                         });
                     }
                     first = false;
