@@ -339,8 +339,18 @@ fn dense_forward(
             let mut out = vec![0.0f32; c_out * n];
             with_scratch(k * n, |cols| {
                 kernel::im2col(image, geo, oh0, n / wo, phased, 0..k, cols);
-                let (d, w) = (Strided::row_major(0, n), Strided::row_major(0, k));
-                gemm([c_out, n, k], &mut out, d, false, w_data, w, cols, d);
+                // `out[C_out, n]` and `cols[K, n]` are both row-major `n` wide.
+                let (n_wide, k_wide) = (Strided::row_major(0, n), Strided::row_major(0, k));
+                gemm(
+                    [c_out, n, k],
+                    &mut out,
+                    n_wide,
+                    false,
+                    w_data,
+                    k_wide,
+                    cols,
+                    n_wide,
+                );
             });
             out
         })
@@ -574,11 +584,12 @@ impl Geometry {
         self.h.kernel * self.w.kernel
     }
 
-    /// Output pixels per tile of the dense forward (before rounding to whole rows): its GEMM
-    /// `[C_out, K] × [K, n]` under Flex's serial threshold, its im2col under [`TILE_FLOATS`].
+    /// Output pixels per tile of the dense forward and input gradient (before rounding to
+    /// whole rows): its product `[C_out, K] × [K, n]` under [`TILE_WORK`], its im2col under
+    /// [`TILE_FLOATS`].
     fn forward_tile_pixels(&self) -> usize {
         let k = (self.c_in * self.taps()).max(1);
-        (GEMM_SERIAL_WORK / (self.c_out.max(1) * k)).min(TILE_FLOATS / k)
+        (TILE_WORK / (self.c_out.max(1) * k)).min(TILE_FLOATS / k)
     }
 
     /// A 1x1, stride-1, unpadded convolution: a matrix product per pixel.
@@ -626,10 +637,10 @@ fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     })
 }
 
-/// Work per GEMM below which Flex runs it on one thread (its `PARALLEL_THRESHOLD`, 192³):
-/// the forward's tiles are sized under it, and run in parallel here, rather than nesting
-/// parallelism.
-const GEMM_SERIAL_WORK: usize = 192 * 192 * 192 - 1;
+/// Most multiply-adds per tile product of the dense forward and input gradient (192³, once
+/// Flex's threshold for a parallel matmul): small enough that one image gives several rayon
+/// tasks, for batch-1 inference (tiles sized by memory alone measured no faster at batch 4).
+const TILE_WORK: usize = 192 * 192 * 192 - 1;
 /// At most this many floats of im2col per tile (1 MiB: cache-sized, bounded memory).
 const TILE_FLOATS: usize = 1 << 18;
 /// Columns of the weight gradient's `K` per task of [`dense_weight_grad`].
@@ -663,11 +674,13 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
     let per_group = geo.batch.div_ceil(groups);
     let x_data = slice(x);
     let g_data = slice(grad_out);
+    let columns_of =
+        |block: usize| block * WEIGHT_GRAD_COLUMNS..((block + 1) * WEIGHT_GRAD_COLUMNS).min(k);
     let parts: Vec<Vec<f32>> = (0..groups * blocks)
         .into_par_iter()
         .map(|task| {
             let (group, block) = (task / blocks, task % blocks);
-            let columns = block * WEIGHT_GRAD_COLUMNS..((block + 1) * WEIGHT_GRAD_COLUMNS).min(k);
+            let columns = columns_of(block);
             let width = columns.len();
             let mut part = vec![0.0f32; width * c_out];
             let dst = if pack_g {
@@ -708,8 +721,8 @@ fn dense_weight_grad(x: &FlexTensor, grad_out: &FlexTensor, geo: &Geometry) -> V
         .collect();
     let mut sum = written_zeros(c_out * k);
     for (task, part) in parts.iter().enumerate() {
-        let start = (task % blocks) * WEIGHT_GRAD_COLUMNS;
-        let width = part.len() / c_out.max(1);
+        let columns = columns_of(task % blocks);
+        let (start, width) = (columns.start, columns.len());
         for co in 0..c_out {
             let dst = &mut sum[co * k + start..][..width];
             if pack_g {

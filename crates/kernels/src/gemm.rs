@@ -205,28 +205,12 @@ mod tests {
     #[test]
     fn an_empty_inner_dimension_writes_zeros_or_keeps_the_sum() {
         let mut dst = vec![3.0f32; 6];
-        gemm(
-            [2, 3, 0],
-            &mut dst,
-            Strided::row_major(0, 3),
-            true,
-            &[],
-            Strided::row_major(0, 0),
-            &[],
-            Strided::row_major(0, 3),
-        );
-        assert_eq!(dst, [3.0; 6]);
-        gemm(
-            [2, 3, 0],
-            &mut dst,
-            Strided::row_major(0, 3),
-            false,
-            &[],
-            Strided::row_major(0, 0),
-            &[],
-            Strided::row_major(0, 3),
-        );
-        assert_eq!(dst, [0.0; 6]);
+        // Accumulating an empty product keeps the 3s; writing it gives zeros.
+        for (accumulate, want) in [(true, 3.0), (false, 0.0)] {
+            let (d, l) = (Strided::row_major(0, 3), Strided::row_major(0, 0));
+            gemm([2, 3, 0], &mut dst, d, accumulate, &[], l, &[], d);
+            assert_eq!(dst, [want; 6]);
+        }
     }
 
     #[test]
