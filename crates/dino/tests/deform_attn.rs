@@ -138,6 +138,20 @@ fn gradients_match_composed_with_odd_levels_and_checkpointing() {
     check_gradients(case(5, levels, 1, 3, 6, 8, 2), device);
 }
 
+/// The head widths the fused kernels compile for a constant channel count (4, 8, 16, 32), and
+/// widths around them that run the general loop; the dot products of the backward have a
+/// remainder past the last 8 channels at 12 and 33.
+#[test]
+fn gradients_match_composed_at_every_kernel_width() {
+    for (seed, channels) in [(11, 8), (12, 16), (13, 32), (14, 12), (15, 33)] {
+        let levels = LevelShapes::new(vec![[6, 10], [3, 5], [2, 3], [1, 2]]);
+        check_gradients(
+            case(seed, levels, 2, 2, channels, 7, 4),
+            Device::flex().autodiff(),
+        );
+    }
+}
+
 fn check_gradients(c: Case, device: Device) {
     let run = |op: Op| {
         let value = Tensor::<4>::from_data(c.value.clone(), &device).require_grad();

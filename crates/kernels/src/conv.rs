@@ -774,7 +774,7 @@ fn dense_input_grad(grad_out: &FlexTensor, weight: &FlexTensor, geo: &Geometry) 
 mod kernel {
     use super::*;
 
-    use crate::isa::multiversioned;
+    use crate::multiversioned;
 
     /// `row`'s `stride` phases one after the other (phase `r`: `row[stride·j + r]`).
     #[inline(always)]

@@ -85,7 +85,11 @@ pub fn active_isa() -> Isa {
 
 /// Defines `fn $name` (optionally generic over one parameter) whose body is compiled three
 /// times — for AVX-512F, for AVX2 and for the baseline target — and runs the version
-/// [`active_isa`] names. The bodies are written to auto-vectorize.
+/// [`active_isa`] names. The bodies are written to auto-vectorize; the functions they call
+/// must be `#[inline(always)]` to be compiled for the same instruction set.
+///
+/// Exported for the kernels of other crates (the deformable attention's).
+#[macro_export]
 macro_rules! multiversioned {
     (
         $(#[$meta:meta])*
@@ -118,7 +122,6 @@ macro_rules! multiversioned {
         }
     };
 }
-pub(crate) use multiversioned;
 
 /// Serializes the tests that set the process-wide cap, and restores it afterwards; a test that
 /// compares two runs bit for bit holds one too, so the cap cannot change between its runs.

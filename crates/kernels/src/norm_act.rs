@@ -646,7 +646,7 @@ pub(crate) mod kernel {
         per
     }
 
-    use crate::isa::multiversioned;
+    use crate::multiversioned;
 
     // ---- Planes layout: one task per channel. ----
 

@@ -244,20 +244,99 @@ fn backward(
 }
 
 /// The kernels on plain row-major `f32` slices (the layouts of the [module docs](super)).
+///
+/// Work is split by (batch, head): each task first gathers its head's values into one
+/// contiguous `[S, C_h]` block (the value's own layout interleaves the heads, so a bilinear
+/// corner would read `C_h` floats out of every `M·C_h`), and the value gradient, a scatter
+/// over queries, stays private to its task. The per-corner loops are compiled per instruction
+/// set ([`multiversioned!`]) and, for the usual head widths, for a constant `C_h`.
 pub(crate) mod kernel {
     use super::*;
+    use stalefusion_kernels::multiversioned;
+
+    /// The channels per head `C_h`: a compile-time constant for the common widths (the
+    /// per-corner loops become a few vector instructions) or a run-time one.
+    trait Width: Copy {
+        fn get(self) -> usize;
+    }
+
+    #[derive(Clone, Copy)]
+    struct Fixed<const C: usize>;
+
+    impl<const C: usize> Width for Fixed<C> {
+        #[inline(always)]
+        fn get(self) -> usize {
+            C
+        }
+    }
+
+    #[derive(Clone, Copy)]
+    struct Any(usize);
+
+    impl Width for Any {
+        #[inline(always)]
+        fn get(self) -> usize {
+            self.0
+        }
+    }
+
+    /// Runs `$body` with `$w` bound to the [`Width`] for `$ch` channels.
+    macro_rules! by_width {
+        ($ch:expr, $w:ident => $body:expr) => {
+            match $ch {
+                4 => {
+                    let $w = Fixed::<4>;
+                    $body
+                }
+                8 => {
+                    let $w = Fixed::<8>;
+                    $body
+                }
+                16 => {
+                    let $w = Fixed::<16>;
+                    $body
+                }
+                32 => {
+                    let $w = Fixed::<32>;
+                    $body
+                }
+                ch => {
+                    let $w = Any(ch);
+                    $body
+                }
+            }
+        };
+    }
+
+    /// One value level: its size and its first token in the flattened value.
+    #[derive(Clone, Copy)]
+    struct Level {
+        h: usize,
+        w: usize,
+        start: usize,
+    }
+
+    fn levels_of(shapes: &LevelShapes) -> Vec<Level> {
+        shapes
+            .shapes()
+            .iter()
+            .zip(shapes.level_start())
+            .map(|(&[h, w], &start)| Level { h, w, start })
+            .collect()
+    }
 
     /// The pixel coordinate of a normalized location, with the same f32 operations as the
     /// composed path (`grid = 2·loc − 1`, then grid_sample's `(grid + 1)·size/2 − 0.5`), so
     /// both land on the same side of every pixel edge. Its derivative is `size`.
-    #[inline]
+    #[inline(always)]
     fn pixel(loc: f32, size: usize) -> f32 {
         let grid = loc * 2.0 - 1.0;
         (grid + 1.0) * (size as f32 / 2.0) - 0.5
     }
 
-    /// One bilinear sample: the four corners' token indices within the level (`None` outside,
-    /// i.e. zero padding), their weights and the weights' derivatives by pixel x and y.
+    /// One bilinear sample: the four corners' tokens in the flattened value (`None` outside
+    /// the level, i.e. zero padding), their weights and the weights' derivatives by pixel x
+    /// and y.
     struct Corners {
         token: [Option<usize>; 4],
         w: [f32; 4],
@@ -265,28 +344,138 @@ pub(crate) mod kernel {
         dw_dy: [f32; 4],
     }
 
-    #[inline]
-    fn corners(loc_x: f32, loc_y: f32, h: usize, w: usize) -> Corners {
-        let x = pixel(loc_x, w);
-        let y = pixel(loc_y, h);
+    #[inline(always)]
+    fn corners(loc_x: f32, loc_y: f32, level: &Level) -> Corners {
+        let x = pixel(loc_x, level.w);
+        let y = pixel(loc_y, level.h);
         let (x0, y0) = (x.floor(), y.floor());
         let (fx, fy) = (x - x0, y - y0);
         let (gx, gy) = (1.0 - fx, 1.0 - fy);
+        // Saturating casts and adds: an infinite location lands outside, not on an overflow.
         let (x0, y0) = (x0 as i64, y0 as i64);
-        let at = |xi: i64, yi: i64| {
-            (xi >= 0 && yi >= 0 && (xi as usize) < w && (yi as usize) < h)
-                .then(|| yi as usize * w + xi as usize)
+        let (x1, y1) = (x0.saturating_add(1), y0.saturating_add(1));
+        let inside = |i: i64, size: usize| i >= 0 && (i as u64) < size as u64;
+        let (in_x0, in_x1) = (inside(x0, level.w), inside(x1, level.w));
+        let (in_y0, in_y1) = (inside(y0, level.h), inside(y1, level.h));
+        let at = |ok: bool, xi: i64, yi: i64| {
+            ok.then(|| level.start + yi as usize * level.w + xi as usize)
         };
         Corners {
             token: [
-                at(x0, y0),
-                at(x0 + 1, y0),
-                at(x0, y0 + 1),
-                at(x0 + 1, y0 + 1),
+                at(in_x0 && in_y0, x0, y0),
+                at(in_x1 && in_y0, x1, y0),
+                at(in_x0 && in_y1, x0, y1),
+                at(in_x1 && in_y1, x1, y1),
             ],
             w: [gx * gy, fx * gy, gx * fy, fx * fy],
             dw_dx: [-gy, gy, -fy, fy],
             dw_dy: [-gx, -fx, gx, fx],
+        }
+    }
+
+    /// `a · b` with eight partial sums added pairwise: a chain `C_h / 8` long instead of
+    /// `C_h`, in the same order on every instruction set.
+    #[inline(always)]
+    fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+        let tail: f32 = ca
+            .remainder()
+            .iter()
+            .zip(cb.remainder())
+            .map(|(x, y)| x * y)
+            .sum();
+        let mut part = [0.0f32; 8];
+        for (x, y) in ca.zip(cb) {
+            for j in 0..8 {
+                part[j] += x[j] * y[j];
+            }
+        }
+        let p = [
+            part[0] + part[4],
+            part[1] + part[5],
+            part[2] + part[6],
+            part[3] + part[7],
+        ];
+        ((p[0] + p[2]) + (p[1] + p[3])) + tail
+    }
+
+    /// What one (batch, head) task reads.
+    struct HeadArgs<'a> {
+        levels: &'a [Level],
+        points: usize,
+        /// This head's values, `[S, C_h]`.
+        value: &'a [f32],
+        /// All sampling locations, `[B, Q, M, L, P, 2]`.
+        loc: &'a [f32],
+        /// All attention weights, `[B, Q, M, L, P]`.
+        attn: &'a [f32],
+        /// The `[B·Q·M]` row of this task's first query, and the step to the next query's.
+        first_row: usize,
+        row_step: usize,
+    }
+
+    /// One (batch, head)'s values, gathered into `[S, C_h]`.
+    fn head_values(value: &[f32], d: &Dims, b: usize, h: usize) -> Vec<f32> {
+        let (m, ch) = (d.heads, d.channels);
+        let mut v = Vec::with_capacity(d.tokens * ch);
+        for t in 0..d.tokens {
+            let base = ((b * d.tokens + t) * m + h) * ch;
+            v.extend_from_slice(&value[base..base + ch]);
+        }
+        v
+    }
+
+    /// Interleaves per-(batch, head) blocks `[rows, width]` (in `b·M + h` order) into
+    /// `[B, rows, M, width]`, in parallel over the rows.
+    fn interleave_heads(
+        blocks: &[&[f32]],
+        batch: usize,
+        m: usize,
+        rows: usize,
+        width: usize,
+    ) -> Vec<f32> {
+        let mut out = vec![0.0f32; batch * rows * m * width];
+        if out.is_empty() {
+            return out;
+        }
+        out.par_chunks_mut(m * width)
+            .with_min_len(64)
+            .enumerate()
+            .for_each(|(r, dst)| {
+                let (b, row) = (r / rows, r % rows);
+                for (h, dst) in dst.chunks_exact_mut(width).enumerate() {
+                    dst.copy_from_slice(&blocks[b * m + h][row * width..(row + 1) * width]);
+                }
+            });
+        out
+    }
+
+    multiversioned! {
+        /// One (batch, head)'s output `[Q, C_h]`, accumulated into `out` (zeros).
+        fn forward_head<W: Width>(width: W, args: &HeadArgs<'_>, out: &mut [f32]) {
+            let ch = width.get();
+            let lp = args.levels.len() * args.points;
+            for (q, out_q) in out.chunks_exact_mut(ch).enumerate() {
+                let row = args.first_row + q * args.row_step;
+                let loc = &args.loc[row * lp * 2..(row + 1) * lp * 2];
+                let attn = &args.attn[row * lp..(row + 1) * lp];
+                let mut i = 0;
+                for level in args.levels {
+                    for _ in 0..args.points {
+                        let a = attn[i];
+                        let c = corners(loc[2 * i], loc[2 * i + 1], level);
+                        for k in 0..4 {
+                            let Some(t) = c.token[k] else { continue };
+                            let coef = a * c.w[k];
+                            let v = &args.value[t * ch..(t + 1) * ch];
+                            for (o, &v) in out_q.iter_mut().zip(v) {
+                                *o += coef * v;
+                            }
+                        }
+                        i += 1;
+                    }
+                }
+            }
         }
     }
 
@@ -297,47 +486,32 @@ pub(crate) mod kernel {
         loc: &[f32],
         attn: &[f32],
     ) -> Vec<f32> {
-        let (m, ch, lp) = (d.heads, d.channels, d.levels * d.points);
-        // Work by (batch, head): one head's value slice (`S·C_h` floats) stays in cache
-        // while all queries sample it. Transpose into `[B, Q, M, C_h]` at the end.
+        let (m, ch) = (d.heads, d.channels);
+        if ch == 0 {
+            return Vec::new();
+        }
+        let levels = levels_of(shapes);
         let per_head: Vec<Vec<f32>> = (0..d.batch * m)
             .into_par_iter()
             .map(|bh| {
                 let (b, h) = (bh / m, bh % m);
+                let value = head_values(value, d, b, h);
+                let args = HeadArgs {
+                    levels: &levels,
+                    points: d.points,
+                    value: &value,
+                    loc,
+                    attn,
+                    first_row: b * d.queries * m + h,
+                    row_step: m,
+                };
                 let mut out = vec![0.0f32; d.queries * ch];
-                for (q, out_q) in out.chunks_exact_mut(ch).enumerate() {
-                    let row = (b * d.queries + q) * m + h;
-                    for l in 0..d.levels {
-                        let [hl, wl] = shapes.shapes()[l];
-                        let start = shapes.level_start()[l];
-                        for p in 0..d.points {
-                            let i = row * lp + l * d.points + p;
-                            let a = attn[i];
-                            let c = corners(loc[2 * i], loc[2 * i + 1], hl, wl);
-                            for k in 0..4 {
-                                let Some(t) = c.token[k] else { continue };
-                                let coef = a * c.w[k];
-                                let base = ((b * d.tokens + start + t) * m + h) * ch;
-                                let v = &value[base..base + ch];
-                                for (o, &v) in out_q.iter_mut().zip(v) {
-                                    *o += coef * v;
-                                }
-                            }
-                        }
-                    }
-                }
+                by_width!(ch, w => forward_head(w, &args, &mut out));
                 out
             })
             .collect();
-        let mut out = vec![0.0f32; d.batch * d.queries * m * ch];
-        for (bh, head) in per_head.iter().enumerate() {
-            let (b, h) = (bh / m, bh % m);
-            for (q, src) in head.chunks_exact(ch).enumerate() {
-                let dst = ((b * d.queries + q) * m + h) * ch;
-                out[dst..dst + ch].copy_from_slice(src);
-            }
-        }
-        out
+        let blocks: Vec<&[f32]> = per_head.iter().map(Vec::as_slice).collect();
+        interleave_heads(&blocks, d.batch, m, d.queries, ch)
     }
 
     /// Gradients of the three inputs, in their input layouts.
@@ -355,6 +529,57 @@ pub(crate) mod kernel {
         attn: Vec<f32>,
     }
 
+    multiversioned! {
+        /// One (batch, head)'s gradients, accumulated into `g` (zeros).
+        fn backward_head<W: Width>(
+            width: W,
+            args: &HeadArgs<'_>,
+            grad_out: &[f32],
+            g: &mut HeadGrads,
+        ) {
+            let ch = width.get();
+            let lp = args.levels.len() * args.points;
+            let queries = g.attn.len() / lp.max(1);
+            for q in 0..queries {
+                let row = args.first_row + q * args.row_step;
+                let go = &grad_out[row * ch..(row + 1) * ch];
+                let loc = &args.loc[row * lp * 2..(row + 1) * lp * 2];
+                let attn = &args.attn[row * lp..(row + 1) * lp];
+                let g_loc = &mut g.loc[q * lp * 2..(q + 1) * lp * 2];
+                let g_attn = &mut g.attn[q * lp..(q + 1) * lp];
+                let mut i = 0;
+                for level in args.levels {
+                    for _ in 0..args.points {
+                        let a = attn[i];
+                        let c = corners(loc[2 * i], loc[2 * i + 1], level);
+                        // dot_k = ∂L/∂out · v_k, zero outside the level.
+                        let mut dots = [0.0f32; 4];
+                        for (k, dot_k) in dots.iter_mut().enumerate() {
+                            let Some(t) = c.token[k] else { continue };
+                            *dot_k = dot(go, &args.value[t * ch..(t + 1) * ch]);
+                            let coef = a * c.w[k];
+                            let gv = &mut g.value[t * ch..(t + 1) * ch];
+                            for (gv, &go) in gv.iter_mut().zip(go) {
+                                *gv += coef * go;
+                            }
+                        }
+                        let (mut ga, mut gx, mut gy) = (0.0f32, 0.0f32, 0.0f32);
+                        for (k, &dot) in dots.iter().enumerate() {
+                            ga += c.w[k] * dot;
+                            gx += c.dw_dx[k] * dot;
+                            gy += c.dw_dy[k] * dot;
+                        }
+                        g_attn[i] = ga;
+                        // d pixel / d loc = size (see `pixel`).
+                        g_loc[2 * i] = a * gx * level.w as f32;
+                        g_loc[2 * i + 1] = a * gy * level.h as f32;
+                        i += 1;
+                    }
+                }
+            }
+        }
+    }
+
     pub(crate) fn backward(
         d: &Dims,
         shapes: &LevelShapes,
@@ -364,8 +589,7 @@ pub(crate) mod kernel {
         grad_out: &[f32],
     ) -> Grads {
         let (m, ch, lp, s) = (d.heads, d.channels, d.levels * d.points, d.tokens);
-        // The value gradient is a scatter over queries: split the work by (batch, head), whose
-        // value slices are disjoint, and transpose back at the end.
+        let levels = levels_of(shapes);
         let per_head: Vec<HeadGrads> = (0..d.batch * m)
             .into_par_iter()
             .map(|bh| {
@@ -375,66 +599,31 @@ pub(crate) mod kernel {
                     loc: vec![0.0; d.queries * lp * 2],
                     attn: vec![0.0; d.queries * lp],
                 };
-                let mut dots = [0.0f32; 4];
-                for q in 0..d.queries {
-                    let row = (b * d.queries + q) * m + h;
-                    let go = &grad_out[row * ch..(row + 1) * ch];
-                    for l in 0..d.levels {
-                        let [hl, wl] = shapes.shapes()[l];
-                        let start = shapes.level_start()[l];
-                        for p in 0..d.points {
-                            let i = row * lp + l * d.points + p;
-                            let j = q * lp + l * d.points + p;
-                            let a = attn[i];
-                            let c = corners(loc[2 * i], loc[2 * i + 1], hl, wl);
-                            let (mut ga, mut gx, mut gy) = (0.0f32, 0.0f32, 0.0f32);
-                            for (k, dot_k) in dots.iter_mut().enumerate() {
-                                *dot_k = 0.0;
-                                let Some(t) = c.token[k] else { continue };
-                                let tok = start + t;
-                                let base = ((b * s + tok) * m + h) * ch;
-                                let v = &value[base..base + ch];
-                                *dot_k = go.iter().zip(v).map(|(g, v)| g * v).sum();
-                                let coef = a * c.w[k];
-                                let gv = &mut g.value[tok * ch..(tok + 1) * ch];
-                                for (gv, &go) in gv.iter_mut().zip(go) {
-                                    *gv += coef * go;
-                                }
-                            }
-                            for (k, &dot) in dots.iter().enumerate() {
-                                ga += c.w[k] * dot;
-                                gx += c.dw_dx[k] * dot;
-                                gy += c.dw_dy[k] * dot;
-                            }
-                            g.attn[j] = ga;
-                            // d pixel / d loc = size (see `pixel`).
-                            g.loc[2 * j] = a * gx * wl as f32;
-                            g.loc[2 * j + 1] = a * gy * hl as f32;
-                        }
-                    }
+                if ch == 0 {
+                    return g;
                 }
+                let value = head_values(value, d, b, h);
+                let args = HeadArgs {
+                    levels: &levels,
+                    points: d.points,
+                    value: &value,
+                    loc,
+                    attn,
+                    first_row: b * d.queries * m + h,
+                    row_step: m,
+                };
+                by_width!(ch, w => backward_head(w, &args, grad_out, &mut g));
                 g
             })
             .collect();
-
-        let mut grads = Grads {
-            value: vec![0.0; d.batch * s * m * ch],
-            loc: vec![0.0; d.batch * d.queries * m * lp * 2],
-            attn: vec![0.0; d.batch * d.queries * m * lp],
+        let interleave = |part: fn(&HeadGrads) -> &[f32], rows, width| {
+            let blocks: Vec<&[f32]> = per_head.iter().map(part).collect();
+            interleave_heads(&blocks, d.batch, m, rows, width)
         };
-        for (bh, g) in per_head.iter().enumerate() {
-            let (b, h) = (bh / m, bh % m);
-            for t in 0..s {
-                let dst = ((b * s + t) * m + h) * ch;
-                grads.value[dst..dst + ch].copy_from_slice(&g.value[t * ch..(t + 1) * ch]);
-            }
-            for q in 0..d.queries {
-                let row = (b * d.queries + q) * m + h;
-                grads.attn[row * lp..(row + 1) * lp].copy_from_slice(&g.attn[q * lp..(q + 1) * lp]);
-                grads.loc[row * lp * 2..(row + 1) * lp * 2]
-                    .copy_from_slice(&g.loc[q * lp * 2..(q + 1) * lp * 2]);
-            }
+        Grads {
+            value: interleave(|g| &g.value, s, ch),
+            loc: interleave(|g| &g.loc, d.queries, lp * 2),
+            attn: interleave(|g| &g.attn, d.queries, lp),
         }
-        grads
     }
 }
