@@ -152,6 +152,15 @@ fn gradients_match_composed_at_every_kernel_width() {
     }
 }
 
+/// Enough queries for several blocks per image in both passes (the forward's blocks hold 256
+/// queries at 8 heads × 16 points, the backward splits an image of batch 1 into 8), the last
+/// block short; each block's value gradient is summed into the same tokens.
+#[test]
+fn gradients_match_composed_over_several_query_blocks() {
+    let levels = LevelShapes::new(vec![[6, 10], [3, 5], [2, 3], [1, 2]]);
+    check_gradients(case(16, levels, 1, 8, 8, 600, 4), Device::flex().autodiff());
+}
+
 fn check_gradients(c: Case, device: Device) {
     let run = |op: Op| {
         let value = Tensor::<4>::from_data(c.value.clone(), &device).require_grad();

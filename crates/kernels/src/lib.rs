@@ -9,3 +9,4 @@ pub mod isa;
 pub mod norm_act;
 pub mod resample;
 mod switch;
+pub mod zeros;

@@ -1,5 +1,5 @@
-//! The fused CPU op for Flex: forward and backward each one pass split by (batch, head) over
-//! rayon, registered with burn-autodiff as a single graph node with a hand-written backward.
+//! The fused CPU op for Flex: forward and backward each one parallel pass over blocks of
+//! queries, registered with burn-autodiff as a single graph node with a hand-written backward.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{
@@ -15,6 +15,7 @@ use burn::backend::{
 use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 use stalefusion_kernels::flex::{as_autodiff, as_flex, autodiff_context};
+use stalefusion_kernels::zeros::written_zeros;
 
 use super::{Dims, LevelShapes};
 
@@ -245,11 +246,12 @@ fn backward(
 
 /// The kernels on plain row-major `f32` slices (the layouts of the [module docs](super)).
 ///
-/// Work is split by (batch, head): each task first gathers its head's values into one
-/// contiguous `[S, C_h]` block (the value's own layout interleaves the heads, so a bilinear
-/// corner would read `C_h` floats out of every `M·C_h`), and the value gradient, a scatter
-/// over queries, stays private to its task. The per-corner loops are compiled per instruction
-/// set ([`multiversioned!`]) and, for the usual head widths, for a constant `C_h`.
+/// Work is split into blocks of one image's queries, all heads. The value is first laid out
+/// heads first (`[B, M, S, C_h]`; its own layout interleaves the heads, so a bilinear corner
+/// would read `C_h` floats out of every `M·C_h`); the locations, weights and output are read
+/// and written in their own layouts, in order. The value gradient, a scatter over queries, has one buffer per block,
+/// summed in block order at the end. The per-corner loops are compiled per instruction set
+/// ([`multiversioned!`]) and, for the usual head widths, for a constant `C_h`.
 pub(crate) mod kernel {
     use super::*;
     use stalefusion_kernels::multiversioned;
@@ -373,6 +375,25 @@ pub(crate) mod kernel {
         }
     }
 
+    /// `y += a·x`, eight lanes at a time through a local array: the form the vectorizer turns
+    /// into one vector multiply-add per eight channels (a plain zipped loop of a constant
+    /// eight was unrolled into scalar code).
+    #[inline(always)]
+    fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+        let mut yc = y.chunks_exact_mut(8);
+        let mut xc = x.chunks_exact(8);
+        for (y, x) in (&mut yc).zip(&mut xc) {
+            let mut lanes = [0.0f32; 8];
+            for j in 0..8 {
+                lanes[j] = y[j] + a * x[j];
+            }
+            y.copy_from_slice(&lanes);
+        }
+        for (y, &x) in yc.into_remainder().iter_mut().zip(xc.remainder()) {
+            *y += a * x;
+        }
+    }
+
     /// `a · b` with eight partial sums added pairwise: a chain `C_h / 8` long instead of
     /// `C_h`, in the same order on every instruction set.
     #[inline(always)]
@@ -399,64 +420,72 @@ pub(crate) mod kernel {
         ((p[0] + p[2]) + (p[1] + p[3])) + tail
     }
 
-    /// What one (batch, head) task reads.
-    struct HeadArgs<'a> {
+    /// What one task, a block of one image's queries, reads.
+    struct BlockArgs<'a> {
         levels: &'a [Level],
         points: usize,
-        /// This head's values, `[S, C_h]`.
+        heads: usize,
+        /// Value tokens `S`.
+        tokens: usize,
+        /// The image's values, heads first: `[M, S, C_h]`.
         value: &'a [f32],
-        /// All sampling locations, `[B, Q, M, L, P, 2]`.
+        /// The block's sampling locations, `[queries, M, L, P, 2]`.
         loc: &'a [f32],
-        /// All attention weights, `[B, Q, M, L, P]`.
+        /// The block's attention weights, `[queries, M, L, P]`.
         attn: &'a [f32],
-        /// The `[B·Q·M]` row of this task's first query, and the step to the next query's.
-        first_row: usize,
-        row_step: usize,
     }
 
-    /// One (batch, head)'s values, gathered into `[S, C_h]`.
-    fn head_values(value: &[f32], d: &Dims, b: usize, h: usize) -> Vec<f32> {
-        let (m, ch) = (d.heads, d.channels);
-        let mut v = Vec::with_capacity(d.tokens * ch);
-        for t in 0..d.tokens {
-            let base = ((b * d.tokens + t) * m + h) * ch;
-            v.extend_from_slice(&value[base..base + ch]);
-        }
-        v
-    }
-
-    /// Interleaves per-(batch, head) blocks `[rows, width]` (in `b·M + h` order) into
-    /// `[B, rows, M, width]`, in parallel over the rows.
-    fn interleave_heads(
-        blocks: &[&[f32]],
-        batch: usize,
-        m: usize,
-        rows: usize,
-        width: usize,
-    ) -> Vec<f32> {
-        let mut out = vec![0.0f32; batch * rows * m * width];
+    /// The value with the heads first, `[B, M, S, C_h]`: one head's values contiguous.
+    fn heads_first(value: &[f32], d: &Dims) -> Vec<f32> {
+        let (m, s, ch) = (d.heads, d.tokens, d.channels);
+        let mut out = vec![0.0f32; value.len()];
         if out.is_empty() {
             return out;
         }
-        out.par_chunks_mut(m * width)
-            .with_min_len(64)
+        out.par_chunks_mut(s * ch)
             .enumerate()
-            .for_each(|(r, dst)| {
-                let (b, row) = (r / rows, r % rows);
-                for (h, dst) in dst.chunks_exact_mut(width).enumerate() {
-                    dst.copy_from_slice(&blocks[b * m + h][row * width..(row + 1) * width]);
+            .for_each(|(bh, dst)| {
+                let (b, h) = (bh / m, bh % m);
+                for (t, dst) in dst.chunks_exact_mut(ch).enumerate() {
+                    let base = ((b * s + t) * m + h) * ch;
+                    dst.copy_from_slice(&value[base..base + ch]);
                 }
             });
         out
     }
 
+    /// Bilinear samples per forward task (a block of one image's queries, all heads): enough
+    /// to pay for a task, few enough for several tasks per image at batch 1.
+    const FORWARD_TASK_SAMPLES: usize = 1 << 15;
+
+    /// Backward tasks in all: each has its own value-gradient buffer (`M·S·C_h` floats) summed
+    /// afterwards, so a few per core. A function of the shapes only, not of the thread count,
+    /// so that the sums are the same on every machine.
+    const BACKWARD_TASKS: usize = 8;
+
+    /// Queries per forward block.
+    fn forward_queries(d: &Dims) -> usize {
+        let per_query = d.heads * d.levels * d.points;
+        (FORWARD_TASK_SAMPLES / per_query.max(1)).clamp(1, d.queries.max(1))
+    }
+
+    /// Queries per backward block: [`BACKWARD_TASKS`] blocks over the batch, at least 64
+    /// queries each.
+    fn backward_queries(d: &Dims) -> usize {
+        let blocks = (BACKWARD_TASKS / d.batch.max(1)).clamp(1, d.queries.div_ceil(64).max(1));
+        d.queries.div_ceil(blocks).max(1)
+    }
+
     multiversioned! {
-        /// One (batch, head)'s output `[Q, C_h]`, accumulated into `out` (zeros).
-        fn forward_head<W: Width>(width: W, args: &HeadArgs<'_>, out: &mut [f32]) {
+        /// One block of queries, query by query and head by head (the locations and weights
+        /// are read in order; the image's values, `M·S·C_h` floats, stay in cache): its
+        /// output rows accumulated into `out` (zeros, `[queries, M, C_h]`).
+        fn forward_block<W: Width>(width: W, args: &BlockArgs<'_>, out: &mut [f32]) {
             let ch = width.get();
             let lp = args.levels.len() * args.points;
-            for (q, out_q) in out.chunks_exact_mut(ch).enumerate() {
-                let row = args.first_row + q * args.row_step;
+            let head_len = args.tokens * ch;
+            for (row, out_q) in out.chunks_exact_mut(ch).enumerate() {
+                let value = &args.value[(row % args.heads) * head_len..][..head_len];
                 let loc = &args.loc[row * lp * 2..(row + 1) * lp * 2];
                 let attn = &args.attn[row * lp..(row + 1) * lp];
                 let mut i = 0;
@@ -466,11 +495,7 @@ pub(crate) mod kernel {
                         let c = corners(loc[2 * i], loc[2 * i + 1], level);
                         for k in 0..4 {
                             let Some(t) = c.token[k] else { continue };
-                            let coef = a * c.w[k];
-                            let v = &args.value[t * ch..(t + 1) * ch];
-                            for (o, &v) in out_q.iter_mut().zip(v) {
-                                *o += coef * v;
-                            }
+                            axpy(out_q, a * c.w[k], &value[t * ch..(t + 1) * ch]);
                         }
                         i += 1;
                     }
@@ -486,32 +511,39 @@ pub(crate) mod kernel {
         loc: &[f32],
         attn: &[f32],
     ) -> Vec<f32> {
-        let (m, ch) = (d.heads, d.channels);
-        if ch == 0 {
-            return Vec::new();
+        let (m, s, ch, lp) = (d.heads, d.tokens, d.channels, d.levels * d.points);
+        // Accumulated into: zeros written first (see `written_zeros`).
+        let mut out = written_zeros(d.batch * d.queries * m * ch);
+        if out.is_empty() || lp == 0 {
+            return out;
         }
         let levels = levels_of(shapes);
-        let per_head: Vec<Vec<f32>> = (0..d.batch * m)
-            .into_par_iter()
-            .map(|bh| {
-                let (b, h) = (bh / m, bh % m);
-                let value = head_values(value, d, b, h);
-                let args = HeadArgs {
-                    levels: &levels,
-                    points: d.points,
-                    value: &value,
-                    loc,
-                    attn,
-                    first_row: b * d.queries * m + h,
-                    row_step: m,
-                };
-                let mut out = vec![0.0f32; d.queries * ch];
-                by_width!(ch, w => forward_head(w, &args, &mut out));
-                out
-            })
-            .collect();
-        let blocks: Vec<&[f32]> = per_head.iter().map(Vec::as_slice).collect();
-        interleave_heads(&blocks, d.batch, m, d.queries, ch)
+        let value = heads_first(value, d);
+        let block = forward_queries(d);
+        let per_image = |n: usize| d.queries * m * n;
+        out.par_chunks_mut(per_image(ch))
+            .zip(loc.par_chunks(per_image(lp * 2)))
+            .zip(attn.par_chunks(per_image(lp)))
+            .enumerate()
+            .for_each(|(b, ((out, loc), attn))| {
+                let value = &value[b * m * s * ch..(b + 1) * m * s * ch];
+                out.par_chunks_mut(block * m * ch)
+                    .zip(loc.par_chunks(block * m * lp * 2))
+                    .zip(attn.par_chunks(block * m * lp))
+                    .for_each(|((out, loc), attn)| {
+                        let args = BlockArgs {
+                            levels: &levels,
+                            points: d.points,
+                            heads: m,
+                            tokens: s,
+                            value,
+                            loc,
+                            attn,
+                        };
+                        by_width!(ch, w => forward_block(w, &args, out));
+                    });
+            });
+        out
     }
 
     /// Gradients of the three inputs, in their input layouts.
@@ -521,32 +553,34 @@ pub(crate) mod kernel {
         pub attn: Vec<f32>,
     }
 
-    /// One (batch, head)'s gradients: value `[S, C_h]`, locations `[Q, L, P, 2]`, weights
-    /// `[Q, L, P]`.
-    struct HeadGrads {
-        value: Vec<f32>,
-        loc: Vec<f32>,
-        attn: Vec<f32>,
+    /// Where one block writes its gradients: the image's value gradient, heads first
+    /// (`[M, S, C_h]`, accumulated, zeros first), the block's location and weight gradients
+    /// (the layouts of [`BlockArgs::loc`] and [`BlockArgs::attn`], assigned).
+    struct BlockGrads<'a> {
+        value: &'a mut [f32],
+        loc: &'a mut [f32],
+        attn: &'a mut [f32],
     }
 
     multiversioned! {
-        /// One (batch, head)'s gradients, accumulated into `g` (zeros).
-        fn backward_head<W: Width>(
+        /// One block of queries, in the order of [`forward_block`]: its gradients into `g`.
+        fn backward_block<W: Width>(
             width: W,
-            args: &HeadArgs<'_>,
+            args: &BlockArgs<'_>,
             grad_out: &[f32],
-            g: &mut HeadGrads,
+            g: &mut BlockGrads<'_>,
         ) {
             let ch = width.get();
             let lp = args.levels.len() * args.points;
-            let queries = g.attn.len() / lp.max(1);
-            for q in 0..queries {
-                let row = args.first_row + q * args.row_step;
-                let go = &grad_out[row * ch..(row + 1) * ch];
+            let head_len = args.tokens * ch;
+            for (row, go) in grad_out.chunks_exact(ch).enumerate() {
+                let head = row % args.heads;
+                let value = &args.value[head * head_len..][..head_len];
+                let g_value = &mut g.value[head * head_len..][..head_len];
                 let loc = &args.loc[row * lp * 2..(row + 1) * lp * 2];
                 let attn = &args.attn[row * lp..(row + 1) * lp];
-                let g_loc = &mut g.loc[q * lp * 2..(q + 1) * lp * 2];
-                let g_attn = &mut g.attn[q * lp..(q + 1) * lp];
+                let g_loc = &mut g.loc[row * lp * 2..(row + 1) * lp * 2];
+                let g_attn = &mut g.attn[row * lp..(row + 1) * lp];
                 let mut i = 0;
                 for level in args.levels {
                     for _ in 0..args.points {
@@ -556,12 +590,8 @@ pub(crate) mod kernel {
                         let mut dots = [0.0f32; 4];
                         for (k, dot_k) in dots.iter_mut().enumerate() {
                             let Some(t) = c.token[k] else { continue };
-                            *dot_k = dot(go, &args.value[t * ch..(t + 1) * ch]);
-                            let coef = a * c.w[k];
-                            let gv = &mut g.value[t * ch..(t + 1) * ch];
-                            for (gv, &go) in gv.iter_mut().zip(go) {
-                                *gv += coef * go;
-                            }
+                            *dot_k = dot(go, &value[t * ch..(t + 1) * ch]);
+                            axpy(&mut g_value[t * ch..(t + 1) * ch], a * c.w[k], go);
                         }
                         let (mut ga, mut gx, mut gy) = (0.0f32, 0.0f32, 0.0f32);
                         for (k, &dot) in dots.iter().enumerate() {
@@ -588,42 +618,76 @@ pub(crate) mod kernel {
         attn: &[f32],
         grad_out: &[f32],
     ) -> Grads {
-        let (m, ch, lp, s) = (d.heads, d.channels, d.levels * d.points, d.tokens);
+        let (m, s, ch, lp) = (d.heads, d.tokens, d.channels, d.levels * d.points);
+        let mut grads = Grads {
+            // The blocks' sums are added into it; the other two are assigned.
+            value: written_zeros(d.batch * s * m * ch),
+            loc: vec![0.0; loc.len()],
+            attn: vec![0.0; attn.len()],
+        };
+        if grads.attn.is_empty() || ch == 0 {
+            return grads;
+        }
         let levels = levels_of(shapes);
-        let per_head: Vec<HeadGrads> = (0..d.batch * m)
-            .into_par_iter()
-            .map(|bh| {
-                let (b, h) = (bh / m, bh % m);
-                let mut g = HeadGrads {
-                    value: vec![0.0; s * ch],
-                    loc: vec![0.0; d.queries * lp * 2],
-                    attn: vec![0.0; d.queries * lp],
-                };
-                if ch == 0 {
-                    return g;
-                }
-                let value = head_values(value, d, b, h);
-                let args = HeadArgs {
-                    levels: &levels,
-                    points: d.points,
-                    value: &value,
-                    loc,
-                    attn,
-                    first_row: b * d.queries * m + h,
-                    row_step: m,
-                };
-                by_width!(ch, w => backward_head(w, &args, grad_out, &mut g));
-                g
+        let value = heads_first(value, d);
+        let block = backward_queries(d);
+        let per_image = |n: usize| d.queries * m * n;
+        // Each block's value gradient, heads first (`[M, S, C_h]`), per image.
+        let value_grads: Vec<Vec<Vec<f32>>> = grads
+            .loc
+            .par_chunks_mut(per_image(lp * 2))
+            .zip(grads.attn.par_chunks_mut(per_image(lp)))
+            .zip(loc.par_chunks(per_image(lp * 2)))
+            .zip(attn.par_chunks(per_image(lp)))
+            .zip(grad_out.par_chunks(per_image(ch)))
+            .enumerate()
+            .map(|(b, ((((g_loc, g_attn), loc), attn), grad_out))| {
+                let value = &value[b * m * s * ch..(b + 1) * m * s * ch];
+                g_loc
+                    .par_chunks_mut(block * m * lp * 2)
+                    .zip(g_attn.par_chunks_mut(block * m * lp))
+                    .zip(loc.par_chunks(block * m * lp * 2))
+                    .zip(attn.par_chunks(block * m * lp))
+                    .zip(grad_out.par_chunks(block * m * ch))
+                    .map(|((((g_loc, g_attn), loc), attn), grad_out)| {
+                        let mut g_value = written_zeros(m * s * ch);
+                        let args = BlockArgs {
+                            levels: &levels,
+                            points: d.points,
+                            heads: m,
+                            tokens: s,
+                            value,
+                            loc,
+                            attn,
+                        };
+                        let mut g = BlockGrads {
+                            value: &mut g_value,
+                            loc: g_loc,
+                            attn: g_attn,
+                        };
+                        by_width!(ch, w => backward_block(w, &args, grad_out, &mut g));
+                        g_value
+                    })
+                    .collect()
             })
             .collect();
-        let interleave = |part: fn(&HeadGrads) -> &[f32], rows, width| {
-            let blocks: Vec<&[f32]> = per_head.iter().map(part).collect();
-            interleave_heads(&blocks, d.batch, m, rows, width)
-        };
-        Grads {
-            value: interleave(|g| &g.value, s, ch),
-            loc: interleave(|g| &g.loc, d.queries, lp * 2),
-            attn: interleave(|g| &g.attn, d.queries, lp),
-        }
+        // The blocks' value gradients summed in block order, back in the value's layout.
+        grads
+            .value
+            .par_chunks_mut(m * ch)
+            .with_min_len(64)
+            .enumerate()
+            .for_each(|(r, dst)| {
+                let (b, t) = (r / s, r % s);
+                for (h, dst) in dst.chunks_exact_mut(ch).enumerate() {
+                    let at = (h * s + t) * ch;
+                    for block in &value_grads[b] {
+                        for (d, &g) in dst.iter_mut().zip(&block[at..at + ch]) {
+                            *d += g;
+                        }
+                    }
+                }
+            });
+        grads
     }
 }
