@@ -16,9 +16,9 @@ use std::f32::consts::TAU;
 use burn::module::Param;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::relu;
 
-use crate::deform_attn::{LevelShapes, ms_deform_attn};
+use crate::deform_attn::{LevelShapes, ms_deform_attn_softmax};
 
 /// Configuration of an [`MsDeformAttn`] module.
 #[derive(Config, Debug)]
@@ -132,13 +132,8 @@ impl MsDeformAttn {
             .sampling_offsets
             .forward(query.clone())
             .reshape([b, q, m, l, p, 2]);
-        let weights = softmax(
-            self.attention_weights
-                .forward(query)
-                .reshape([b, q, m, l * p]),
-            3,
-        )
-        .reshape([b, q, m, l, p]);
+        // Logits: the softmax over each head's `L·P` samples runs inside the attention op.
+        let logits = self.attention_weights.forward(query).reshape([b, q, m, l, p]);
         let device = offsets.device();
         let locations = match reference {
             Reference::Points(points) => {
@@ -164,7 +159,7 @@ impl MsDeformAttn {
                 centre + offsets * half_wh
             }
         };
-        let out = ms_deform_attn(value, shapes, locations, weights);
+        let out = ms_deform_attn_softmax(value, shapes, locations, logits);
         self.output_proj.forward(out)
     }
 }

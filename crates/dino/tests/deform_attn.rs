@@ -1,9 +1,12 @@
 //! The fused deformable attention op against the composed reference: forward values and the
-//! gradients of value, sampling locations and attention weights, within 1e-4.
+//! gradients of value, sampling locations and attention weights (or logits, for the op that
+//! applies the softmax inside), within 1e-4.
 
+use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 use stalefusion_dino::deform_attn::{
     LevelShapes, ms_deform_attn, ms_deform_attn_composed, ms_deform_attn_fused,
+    ms_deform_attn_softmax,
 };
 use stalefusion_testkit::assert_close_nonzero;
 
@@ -161,7 +164,48 @@ fn gradients_match_composed_over_several_query_blocks() {
     check_gradients(case(16, levels, 1, 8, 8, 600, 4), Device::flex().autodiff());
 }
 
+/// The reference for [`ms_deform_attn_softmax`]: Burn's softmax over each query and head's
+/// `L·P` logits, then the composed op.
+fn composed_softmax(
+    value: Tensor<4>,
+    shapes: &LevelShapes,
+    loc: Tensor<6>,
+    logits: Tensor<5>,
+) -> Tensor<3> {
+    let [b, q, m, l, p] = logits.dims();
+    let weights = softmax(logits.reshape([b, q, m, l * p]), 3).reshape([b, q, m, l, p]);
+    ms_deform_attn_composed(value, shapes, loc, weights)
+}
+
+/// The softmax inside the fused op, on logits spread over −4..4 (some rows nearly one-hot),
+/// several query blocks: values on plain Flex, values and gradients (of the logits) under
+/// autodiff.
+#[test]
+fn softmax_inside_the_op_matches_softmax_before_it() {
+    let levels = LevelShapes::new(vec![[6, 10], [3, 5], [2, 3], [1, 2]]);
+    let mut c = case(21, levels, 2, 8, 8, 300, 4);
+    let shape = c.attn.shape().to_vec();
+    let weights = c.attn.try_to_vec::<f32>().expect("f32 weights");
+    c.attn = TensorData::new(weights.iter().map(|a| 8.0 * a - 4.0).collect(), shape);
+    let plain = Device::flex();
+    let run = |op: Op| {
+        op(
+            Tensor::from_data(c.value.clone(), &plain),
+            &c.shapes,
+            Tensor::from_data(c.loc.clone(), &plain),
+            Tensor::from_data(c.attn.clone(), &plain),
+        )
+    };
+    assert_close("forward", &run(ms_deform_attn_softmax), &run(composed_softmax));
+    check_pair(c, Device::flex().autodiff(), ms_deform_attn_softmax, composed_softmax);
+}
+
 fn check_gradients(c: Case, device: Device) {
+    check_pair(c, device, ms_deform_attn_fused, ms_deform_attn_composed);
+}
+
+/// `op` against `reference`: the output and the gradients of all three inputs.
+fn check_pair(c: Case, device: Device, op: Op, reference: Op) {
     let run = |op: Op| {
         let value = Tensor::<4>::from_data(c.value.clone(), &device).require_grad();
         let loc = Tensor::<6>::from_data(c.loc.clone(), &device).require_grad();
@@ -176,8 +220,8 @@ fn check_gradients(c: Case, device: Device) {
             attn.grad(&grads).expect("attn grad").to_data(),
         )
     };
-    let (out_f, gv_f, gl_f, ga_f) = run(ms_deform_attn_fused);
-    let (out_c, gv_c, gl_c, ga_c) = run(ms_deform_attn_composed);
+    let (out_f, gv_f, gl_f, ga_f) = run(op);
+    let (out_c, gv_c, gl_c, ga_c) = run(reference);
     assert_close("forward", &out_f, &out_c);
     assert_data_close("grad value", gv_f, gv_c);
     assert_data_close("grad sampling_locations", gl_f, gl_c);

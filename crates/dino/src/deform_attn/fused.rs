@@ -54,6 +54,49 @@ pub fn try_ms_deform_attn_fused(
     sampling_locations: Tensor<6>,
     attention_weights: Tensor<5>,
 ) -> Result<Tensor<3>, Box<FusedUnsupported>> {
+    try_fused(
+        value,
+        shapes,
+        sampling_locations,
+        attention_weights,
+        Weights::Given,
+    )
+}
+
+/// The fused op on attention logits (the weights are their softmax over each query and
+/// head's `L·P` samples, computed inside the op, forward and backward), or the inputs back
+/// (with the logits as [`FusedUnsupported::attention_weights`]) if it cannot run on them.
+pub fn try_ms_deform_attn_fused_softmax(
+    value: Tensor<4>,
+    shapes: &LevelShapes,
+    sampling_locations: Tensor<6>,
+    attention_logits: Tensor<5>,
+) -> Result<Tensor<3>, Box<FusedUnsupported>> {
+    try_fused(
+        value,
+        shapes,
+        sampling_locations,
+        attention_logits,
+        Weights::Softmax,
+    )
+}
+
+/// What the op's fourth input is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Weights {
+    /// The attention weights themselves.
+    Given,
+    /// Logits whose softmax over each `(query, head)`'s `L·P` samples are the weights.
+    Softmax,
+}
+
+fn try_fused(
+    value: Tensor<4>,
+    shapes: &LevelShapes,
+    sampling_locations: Tensor<6>,
+    attention_weights: Tensor<5>,
+    weights: Weights,
+) -> Result<Tensor<3>, Box<FusedUnsupported>> {
     let unsupported = |value, sampling_locations, attention_weights| {
         Box::new(FusedUnsupported {
             value,
@@ -86,18 +129,26 @@ pub fn try_ms_deform_attn_fused(
         }
     }
     let out = match strategy {
-        None => fused_plain(&value, shapes, &sampling_locations, &attention_weights),
+        None => fused_plain(
+            &value,
+            shapes,
+            &sampling_locations,
+            &attention_weights,
+            weights,
+        ),
         Some(GradientCheckpointingStrategy::Disabled) => fused_autodiff::<NoCheckpointing>(
             &value,
             shapes,
             &sampling_locations,
             &attention_weights,
+            weights,
         ),
         Some(GradientCheckpointingStrategy::Balanced) => fused_autodiff::<BalancedCheckpointing>(
             &value,
             shapes,
             &sampling_locations,
             &attention_weights,
+            weights,
         ),
     };
     out.ok_or_else(|| unsupported(value, sampling_locations, attention_weights))
@@ -108,9 +159,10 @@ fn fused_plain(
     shapes: &LevelShapes,
     loc: &Tensor<6>,
     attn: &Tensor<5>,
+    weights: Weights,
 ) -> Option<Tensor<3>> {
     let (value, loc, attn) = (as_flex(value)?, as_flex(loc)?, as_flex(attn)?);
-    let out = forward(&value, shapes, &loc, &attn);
+    let (out, _) = forward(&value, shapes, &loc, &attn, weights);
     Some(Tensor::from_primitive::<Flex>(out))
 }
 
@@ -119,6 +171,7 @@ fn fused_autodiff<C>(
     shapes: &LevelShapes,
     loc: &Tensor<6>,
     attn: &Tensor<5>,
+    weights: Weights,
 ) -> Option<Tensor<3>>
 where
     C: CheckpointStrategy,
@@ -127,7 +180,7 @@ where
     let (value, value_node) = as_autodiff::<4, C>(value)?.into_parts();
     let (loc, loc_node) = as_autodiff::<6, C>(loc)?.into_parts();
     let (attn, attn_node) = as_autodiff::<5, C>(attn)?.into_parts();
-    let out = forward(&value, shapes, &loc, &attn);
+    let (out, attn) = forward(&value, shapes, &loc, &attn, weights);
     let out = match MsDeformAttnBackward
         .prepare::<C>([value_node, loc_node, attn_node])
         .compute_bound()
@@ -139,6 +192,7 @@ where
                 loc,
                 attn,
                 shapes: shapes.clone(),
+                softmax: weights == Weights::Softmax,
             },
             out,
         ),
@@ -151,13 +205,16 @@ where
 #[derive(Debug)]
 struct MsDeformAttnBackward;
 
-/// What the backward needs: the forward's inputs (O(1) clones of Flex buffers).
+/// What the backward needs: the forward's inputs (O(1) clones of Flex buffers), with the
+/// attention weights in place of the logits they were computed from.
 #[derive(Clone, Debug)]
 struct SavedInputs {
     value: FlexTensor,
     loc: FlexTensor,
     attn: FlexTensor,
     shapes: LevelShapes,
+    /// The fourth input was logits: its gradient goes back through the softmax.
+    softmax: bool,
 }
 
 impl Backward<Flex, 3> for MsDeformAttnBackward {
@@ -173,7 +230,7 @@ impl Backward<Flex, 3> for MsDeformAttnBackward {
         let grad_out = grads.consume::<Flex>(&ops.node);
         let s = ops.state;
         let (grad_value, grad_loc, grad_attn) =
-            backward(&s.value, &s.shapes, &s.loc, &s.attn, &grad_out);
+            backward(&s.value, &s.shapes, &s.loc, &s.attn, &grad_out, s.softmax);
         if let Some(node) = value_node {
             grads.register::<Flex>(node.id, grad_value);
         }
@@ -204,16 +261,30 @@ fn from_vec<const D: usize>(data: Vec<f32>, shape: [usize; D]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(data, shape))
 }
 
+/// The output, and the attention weights it used (the softmax of the logits, or the given
+/// weights).
 fn forward(
     value: &FlexTensor,
     shapes: &LevelShapes,
     loc: &FlexTensor,
     attn: &FlexTensor,
-) -> FlexTensor {
-    let d = Dims::check(dims_of(value), shapes, dims_of(loc), dims_of(attn));
+    weights: Weights,
+) -> (FlexTensor, FlexTensor) {
+    let attn_dims = dims_of::<5>(attn);
+    let d = Dims::check(dims_of(value), shapes, dims_of(loc), attn_dims);
     let (value, loc, attn) = (contiguous(value), contiguous(loc), contiguous(attn));
+    let attn = match weights {
+        Weights::Given => attn,
+        Weights::Softmax => from_vec(
+            kernel::softmax_rows(slice(&attn), d.levels * d.points),
+            attn_dims,
+        ),
+    };
     let out = kernel::forward(&d, shapes, slice(&value), slice(&loc), slice(&attn));
-    from_vec(out, [d.batch, d.queries, d.heads * d.channels])
+    (
+        from_vec(out, [d.batch, d.queries, d.heads * d.channels]),
+        attn,
+    )
 }
 
 fn backward(
@@ -222,6 +293,7 @@ fn backward(
     loc: &FlexTensor,
     attn: &FlexTensor,
     grad_out: &FlexTensor,
+    softmax: bool,
 ) -> (FlexTensor, FlexTensor, FlexTensor) {
     let value_dims = dims_of::<4>(value);
     let loc_dims = dims_of::<6>(loc);
@@ -229,7 +301,7 @@ fn backward(
     let d = Dims::check(value_dims, shapes, loc_dims, attn_dims);
     let (value, loc, attn) = (contiguous(value), contiguous(loc), contiguous(attn));
     let grad_out = contiguous(grad_out);
-    let g = kernel::backward(
+    let mut g = kernel::backward(
         &d,
         shapes,
         slice(&value),
@@ -237,6 +309,9 @@ fn backward(
         slice(&attn),
         slice(&grad_out),
     );
+    if softmax {
+        kernel::softmax_rows_backward(&mut g.attn, slice(&attn), d.levels * d.points);
+    }
     (
         from_vec(g.value, value_dims),
         from_vec(g.loc, loc_dims),
@@ -544,6 +619,52 @@ pub(crate) mod kernel {
                     });
             });
         out
+    }
+
+    /// Rows of softmax per rayon task.
+    const SOFTMAX_ROWS: usize = 256;
+
+    /// The softmax of each row of `len` logits: `exp(x − max) / Σ exp(x − max)`, in parallel
+    /// over blocks of rows.
+    pub(crate) fn softmax_rows(logits: &[f32], len: usize) -> Vec<f32> {
+        let mut y = vec![0.0f32; logits.len()];
+        if len == 0 {
+            return y;
+        }
+        y.par_chunks_mut(SOFTMAX_ROWS * len)
+            .zip(logits.par_chunks(SOFTMAX_ROWS * len))
+            .for_each(|(y, x)| {
+                for (y, x) in y.chunks_exact_mut(len).zip(x.chunks_exact(len)) {
+                    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let mut sum = 0.0f32;
+                    for (y, &x) in y.iter_mut().zip(x) {
+                        *y = (x - max).exp();
+                        sum += *y;
+                    }
+                    for y in y.iter_mut() {
+                        *y /= sum;
+                    }
+                }
+            });
+        y
+    }
+
+    /// Turns the gradient of each row of softmax outputs `y` into that of its logits, in
+    /// place: `∂L/∂x_i = y_i·(∂L/∂y_i − Σ_j y_j·∂L/∂y_j)`.
+    pub(crate) fn softmax_rows_backward(grad: &mut [f32], y: &[f32], len: usize) {
+        if len == 0 {
+            return;
+        }
+        grad.par_chunks_mut(SOFTMAX_ROWS * len)
+            .zip(y.par_chunks(SOFTMAX_ROWS * len))
+            .for_each(|(g, y)| {
+                for (g, y) in g.chunks_exact_mut(len).zip(y.chunks_exact(len)) {
+                    let dot: f32 = g.iter().zip(y).map(|(g, y)| g * y).sum();
+                    for (g, &y) in g.iter_mut().zip(y) {
+                        *g = y * (*g - dot);
+                    }
+                }
+            });
     }
 
     /// Gradients of the three inputs, in their input layouts.

@@ -29,9 +29,13 @@ mod composed;
 mod fused;
 
 pub use composed::ms_deform_attn_composed;
-pub use fused::{FusedUnsupported, ms_deform_attn_fused, try_ms_deform_attn_fused};
+pub use fused::{
+    FusedUnsupported, ms_deform_attn_fused, try_ms_deform_attn_fused,
+    try_ms_deform_attn_fused_softmax,
+};
 
 use burn::tensor::Tensor;
+use burn::tensor::activation::softmax;
 
 /// The sizes `(H_l, W_l)` of the value levels and where each level starts in the flattened
 /// token axis of the value.
@@ -146,6 +150,31 @@ pub fn ms_deform_attn(
                 attention_weights,
             } = *inputs;
             ms_deform_attn_composed(value, shapes, sampling_locations, attention_weights)
+        }
+    }
+}
+
+/// Multi-scale deformable attention on attention logits: the weights are the softmax of
+/// `attention_logits` (`[B, Q, M, L, P]`) over each query and head's `L·P` samples, as
+/// Deformable DETR normalizes them. The fused op computes the softmax inside (forward and
+/// backward, in parallel); elsewhere it is Burn's `softmax` before the composed op.
+pub fn ms_deform_attn_softmax(
+    value: Tensor<4>,
+    shapes: &LevelShapes,
+    sampling_locations: Tensor<6>,
+    attention_logits: Tensor<5>,
+) -> Tensor<3> {
+    match try_ms_deform_attn_fused_softmax(value, shapes, sampling_locations, attention_logits) {
+        Ok(out) => out,
+        Err(inputs) => {
+            let FusedUnsupported {
+                value,
+                sampling_locations,
+                attention_weights: logits,
+            } = *inputs;
+            let [b, q, m, l, p] = logits.dims();
+            let weights = softmax(logits.reshape([b, q, m, l * p]), 3).reshape([b, q, m, l, p]);
+            ms_deform_attn_composed(value, shapes, sampling_locations, weights)
         }
     }
 }
