@@ -133,7 +133,10 @@ impl MsDeformAttn {
             .forward(query.clone())
             .reshape([b, q, m, l, p, 2]);
         // Logits: the softmax over each head's `L·P` samples runs inside the attention op.
-        let logits = self.attention_weights.forward(query).reshape([b, q, m, l, p]);
+        let logits = self
+            .attention_weights
+            .forward(query)
+            .reshape([b, q, m, l, p]);
         let device = offsets.device();
         let locations = match reference {
             Reference::Points(points) => {

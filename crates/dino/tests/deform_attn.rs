@@ -196,8 +196,17 @@ fn softmax_inside_the_op_matches_softmax_before_it() {
             Tensor::from_data(c.attn.clone(), &plain),
         )
     };
-    assert_close("forward", &run(ms_deform_attn_softmax), &run(composed_softmax));
-    check_pair(c, Device::flex().autodiff(), ms_deform_attn_softmax, composed_softmax);
+    assert_close(
+        "forward",
+        &run(ms_deform_attn_softmax),
+        &run(composed_softmax),
+    );
+    check_pair(
+        c,
+        Device::flex().autodiff(),
+        ms_deform_attn_softmax,
+        composed_softmax,
+    );
 }
 
 fn check_gradients(c: Case, device: Device) {
