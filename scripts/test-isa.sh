@@ -2,8 +2,8 @@
 # Runs the tests whose float path depends on the kernels' instruction set again, with the
 # kernels capped (STALEFUSION_ISA) at each instruction set named, so that one machine proves the
 # paths its CPU would not pick by itself: the kernels' unit tests (every version against the
-# composed ops), the fused-op tests of the LiDAR PFN and the fusion neck, and the detector's
-# learning test.
+# composed ops), the fused-op tests of the LiDAR PFN, the fusion neck and the deformable
+# attention, and the detector's learning test.
 #
 #   scripts/test-isa.sh [--release] [--features FEATURES] [ISA ...] [-- TEST-ARGS ...]
 #
@@ -49,7 +49,7 @@ mapfile -t runs < <(cargo test --workspace "${cargo_args[@]}" --no-run --message
     python3 -c '
 import json, sys
 want = {("stalefusion_kernels", "lib"), ("stalefusion_pillars", "lib"),
-        ("stalefusion_fusion", "lib"), ("overfit", "test")}
+        ("stalefusion_fusion", "lib"), ("deform_attn", "test"), ("overfit", "test")}
 found = {}
 for line in sys.stdin:
     try:

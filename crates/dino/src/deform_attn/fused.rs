@@ -510,6 +510,26 @@ pub(crate) mod kernel {
         attn: &'a [f32],
     }
 
+    impl<'a> BlockArgs<'a> {
+        fn new(
+            levels: &'a [Level],
+            d: &Dims,
+            value: &'a [f32],
+            loc: &'a [f32],
+            attn: &'a [f32],
+        ) -> Self {
+            Self {
+                levels,
+                points: d.points,
+                heads: d.heads,
+                tokens: d.tokens,
+                value,
+                loc,
+                attn,
+            }
+        }
+    }
+
     /// The value with the heads first, `[B, M, S, C_h]`: one head's values contiguous.
     fn heads_first(value: &[f32], d: &Dims) -> Vec<f32> {
         let (m, s, ch) = (d.heads, d.tokens, d.channels);
@@ -606,15 +626,7 @@ pub(crate) mod kernel {
                     .zip(loc.par_chunks(block * m * lp * 2))
                     .zip(attn.par_chunks(block * m * lp))
                     .for_each(|((out, loc), attn)| {
-                        let args = BlockArgs {
-                            levels: &levels,
-                            points: d.points,
-                            heads: m,
-                            tokens: s,
-                            value,
-                            loc,
-                            attn,
-                        };
+                        let args = BlockArgs::new(&levels, d, value, loc, attn);
                         by_width!(ch, w => forward_block(w, &args, out));
                     });
             });
@@ -772,15 +784,7 @@ pub(crate) mod kernel {
                     .zip(grad_out.par_chunks(block * m * ch))
                     .map(|((((g_loc, g_attn), loc), attn), grad_out)| {
                         let mut g_value = written_zeros(m * s * ch);
-                        let args = BlockArgs {
-                            levels: &levels,
-                            points: d.points,
-                            heads: m,
-                            tokens: s,
-                            value,
-                            loc,
-                            attn,
-                        };
+                        let args = BlockArgs::new(&levels, d, value, loc, attn);
                         let mut g = BlockGrads {
                             value: &mut g_value,
                             loc: g_loc,
