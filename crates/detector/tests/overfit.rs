@@ -1,6 +1,8 @@
 //! The tiny model overfits a fixed batch of two simulated samples (the busiest frame of each of
 //! two segments): the loss falls by at least 80 % (mean of the last 50 steps) and the decoded
-//! detections find every object with the right class and 2D IoU > 0.7.
+//! detections find every object with the right class at KITTI's 2D IoU bars (above 0.7 for
+//! cars, 0.5 for pedestrians and cyclists, whose boxes are a few pixels wide: at 17 px one
+//! pixel of width moves the IoU by about 0.1).
 //!
 //! The bar is read on a mean, not on the last step: the denoising queries draw fresh noise every
 //! step, so one step's loss jumps by ±10 %, and the kernels' instruction sets (AVX-512, AVX2,
@@ -14,11 +16,12 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use stalefusion_data::{IgnoreRule, SampleConfig, to_tensors};
 use stalefusion_detector::{InputLayout, ModelConfig};
+use stalefusion_geom::Class;
 
 #[test]
 fn tiny_model_overfits_two_simulated_samples() {
     let dir = tempfile::tempdir().expect("tempdir");
-    // Objects a few pixels tall cannot be boxed to IoU 0.7 at stride 8 by a model this small;
+    // Objects a few pixels tall cannot be boxed to these IoUs at stride 8 by a model this small;
     // they are ignore-flagged here (neither positives nor negatives), as the dataset's ignore
     // rule does below 4 px.
     let sample_cfg = SampleConfig {
@@ -161,9 +164,14 @@ fn tiny_model_overfits_two_simulated_samples() {
                 .filter(|d| d.class == target.class)
                 .map(|d| d.box2.iou(&target.box2))
                 .fold(0.0, f64::max);
+            let bar = match target.class {
+                Class::Car => 0.7,
+                Class::Cyc | Class::Ped => 0.5,
+            };
             assert!(
-                best > 0.7,
-                "{:?} at {:?}: best IoU of a same-class detection {best:.2} among {} detections",
+                best > bar,
+                "{:?} at {:?}: best IoU of a same-class detection {best:.2} (bar {bar}) among {} \
+                 detections",
                 target.class,
                 target.box2,
                 dets.len()
