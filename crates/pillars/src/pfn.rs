@@ -1,7 +1,12 @@
 //! One Pillar Feature Net layer and the masked max over the points of a pillar.
 
+use burn::backend::Flex;
+use burn::backend::flex::FlexTensor;
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, Relu};
 use burn::prelude::*;
+use burn::tensor::{DType, TensorData};
+use rayon::prelude::*;
+use stalefusion_kernels::flex::as_flex;
 use stalefusion_kernels::norm_act::{Activation, batch_norm_act};
 
 /// Value written into padded points before the max over a pillar, so they can never win
@@ -87,7 +92,19 @@ impl PfnLayer {
 /// no real point.
 ///
 /// Shapes: `x: [B, P, N, C]`, `mask: [B, P, N]` (1 = real point) → `[B, P, C]`.
+///
+/// On plain Flex `f32` tensors (inference) it is one pass over the pillars, in parallel; under
+/// autodiff and on other backends it is composed from Burn ops (mask, max, mask).
 pub fn masked_max(x: Tensor<4>, mask: Tensor<3>) -> Tensor<3> {
+    match masked_max_flex(&x, &mask) {
+        Some(out) => out,
+        None => masked_max_composed(x, mask),
+    }
+}
+
+/// [`masked_max`] from Burn ops: padded points set far below any real one, the max over the
+/// points, empty pillars set to 0.
+fn masked_max_composed(x: Tensor<4>, mask: Tensor<3>) -> Tensor<3> {
     let [b, p, n, c] = x.dims();
     let padded = mask.clone().lower_equal_elem(0.5).unsqueeze_dim::<4>(3);
     let pooled = x
@@ -99,6 +116,50 @@ pub fn masked_max(x: Tensor<4>, mask: Tensor<3>) -> Tensor<3> {
         .reshape([b, p, c])
 }
 
+/// Pillars per rayon task of [`masked_max_flex`].
+const PILLARS_PER_TASK: usize = 256;
+
+/// [`masked_max`] on plain Flex `f32` tensors, or `None` for the composed path. Flex reduces
+/// the point axis of `[B, P, N, C]` with a strided loop on one thread; this reads each
+/// pillar's `N × C` block once, pillars in parallel. Only a real point can win (so no padding
+/// value is needed), and a pillar without one gives 0, as in the composed path.
+fn masked_max_flex(x: &Tensor<4>, mask: &Tensor<3>) -> Option<Tensor<3>> {
+    if x.dtype() != DType::F32 || mask.dtype() != DType::F32 {
+        return None;
+    }
+    let (xf, mf) = (as_flex(x)?.to_contiguous(), as_flex(mask)?.to_contiguous());
+    let (xs, ms) = (xf.as_slice::<f32>()?, mf.as_slice::<f32>()?);
+    let [b, p, n, c] = x.dims();
+    let mut out = vec![0.0f32; b * p * c];
+    if !out.is_empty() && n > 0 {
+        out.par_chunks_mut(PILLARS_PER_TASK * c)
+            .zip(xs.par_chunks(PILLARS_PER_TASK * n * c))
+            .zip(ms.par_chunks(PILLARS_PER_TASK * n))
+            .for_each(|((out, x), mask)| {
+                for ((out, x), mask) in out
+                    .chunks_exact_mut(c)
+                    .zip(x.chunks_exact(n * c))
+                    .zip(mask.chunks_exact(n))
+                {
+                    let mut real = x.chunks_exact(c).zip(mask).filter(|(_, m)| **m > 0.5);
+                    let Some((first, _)) = real.next() else {
+                        continue;
+                    };
+                    out.copy_from_slice(first);
+                    for (point, _) in real {
+                        for (o, &v) in out.iter_mut().zip(point) {
+                            if v > *o {
+                                *o = v;
+                            }
+                        }
+                    }
+                }
+            });
+    }
+    let out = FlexTensor::from_data(TensorData::new(out, [b, p, c]));
+    Some(Tensor::from_primitive::<Flex>(out))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -108,6 +169,32 @@ mod tests {
     const OUT: usize = 12;
 
     use stalefusion_testkit::assert_close;
+
+    /// The one-pass inference path against the composed ops: the same values exactly, with
+    /// empty pillars, single-point pillars and all-negative features among them.
+    #[test]
+    fn masked_max_on_flex_matches_the_composed_ops() {
+        let device = Device::flex();
+        let [b, p, n, c] = [2, 700, 7, 5];
+        let x = uniform([b, p, n, c], -3.0, 1.0, 7, &device);
+        // Pillar k holds its first k % (n + 1) points: 0 (empty) up to all n.
+        let mask: Vec<f32> = (0..b * p)
+            .flat_map(|k| (0..n).map(move |i| f32::from(u8::from(i < k % (n + 1)))))
+            .collect();
+        let mask = Tensor::<3>::from_data(TensorData::new(mask, [b, p, n]), &device);
+        let fused = masked_max(x.clone(), mask.clone());
+        assert!(
+            masked_max_flex(&x, &mask).is_some(),
+            "plain Flex takes the one-pass path"
+        );
+        let composed = masked_max_composed(x, mask);
+        let (fused, composed): (Vec<f32>, Vec<f32>) = (
+            fused.into_data().try_into_vec().unwrap(),
+            composed.into_data().try_into_vec().unwrap(),
+        );
+        assert_eq!(fused, composed);
+        assert!(fused.iter().any(|&v| v < 0.0) && fused.iter().any(|&v| v == 0.0));
+    }
 
     /// The layer as it was before the fused op: Burn's batch norm, then its ReLU.
     fn composed(
