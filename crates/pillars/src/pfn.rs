@@ -193,7 +193,7 @@ mod tests {
             composed.into_data().try_into_vec().unwrap(),
         );
         assert_eq!(fused, composed);
-        assert!(fused.iter().any(|&v| v < 0.0) && fused.iter().any(|&v| v == 0.0));
+        assert!(fused.iter().any(|&v| v < 0.0) && fused.contains(&0.0));
     }
 
     /// The layer as it was before the fused op: Burn's batch norm, then its ReLU.
