@@ -192,7 +192,7 @@ where
                 loc,
                 attn,
                 shapes: shapes.clone(),
-                softmax: weights == Weights::Softmax,
+                weights,
             },
             out,
         ),
@@ -213,8 +213,8 @@ struct SavedInputs {
     loc: FlexTensor,
     attn: FlexTensor,
     shapes: LevelShapes,
-    /// The fourth input was logits: its gradient goes back through the softmax.
-    softmax: bool,
+    /// What the fourth input was: for logits its gradient goes back through the softmax.
+    weights: Weights,
 }
 
 impl Backward<Flex, 3> for MsDeformAttnBackward {
@@ -230,7 +230,7 @@ impl Backward<Flex, 3> for MsDeformAttnBackward {
         let grad_out = grads.consume::<Flex>(&ops.node);
         let s = ops.state;
         let (grad_value, grad_loc, grad_attn) =
-            backward(&s.value, &s.shapes, &s.loc, &s.attn, &grad_out, s.softmax);
+            backward(&s.value, &s.shapes, &s.loc, &s.attn, &grad_out, s.weights);
         if let Some(node) = value_node {
             grads.register::<Flex>(node.id, grad_value);
         }
@@ -293,7 +293,7 @@ fn backward(
     loc: &FlexTensor,
     attn: &FlexTensor,
     grad_out: &FlexTensor,
-    softmax: bool,
+    weights: Weights,
 ) -> (FlexTensor, FlexTensor, FlexTensor) {
     let value_dims = dims_of::<4>(value);
     let loc_dims = dims_of::<6>(loc);
@@ -309,7 +309,7 @@ fn backward(
         slice(&attn),
         slice(&grad_out),
     );
-    if softmax {
+    if weights == Weights::Softmax {
         kernel::softmax_rows_backward(&mut g.attn, slice(&attn), d.levels * d.points);
     }
     (
@@ -324,8 +324,8 @@ fn backward(
 /// Work is split into blocks of one image's queries, all heads. The value is first laid out
 /// heads first (`[B, M, S, C_h]`; its own layout interleaves the heads, so a bilinear corner
 /// would read `C_h` floats out of every `M·C_h`); the locations, weights and output are read
-/// and written in their own layouts, in order. The value gradient, a scatter over queries, has one buffer per block,
-/// summed in block order at the end. The per-corner loops are compiled per instruction set
+/// and written in their own layouts, in order. The value gradient, a scatter over queries,
+/// has one buffer per block, summed in block order at the end. The per-corner loops are compiled per instruction set
 /// ([`multiversioned!`]) and, for the usual head widths, for a constant `C_h`.
 pub(crate) mod kernel {
     use super::*;
