@@ -17,6 +17,7 @@ use burn::module::Param;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
+use burn::tensor::module::linear;
 
 use crate::deform_attn::{LevelShapes, ms_deform_attn_softmax};
 
@@ -128,29 +129,18 @@ impl MsDeformAttn {
             shapes.num_levels()
         );
         let value = self.value_proj.forward(input).reshape([b, s, m, d / m]);
-        let offsets = self
-            .sampling_offsets
-            .forward(query.clone())
-            .reshape([b, q, m, l, p, 2]);
         // Logits: the softmax over each head's `L·P` samples runs inside the attention op.
         let logits = self
             .attention_weights
-            .forward(query)
+            .forward(query.clone())
             .reshape([b, q, m, l, p]);
-        let device = offsets.device();
         let locations = match reference {
-            Reference::Points(points) => {
-                let normalizer: Vec<f32> = shapes
-                    .shapes()
-                    .iter()
-                    .flat_map(|&[h, w]| [w as f32, h as f32])
-                    .collect();
-                let normalizer =
-                    Tensor::<1>::from_data(TensorData::new(normalizer, [l * 2]), &device)
-                        .reshape([1, 1, 1, l, 1, 2]);
-                points.reshape([b, q, 1, 1, 1, 2]) + offsets / normalizer
-            }
+            Reference::Points(points) => self.point_locations(query, points, shapes),
             Reference::Boxes(boxes) => {
+                let offsets = self
+                    .sampling_offsets
+                    .forward(query)
+                    .reshape([b, q, m, l, p, 2]);
                 let centre = boxes
                     .clone()
                     .slice([0..b, 0..q, 0..2])
@@ -164,6 +154,47 @@ impl MsDeformAttn {
         };
         let out = ms_deform_attn_softmax(value, shapes, locations, logits);
         self.output_proj.forward(out)
+    }
+
+    /// `[B, Q, M, L, P, 2]` sampling locations `p + Δp / (W_l, H_l)` of `query [B, Q, d]` around
+    /// `points [B, Q, 2]`, as one matrix product: the normalizer is folded into the columns of
+    /// the offsets' weight and bias, and the points enter as two more input columns whose
+    /// weights copy them to every (head, level, point). Written as broadcasts, the division and
+    /// the sum ran over pairs of elements (Flex's loops over the innermost contiguous run), a
+    /// fifth of the head's inference on the main thread.
+    fn point_locations(
+        &self,
+        query: Tensor<3>,
+        points: Tensor<3>,
+        shapes: &LevelShapes,
+    ) -> Tensor<6> {
+        let [b, q, _] = query.dims();
+        let (m, l, p) = (self.num_heads, self.num_levels, self.num_points);
+        let n = m * l * p * 2;
+        let device = query.device();
+        // Column `(head, level, point, c)` of the offsets is divided by level `l`'s width
+        // (c = 0) or height (c = 1).
+        let inverse: Vec<f32> = (0..m)
+            .flat_map(|_| shapes.shapes().iter())
+            .flat_map(|&[h, w]| (0..p).flat_map(move |_| [1.0 / w as f32, 1.0 / h as f32]))
+            .collect();
+        let inverse = Tensor::<1>::from_data(TensorData::new(inverse, [n]), &device);
+        let copy_points: Vec<f32> = (0..2)
+            .flat_map(|c| (0..n).map(move |j| if j % 2 == c { 1.0 } else { 0.0 }))
+            .collect();
+        let weight = Tensor::cat(
+            vec![
+                self.sampling_offsets.weight.val() * inverse.clone().reshape([1, n]),
+                Tensor::from_data(TensorData::new(copy_points, [2, n]), &device),
+            ],
+            0,
+        );
+        let bias = self
+            .sampling_offsets
+            .bias
+            .as_ref()
+            .map(|bias| bias.val() * inverse);
+        linear(Tensor::cat(vec![query, points], 2), weight, bias).reshape([b, q, m, l, p, 2])
     }
 }
 
