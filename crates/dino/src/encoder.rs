@@ -376,4 +376,62 @@ mod tests {
         let diff = (got - want).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-5, "{diff}");
     }
+
+    /// The one-product locations equal `p + (x·W + b) / (W_l, H_l)` written with broadcasts,
+    /// in value and in the gradients of the query, the points, the weight and the bias: random
+    /// weights, two levels of different widths and heights, two points, two images.
+    #[test]
+    fn point_locations_match_the_broadcast_formula() {
+        let device = Device::flex().autodiff();
+        let shapes = LevelShapes::new(vec![[4, 6], [3, 5]]);
+        let (b, q, d, m, l, p) = (2, 3, 8, 2, 2, 2);
+        let mut attn = MsDeformAttnConfig::new(d, m, l, p).init(&device);
+        let n = m * l * p * 2;
+        attn.sampling_offsets.weight =
+            Param::from_tensor(uniform([d, n], -2.0, 2.0, 5, &device).require_grad());
+        let query = uniform([b, q, d], -1.0, 1.0, 6, &device).require_grad();
+        let points = uniform([b, q, 2], 0.0, 1.0, 7, &device).require_grad();
+        let got = attn.point_locations(query.clone(), points.clone(), &shapes);
+        let normalizer =
+            Tensor::<1>::from_data(TensorData::new(vec![6.0f32, 4.0, 5.0, 3.0], [4]), &device)
+                .reshape([1, 1, 1, l, 1, 2]);
+        let offsets = attn
+            .sampling_offsets
+            .forward(query.clone())
+            .reshape([b, q, m, l, p, 2]);
+        let want = points.clone().reshape([b, q, 1, 1, 1, 2]) + offsets / normalizer;
+        let diff = (got.clone() - want.clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-5, "values: {diff}");
+        // A loss that weighs every location differently, so that no gradient cancels out.
+        let weights = uniform([b, q, m, l, p, 2], -1.0, 1.0, 8, &device);
+        let grads_got = (got * weights.clone()).sum().backward();
+        let grads_want = (want * weights).sum().backward();
+        let weight = attn.sampling_offsets.weight.val();
+        let bias = attn.sampling_offsets.bias.as_ref().map(|b| b.val());
+        let pairs = [
+            (query.grad(&grads_got), query.grad(&grads_want), "query"),
+            (points.grad(&grads_got), points.grad(&grads_want), "points"),
+        ];
+        for (a, b, what) in pairs {
+            let (a, b) = (a.expect(what), b.expect(what));
+            let diff = (a - b).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-4, "{what}: {diff}");
+        }
+        let (a, b) = (
+            weight.grad(&grads_got).unwrap(),
+            weight.grad(&grads_want).unwrap(),
+        );
+        let diff = (a - b).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-4, "weight: {diff}");
+        let bias = bias.expect("the offsets have a bias");
+        let (a, b) = (
+            bias.grad(&grads_got).unwrap(),
+            bias.grad(&grads_want).unwrap(),
+        );
+        let diff = (a - b).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-4, "bias: {diff}");
+    }
 }
