@@ -338,7 +338,7 @@ pub fn token_centres(shapes: &LevelShapes, device: &Device) -> Tensor<2> {
 mod tests {
     use super::*;
     use crate::deform_attn::ms_deform_attn_composed;
-    use stalefusion_testkit::uniform;
+    use stalefusion_testkit::{assert_close, assert_close_nonzero, uniform};
 
     #[test]
     fn encoder_keeps_the_token_shape() {
@@ -382,6 +382,10 @@ mod tests {
     /// weights, two levels of different widths and heights, two points, two images.
     #[test]
     fn point_locations_match_the_broadcast_formula() {
+        // Relative to the largest reference value (1.8 for the locations, up to 3.2 for the
+        // gradients here): within 1e-5 and 1e-4 absolute.
+        const VALUE_TOL: f32 = 5e-6;
+        const GRAD_TOL: f32 = 3e-5;
         let device = Device::flex().autodiff();
         let shapes = LevelShapes::new(vec![[4, 6], [3, 5]]);
         let (b, q, d, m, l, p) = (2, 3, 8, 2, 2, 2);
@@ -400,38 +404,29 @@ mod tests {
             .forward(query.clone())
             .reshape([b, q, m, l, p, 2]);
         let want = points.clone().reshape([b, q, 1, 1, 1, 2]) + offsets / normalizer;
-        let diff = (got.clone() - want.clone())
-            .abs()
-            .max()
-            .into_scalar::<f32>();
-        assert!(diff < 1e-5, "values: {diff}");
+        assert_close("values", got.to_data(), want.to_data(), VALUE_TOL);
         // A loss that weighs every location differently, so that no gradient cancels out.
         let weights = uniform([b, q, m, l, p, 2], -1.0, 1.0, 8, &device);
         let grads_got = (got * weights.clone()).sum().backward();
         let grads_want = (want * weights).sum().backward();
         let weight = attn.sampling_offsets.weight.val();
-        let bias = attn.sampling_offsets.bias.as_ref().map(|b| b.val());
-        let pairs = [
-            (query.grad(&grads_got), query.grad(&grads_want), "query"),
-            (points.grad(&grads_got), points.grad(&grads_want), "points"),
-        ];
-        for (a, b, what) in pairs {
-            let (a, b) = (a.expect(what), b.expect(what));
-            let diff = (a - b).abs().max().into_scalar::<f32>();
-            assert!(diff < 1e-4, "{what}: {diff}");
+        let bias = attn
+            .sampling_offsets
+            .bias
+            .as_ref()
+            .expect("the offsets have a bias")
+            .val();
+        let grads = |grads: &_| {
+            [
+                ("query", query.grad(grads).map(|g| g.to_data())),
+                ("points", points.grad(grads).map(|g| g.to_data())),
+                ("weight", weight.grad(grads).map(|g| g.to_data())),
+                ("bias", bias.grad(grads).map(|g| g.to_data())),
+            ]
+        };
+        for ((what, got), (_, want)) in grads(&grads_got).into_iter().zip(grads(&grads_want)) {
+            let (got, want) = (got.expect(what), want.expect(what));
+            assert_close_nonzero(what, got, want, GRAD_TOL);
         }
-        let (a, b) = (
-            weight.grad(&grads_got).unwrap(),
-            weight.grad(&grads_want).unwrap(),
-        );
-        let diff = (a - b).abs().max().into_scalar::<f32>();
-        assert!(diff < 1e-4, "weight: {diff}");
-        let bias = bias.expect("the offsets have a bias");
-        let (a, b) = (
-            bias.grad(&grads_got).unwrap(),
-            bias.grad(&grads_want).unwrap(),
-        );
-        let diff = (a - b).abs().max().into_scalar::<f32>();
-        assert!(diff < 1e-4, "bias: {diff}");
     }
 }
