@@ -286,8 +286,88 @@ fn forward(
 ) -> FlexTensor {
     match dense_forward_geometry(x, weight, options) {
         Some(geo) => dense_forward(x, weight, bias, &geo),
-        None => Flex::conv2d(x.clone(), weight.clone(), bias.cloned(), options.clone()),
+        None => match pointwise_geometry(x, weight, options) {
+            Some(geo) => pointwise_forward(x, weight, bias, &geo),
+            None => Flex::conv2d(x.clone(), weight.clone(), bias.cloned(), options.clone()),
+        },
     }
+}
+
+/// The geometry of a dense 1x1, stride-1, unpadded `f32` convolution, run by
+/// [`pointwise_forward`].
+fn pointwise_geometry(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    options: &ConvOptions<2>,
+) -> Option<Geometry> {
+    let x_shape: [usize; 4] = TensorMetadata::shape(x).dims();
+    let w_shape: [usize; 4] = TensorMetadata::shape(weight).dims();
+    let unpadded = options.padding.iter().all(|&pad| pad == (0, 0));
+    if options.groups != 1
+        || !unpadded
+        || w_shape[1] != x_shape[1]
+        || x.dtype() != DType::F32
+        || weight.dtype() != DType::F32
+    {
+        return None;
+    }
+    let out = [x_shape[0], w_shape[0], x_shape[2], x_shape[3]];
+    let geo = Geometry::new(x_shape, w_shape, out, options);
+    geo.is_pointwise().then_some(geo)
+}
+
+/// Output channels per task of [`pointwise_forward`]: a constant, so that the sums do not
+/// depend on the thread count.
+const POINTWISE_CHANNELS: usize = 32;
+
+/// A 1x1, stride-1, unpadded convolution as `out_b[rows, n] = W[rows, C_in] × x_b[C_in, n]`
+/// per image `b` and block of [`POINTWISE_CHANNELS`] output channels (`n` the image's pixels),
+/// one rayon task each, written in place in NCHW, plus the bias. Flex's 1x1 path runs the same
+/// product on the calling thread alone.
+fn pointwise_forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: Option<&FlexTensor>,
+    geo: &Geometry,
+) -> FlexTensor {
+    let (c_in, c_out, n) = (geo.c_in, geo.c_out, geo.out_plane());
+    let x = x.to_contiguous();
+    let x_data = slice(&x);
+    let weight = weight.to_contiguous();
+    let w_data = slice(&weight);
+    let bias = bias.map(|b| b.to_contiguous());
+    let bias = bias.as_ref().map(slice);
+    let mut out = vec![0.0f32; geo.batch * c_out * n];
+    out.par_chunks_mut(c_out * n)
+        .enumerate()
+        .for_each(|(b, image_out)| {
+            let image = &x_data[b * c_in * n..][..c_in * n];
+            image_out
+                .par_chunks_mut(POINTWISE_CHANNELS * n)
+                .enumerate()
+                .for_each(|(block, dst)| {
+                    let (c0, rows) = (block * POINTWISE_CHANNELS, dst.len() / n);
+                    gemm(
+                        [rows, n, c_in],
+                        dst,
+                        Strided::row_major(0, n),
+                        false,
+                        &w_data[c0 * c_in..][..rows * c_in],
+                        Strided::row_major(0, c_in),
+                        image,
+                        Strided::row_major(0, n),
+                    );
+                    if let Some(bias) = bias {
+                        for (row, bv) in dst.chunks_mut(n).zip(&bias[c0..]) {
+                            row.iter_mut().for_each(|d| *d += bv);
+                        }
+                    }
+                });
+        });
+    FlexTensor::from_data(TensorData::new(
+        out,
+        [geo.batch, c_out, geo.h.output, geo.w.output],
+    ))
 }
 
 /// Plain (no autodiff) Flex inference by [`dense_forward`], where it applies.
@@ -302,8 +382,15 @@ fn dense_inference(
         Some(b) => Some(as_flex(b)?),
         None => None,
     };
-    let geo = dense_forward_geometry(&x, &weight, options)?;
-    let out = dense_forward(&x, &weight, bias.as_ref(), &geo);
+    let out = match dense_forward_geometry(&x, &weight, options) {
+        Some(geo) => dense_forward(&x, &weight, bias.as_ref(), &geo),
+        None => pointwise_forward(
+            &x,
+            &weight,
+            bias.as_ref(),
+            &pointwise_geometry(&x, &weight, options)?,
+        ),
+    };
     Some(Tensor::from_primitive::<Flex>(out))
 }
 
@@ -437,10 +524,10 @@ fn register_grads(
             FlexTensor::from_data(TensorData::new(gx, x_shape))
         } else if pointwise {
             // `∂L/∂x = Wᵀ·g` per pixel: the forward 1x1 convolution of `g` with the transposed
-            // weight (Flex's GEMM fast path, ~2x its transposed convolution).
+            // weight (~2x Flex's transposed convolution on one thread).
             let weight_t = s.weight.transpose(0, 1).to_contiguous();
-            let options = ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
-            Flex::conv2d(grad_out.clone(), weight_t, None, options)
+            let geo_t = Geometry::new(g_shape, [x_shape[1], g_shape[1], 1, 1], x_shape, &s.options);
+            pointwise_forward(&grad_out, &weight_t, None, &geo_t)
         } else if s.options.groups == 1 {
             let gx = dense_input_grad(&grad_out, &s.weight, &geo);
             FlexTensor::from_data(TensorData::new(gx, x_shape))
@@ -1337,12 +1424,28 @@ mod tests {
                 assert_eq!(via_dispatch.dims(), conv2d_composed(&conv, x).dims());
             }
         }
-        // Pointwise convolutions, and many channels on few pixels, stay Flex's in inference.
+        // Pointwise: blocks of output channels (70 = 32 + 32 + 6), with and without a bias.
+        let mut pointwise = vec![
+            Case::new([3, 5, 6, 7], 70, 1, 1, 1),
+            Case::new([1, 40, 9, 11], 3, 1, 1, 1),
+        ];
+        pointwise[1].bias = true;
+        for (i, case) in pointwise.iter().enumerate() {
+            let device = Device::flex();
+            let conv = case.conv(80 + i as u64, &device);
+            let x = uniform(case.x, -2.0, 2.0, 90 + i as u64, &device);
+            let fused = try_conv2d_fused(&conv, x.clone()).expect("pointwise forward applies");
+            let composed = conv2d_composed(&conv, x);
+            assert_close(
+                &format!("pointwise forward {case:?}"),
+                fused.into_data(),
+                composed.into_data(),
+                1e-5,
+            );
+        }
+        // Many channels on few pixels stay Flex's in inference.
         let device = Device::flex();
-        for case in [
-            Case::new([2, 5, 6, 7], 3, 1, 1, 1),
-            Case::new([1, 256, 6, 8], 256, 3, 1, 1),
-        ] {
+        for case in [Case::new([1, 256, 6, 8], 256, 3, 1, 1)] {
             let conv = case.conv(9, &device);
             let x = uniform(case.x, -1.0, 1.0, 10, &device);
             assert!(try_conv2d_fused(&conv, x.clone()).is_err(), "{case:?}");
