@@ -6,11 +6,12 @@
 //! gradient a transposed convolution (one tiny GEMM per batch and group for a depthwise one).
 //! Both are slow for the depthwise and 1x1 convolutions of YOLOX-Nano. [`conv2d`] registers
 //! ONE graph node instead, whose forward is Flex's own `conv2d` (so its values are those of
-//! the composed path, bit for bit), except for dense (`groups == 1`) convolutions other than
-//! the 1x1, stride-1, unpadded ones: there it is a tiled im2col + GEMM on the `gemm` crate
-//! that Flex's matmul runs (this crate's `gemm` module; Flex's forward transposes the whole
-//! input to NHWC on one thread and is several times slower), equal to Flex's up to the
-//! summation order (~1e-6 relative). Its backward computes
+//! the composed path, bit for bit), except for dense (`groups == 1`) convolutions: a tiled
+//! im2col + GEMM on the `gemm` crate that Flex's matmul runs (this crate's `gemm` module;
+//! Flex's forward transposes the whole input to NHWC on one thread and is several times
+//! slower), equal to Flex's up to the summation order (~1e-6 relative), and for the 1x1,
+//! stride-1, unpadded ones the product `W × x` per image and block of output channels, one
+//! rayon task each (Flex runs the same product on one thread). Its backward computes
 //!
 //! - **depthwise** (`groups == C_in == C_out`): the weight and input gradients directly, one
 //!   `(batch, channel)` plane per rayon task; an input row is split into its `stride` phases
@@ -19,8 +20,8 @@
 //! - **dense** (`groups == 1`): the weight gradient as `g[C_out, n] × colsᵀ[n, C_in·k_h·k_w]`
 //!   accumulated in place over tiles of output rows, one rayon task per block of columns and
 //!   group of images, `cols` the im2col of the tile (a view of the input for a 1x1, stride-1,
-//!   unpadded convolution); the input gradient of such a 1x1 convolution is Flex's forward 1x1
-//!   convolution of `g` with `Wᵀ` (about twice as fast as its transposed convolution), of the
+//!   unpadded convolution); the input gradient of such a 1x1 convolution is the forward 1x1
+//!   product above, of `g` with `Wᵀ` (about twice as fast as a transposed convolution), of the
 //!   others `Wᵀ[K, C_out] × g[C_out, n]` per tile added back onto the input (col2im, the
 //!   adjoint of the im2col), one image per rayon task (Flex's transposed convolution runs its
 //!   scatter on one thread);
@@ -370,7 +371,8 @@ fn pointwise_forward(
     ))
 }
 
-/// Plain (no autodiff) Flex inference by [`dense_forward`], where it applies.
+/// Plain (no autodiff) Flex inference by [`dense_forward`] or [`pointwise_forward`], where
+/// one applies.
 fn dense_inference(
     x: &Tensor<4>,
     weight: &Tensor<4>,
