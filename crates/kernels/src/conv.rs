@@ -1427,7 +1427,7 @@ mod tests {
             }
         }
         // Pointwise: blocks of output channels (70 = 32 + 32 + 6), with and without a bias.
-        let mut pointwise = vec![
+        let mut pointwise = [
             Case::new([3, 5, 6, 7], 70, 1, 1, 1),
             Case::new([1, 40, 9, 11], 3, 1, 1, 1),
         ];
@@ -1447,7 +1447,8 @@ mod tests {
         }
         // Many channels on few pixels stay Flex's in inference.
         let device = Device::flex();
-        for case in [Case::new([1, 256, 6, 8], 256, 3, 1, 1)] {
+        {
+            let case = Case::new([1, 256, 6, 8], 256, 3, 1, 1);
             let conv = case.conv(9, &device);
             let x = uniform(case.x, -1.0, 1.0, 10, &device);
             assert!(try_conv2d_fused(&conv, x.clone()).is_err(), "{case:?}");
