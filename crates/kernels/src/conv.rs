@@ -252,11 +252,9 @@ where
 /// 3x3 convolution) it is faster, with the AVX-512 GEMM kernels (the neck's inference 0.63x).
 const MIN_FORWARD_TILE_PIXELS: usize = 64;
 
-/// The geometry of a dense (`groups == 1`) convolution whose forward is faster as the tiled
-/// im2col + GEMM of [`dense_forward`] than as Flex's `conv2d`: every one but the 1x1,
-/// stride-1, unpadded ones (a plain GEMM in Flex already) and those whose tiles would be
-/// tiny (many channels, few pixels).
-fn dense_forward_geometry(
+/// The geometry of a dense (`groups == 1`) `f32` convolution, its output size computed as
+/// Burn does.
+fn dense_geometry(
     x: &FlexTensor,
     weight: &FlexTensor,
     options: &ConvOptions<2>,
@@ -273,7 +271,18 @@ fn dense_forward_geometry(
         Some(padded.checked_div(options.stride[i])? + 1)
     };
     let g_shape = [x_shape[0], w_shape[0], out(0)?, out(1)?];
-    let geo = Geometry::new(x_shape, w_shape, g_shape, options);
+    Some(Geometry::new(x_shape, w_shape, g_shape, options))
+}
+
+/// The geometry of a dense convolution whose forward is faster as the tiled im2col + GEMM of
+/// [`dense_forward`] than as Flex's `conv2d`: every one but the 1x1, stride-1, unpadded ones
+/// ([`pointwise_forward`]) and those whose tiles would be tiny (many channels, few pixels).
+fn dense_forward_geometry(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    options: &ConvOptions<2>,
+) -> Option<Geometry> {
+    let geo = dense_geometry(x, weight, options)?;
     // Many channels on a small image: tiles of a few pixels, no faster than Flex (measured).
     (!geo.is_pointwise() && geo.forward_tile_pixels() >= MIN_FORWARD_TILE_PIXELS).then_some(geo)
 }
@@ -301,20 +310,11 @@ fn pointwise_geometry(
     weight: &FlexTensor,
     options: &ConvOptions<2>,
 ) -> Option<Geometry> {
-    let x_shape: [usize; 4] = TensorMetadata::shape(x).dims();
+    let geo = dense_geometry(x, weight, options)?;
     let w_shape: [usize; 4] = TensorMetadata::shape(weight).dims();
-    let unpadded = options.padding.iter().all(|&pad| pad == (0, 0));
-    if options.groups != 1
-        || !unpadded
-        || w_shape[1] != x_shape[1]
-        || x.dtype() != DType::F32
-        || weight.dtype() != DType::F32
-    {
-        return None;
-    }
-    let out = [x_shape[0], w_shape[0], x_shape[2], x_shape[3]];
-    let geo = Geometry::new(x_shape, w_shape, out, options);
-    geo.is_pointwise().then_some(geo)
+    // A trailing pad leaves the leading offsets alone but makes the output larger than the
+    // input, which `is_pointwise` sees.
+    (geo.is_pointwise() && w_shape[1] == geo.c_in).then_some(geo)
 }
 
 /// Output channels per task of [`pointwise_forward`]: a constant, so that the sums do not
