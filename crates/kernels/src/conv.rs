@@ -274,47 +274,35 @@ fn dense_geometry(
     Some(Geometry::new(x_shape, w_shape, g_shape, options))
 }
 
-/// The geometry of a dense convolution whose forward is faster as the tiled im2col + GEMM of
-/// [`dense_forward`] than as Flex's `conv2d`: every one but the 1x1, stride-1, unpadded ones
-/// ([`pointwise_forward`]) and those whose tiles would be tiny (many channels, few pixels).
-fn dense_forward_geometry(
+/// The project's own forward of a dense convolution, where it is faster than Flex's `conv2d`:
+/// [`pointwise_forward`] for a 1x1, stride-1, unpadded one, the tiled im2col + GEMM of
+/// [`dense_forward`] for the others, unless their tiles would be tiny (many channels, few
+/// pixels: no faster than Flex, measured).
+fn own_forward(
     x: &FlexTensor,
     weight: &FlexTensor,
+    bias: Option<&FlexTensor>,
     options: &ConvOptions<2>,
-) -> Option<Geometry> {
+) -> Option<FlexTensor> {
     let geo = dense_geometry(x, weight, options)?;
-    // Many channels on a small image: tiles of a few pixels, no faster than Flex (measured).
-    (!geo.is_pointwise() && geo.forward_tile_pixels() >= MIN_FORWARD_TILE_PIXELS).then_some(geo)
+    if geo.is_pointwise() {
+        Some(pointwise_forward(x, weight, bias, &geo))
+    } else if geo.forward_tile_pixels() >= MIN_FORWARD_TILE_PIXELS {
+        Some(dense_forward(x, weight, bias, &geo))
+    } else {
+        None
+    }
 }
 
-/// The forward of the fused node: [`dense_forward`] where it applies, else Flex's `conv2d`.
+/// The forward of the fused node: [`own_forward`] where it applies, else Flex's `conv2d`.
 fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: Option<&FlexTensor>,
     options: &ConvOptions<2>,
 ) -> FlexTensor {
-    match dense_forward_geometry(x, weight, options) {
-        Some(geo) => dense_forward(x, weight, bias, &geo),
-        None => match pointwise_geometry(x, weight, options) {
-            Some(geo) => pointwise_forward(x, weight, bias, &geo),
-            None => Flex::conv2d(x.clone(), weight.clone(), bias.cloned(), options.clone()),
-        },
-    }
-}
-
-/// The geometry of a dense 1x1, stride-1, unpadded `f32` convolution, run by
-/// [`pointwise_forward`].
-fn pointwise_geometry(
-    x: &FlexTensor,
-    weight: &FlexTensor,
-    options: &ConvOptions<2>,
-) -> Option<Geometry> {
-    let geo = dense_geometry(x, weight, options)?;
-    let w_shape: [usize; 4] = TensorMetadata::shape(weight).dims();
-    // A trailing pad leaves the leading offsets alone but makes the output larger than the
-    // input, which `is_pointwise` sees.
-    (geo.is_pointwise() && w_shape[1] == geo.c_in).then_some(geo)
+    own_forward(x, weight, bias, options)
+        .unwrap_or_else(|| Flex::conv2d(x.clone(), weight.clone(), bias.cloned(), options.clone()))
 }
 
 /// Output channels per task of [`pointwise_forward`]: a constant, so that the sums do not
@@ -371,8 +359,7 @@ fn pointwise_forward(
     ))
 }
 
-/// Plain (no autodiff) Flex inference by [`dense_forward`] or [`pointwise_forward`], where
-/// one applies.
+/// Plain (no autodiff) Flex inference by [`own_forward`], where it applies.
 fn dense_inference(
     x: &Tensor<4>,
     weight: &Tensor<4>,
@@ -384,15 +371,7 @@ fn dense_inference(
         Some(b) => Some(as_flex(b)?),
         None => None,
     };
-    let out = match dense_forward_geometry(&x, &weight, options) {
-        Some(geo) => dense_forward(&x, &weight, bias.as_ref(), &geo),
-        None => pointwise_forward(
-            &x,
-            &weight,
-            bias.as_ref(),
-            &pointwise_geometry(&x, &weight, options)?,
-        ),
-    };
+    let out = own_forward(&x, &weight, bias.as_ref(), options)?;
     Some(Tensor::from_primitive::<Flex>(out))
 }
 
@@ -1432,8 +1411,8 @@ mod tests {
             Case::new([1, 40, 9, 11], 3, 1, 1, 1),
         ];
         pointwise[1].bias = true;
+        let device = Device::flex();
         for (i, case) in pointwise.iter().enumerate() {
-            let device = Device::flex();
             let conv = case.conv(80 + i as u64, &device);
             let x = uniform(case.x, -2.0, 2.0, 90 + i as u64, &device);
             let fused = try_conv2d_fused(&conv, x.clone()).expect("pointwise forward applies");
@@ -1446,7 +1425,6 @@ mod tests {
             );
         }
         // Many channels on few pixels stay Flex's in inference.
-        let device = Device::flex();
         {
             let case = Case::new([1, 256, 6, 8], 256, 3, 1, 1);
             let conv = case.conv(9, &device);
